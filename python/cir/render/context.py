@@ -1,0 +1,82 @@
+"""One headless OpenGL context per process.
+
+PyOpenGL picks its platform (EGL, OSMesa, GLX) once, when ``OpenGL`` is first
+imported, from ``PYOPENGL_PLATFORM``. We choose EGL by default (Mesa on CPU
+machines, the NVIDIA driver on GPU machines) and OSMesa when no EGL library is
+installed, unless the user already chose. The context is created lazily and
+keyed by process id, so a renderer built in a parent process and used inside a
+forked ``DataLoader`` worker gets a fresh context of its own there.
+"""
+from __future__ import annotations
+
+import ctypes.util
+import os
+import sys
+from typing import Any
+
+_HELP = (
+    "cir renders headlessly with pyrender and needs either EGL (libEGL, e.g. Mesa's "
+    "libegl1 or the NVIDIA driver; PYOPENGL_PLATFORM=egl) or OSMesa (libOSMesa; "
+    "PYOPENGL_PLATFORM=osmesa)."
+)
+
+_context: Any = None  # the pyrender platform object of this process
+_context_pid: int | None = None
+
+
+def select_platform() -> str:
+    """Set ``PYOPENGL_PLATFORM`` (if unset) to ``egl`` or ``osmesa`` and return it.
+
+    Must run before ``OpenGL`` is imported; :mod:`cir.render` calls it on import.
+    """
+    chosen = os.environ.get("PYOPENGL_PLATFORM")
+    if chosen:
+        return chosen
+    if "OpenGL" in sys.modules:
+        # Too late to choose: PyOpenGL already picked its platform.
+        return ""
+    if ctypes.util.find_library("EGL"):
+        os.environ["PYOPENGL_PLATFORM"] = "egl"
+    elif ctypes.util.find_library("OSMesa"):
+        os.environ["PYOPENGL_PLATFORM"] = "osmesa"
+    else:
+        raise RuntimeError(f"no headless OpenGL library found. {_HELP}")
+    return os.environ["PYOPENGL_PLATFORM"]
+
+
+def _create_platform(width: int, height: int) -> Any:
+    platform = os.environ.get("PYOPENGL_PLATFORM", "")
+    try:
+        if platform == "egl":
+            from pyrender.platforms.egl import EGLPlatform
+
+            ctx = EGLPlatform(width, height)
+        elif platform == "osmesa":
+            from pyrender.platforms.osmesa import OSMesaPlatform
+
+            ctx = OSMesaPlatform(width, height)
+        else:
+            raise RuntimeError(f"PYOPENGL_PLATFORM={platform!r} is not a headless platform")
+        ctx.init_context()
+        ctx.make_current()
+    except Exception as err:  # any GL/EGL failure: say what to install or set
+        raise RuntimeError(f"could not create a headless OpenGL context with PYOPENGL_PLATFORM={platform!r}: {err}. {_HELP}") from err
+    return ctx
+
+
+def gl_context() -> Any:
+    """The current process's OpenGL context (created on first use), made current."""
+    global _context, _context_pid
+    pid = os.getpid()
+    if _context is None or _context_pid != pid:
+        # After a fork the parent's context is unusable here; never touch it, just replace it.
+        _context = _create_platform(64, 64)
+        _context_pid = pid
+    else:
+        _context.make_current()
+    return _context
+
+
+def context_pid() -> int | None:
+    """Process id that owns the current context (None before the first render)."""
+    return _context_pid
