@@ -135,6 +135,10 @@ class BopImage:
 
     def depth(self) -> np.ndarray:
         """(H, W) float32 depth in metres, 0 where the sensor gave none."""
+        return self.depth_mm() * np.float32(MM)
+
+    def depth_mm(self) -> np.ndarray:
+        """(H, W) float32 depth in mm exactly as the BOP toolkit computes it (raw x depth_scale)."""
         path = self._path("depth")
         if path is None:
             raise FileNotFoundError(f"no depth image for im_id {self.im_id} in {os.path.join(self.scene.path, 'depth')}")
@@ -143,7 +147,7 @@ class BopImage:
         raw = read_image(path, cv2.IMREAD_ANYDEPTH)
         if raw.ndim != 2:
             raise ValueError(f"depth image {path} has {raw.shape[2]} channels, expected 1")
-        return (raw.astype(np.float32) * np.float32(self.depth_scale * MM)).astype(np.float32)
+        return raw.astype(np.float32) * np.float32(self.depth_scale)
 
     def _mask(self, folder: str, gt_id: int) -> np.ndarray:
         if not 0 <= gt_id < len(self.instances):
@@ -362,9 +366,9 @@ class BopDataset:
 
 # Writing and results files live in their own modules; offered here too.
 from .bop_writer import BopWriter, write_camera, write_models  # noqa: E402
-from .results import PoseEstimate, read_results, write_results  # noqa: E402
+from .results import PoseEstimate, metres_to_mm, read_results, write_results  # noqa: E402
 
 __all__ = [
     "BopDataset", "BopScene", "BopImage", "Instance", "BopWriter", "write_camera", "write_models",
-    "PoseEstimate", "read_results", "write_results", "pose_from_bop", "load_json", "read_image",
+    "PoseEstimate", "read_results", "write_results", "metres_to_mm", "pose_from_bop", "load_json", "read_image",
 ]

@@ -27,6 +27,7 @@ class PoseEstimate:
     pose: np.ndarray  # 4x4 object-to-camera, metres
     score: float = 1.0
     time: float = -1.0  # seconds for the image, -1 = unknown
+    line: int | None = None  # line of the CSV file it was read from, if any
 
 
 def _fmt(x: float) -> str:
@@ -38,6 +39,11 @@ def _metres_to_mm_text(x: float) -> str:
     # Shift the decimal point of the exact repr instead of multiplying by 1000,
     # so that reading the text back gives the very same float in metres.
     return format(Decimal(repr(float(x))).scaleb(3), "f")
+
+
+def metres_to_mm(x: float) -> float:
+    """Millimetres exactly as written to (and read from) a results CSV for ``x`` metres."""
+    return float(Decimal(repr(float(x))).scaleb(3))
 
 
 def _mm_text_to_metres(text: str) -> float:
@@ -91,5 +97,5 @@ def read_results(path: str | os.PathLike) -> list[PoseEstimate]:
             pose = np.eye(4)
             pose[:3, :3] = R.reshape(3, 3)
             pose[:3, 3] = t
-            out.append(PoseEstimate(scene_id, im_id, obj_id, pose, score, time))
+            out.append(PoseEstimate(scene_id, im_id, obj_id, pose, score, time, line=line_no))
     return out
