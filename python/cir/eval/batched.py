@@ -1,0 +1,207 @@
+"""MSSD and MSPD for many poses at once, in torch (CPU or CUDA).
+
+Same values as :func:`cir.eval.pose_error.mssd` / ``mspd`` applied pose by
+pose, computed much faster. The error is ``min over symmetries s of max over
+points p of d(n, s, p)``; evaluating every (pose, symmetry, point) triple is
+what makes objects with continuous symmetries (hundreds of symmetries) slow.
+
+We prune instead, exactly: the max over a small, well-spread subset of the
+points is a lower bound of the max over all points. Symmetries are visited in
+increasing order of that bound, and a symmetry whose bound is not below the
+best full value found so far cannot win, so it is skipped. Only the few
+surviving symmetries are evaluated on all points. The result is the same
+minimum, not an approximation.
+"""
+from __future__ import annotations
+
+import warnings
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+
+from .pose_error import stack_symmetries
+from .validity import ORTHONORMAL_TOL
+
+__all__ = ["mssd_batched", "mspd_batched", "farthest_point_subset"]
+
+# Elements per intermediate tensor; keeps each near 30 MB in float64.
+_BUDGET = 1 << 22
+
+
+def farthest_point_subset(pts: np.ndarray, count: int = 64) -> np.ndarray:
+    """Indices of ``count`` well-spread points: farthest-point sampling from the point farthest from the centroid."""
+    pts = np.asarray(pts, dtype=np.float64)
+    if len(pts) <= count:
+        return np.arange(len(pts))
+    first = int(np.argmax(np.linalg.norm(pts - pts.mean(axis=0), axis=1)))
+    chosen = [first]
+    gap = np.linalg.norm(pts - pts[first], axis=1)
+    for _ in range(count - 1):
+        nxt = int(np.argmax(gap))
+        chosen.append(nxt)
+        gap = np.minimum(gap, np.linalg.norm(pts - pts[nxt], axis=1))
+    return np.asarray(chosen)
+
+
+def _as(x, dtype, device) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(x) if not torch.is_tensor(x) else x, dtype=dtype, device=device)
+
+
+def _poses(R, t, dtype, device, name):
+    R = _as(R, dtype, device).reshape(-1, 3, 3)
+    t = _as(t, dtype, device).reshape(-1, 3)
+    if len(R) != len(t):
+        raise ValueError(f"{name}: {len(R)} rotations but {len(t)} translations")
+    return R, t
+
+
+def _valid(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """Per pose: finite, orthonormal within the tolerance, det > 0 (as :mod:`cir.eval.validity`)."""
+    finite = torch.isfinite(R).flatten(1).all(1) & torch.isfinite(t).all(1)
+    Rz = torch.where(finite[:, None, None], R, torch.eye(3, dtype=R.dtype, device=R.device))
+    eye = torch.eye(3, dtype=R.dtype, device=R.device)
+    dev = (Rz.transpose(1, 2) @ Rz - eye).abs().flatten(1).amax(1)
+    return finite & (dev <= ORTHONORMAL_TOL) & (torch.linalg.det(Rz) > 0)
+
+
+def _min_over_symmetries(bounds: Callable, full: Callable, n_poses: int, n_syms: int, device,
+                         pose_chunk: int, pair_chunk: int) -> torch.Tensor:
+    """``min_s full(n, s)`` for every pose n, with exact pruning.
+
+    ``bounds(lo, hi)`` gives the ``(hi - lo, S)`` lower bounds of poses lo..hi;
+    ``full(n_idx, s_idx)`` the exact value of each listed (pose, symmetry) pair.
+    """
+    best = torch.full((n_poses,), float("inf"), dtype=torch.float64, device=device)
+    if n_poses == 0:
+        return best
+    if n_syms == 1:
+        order = torch.zeros((n_poses, 1), dtype=torch.long, device=device)
+        bound = torch.full((n_poses, 1), -float("inf"), dtype=torch.float64, device=device)
+    else:
+        bound = torch.cat([bounds(lo, min(lo + pose_chunk, n_poses)) for lo in range(0, n_poses, pose_chunk)])
+        bound, order = bound.to(torch.float64).sort(dim=1)
+    start, width = 0, 1
+    while start < n_syms:
+        active = bound[:, start:start + width] < best[:, None]
+        if not bool(active.any()):
+            break
+        n_idx, j = active.nonzero(as_tuple=True)
+        s_idx = order[:, start:start + width][n_idx, j]
+        vals = torch.cat([full(n_idx[i:i + pair_chunk], s_idx[i:i + pair_chunk])
+                          for i in range(0, len(n_idx), pair_chunk)])
+        best.scatter_reduce_(0, n_idx, vals.to(torch.float64), reduce="amin")
+        start, width = start + width, width * 4
+    return best
+
+
+def _finish(name: str, err: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    bad = (~valid).nonzero().flatten()
+    if len(bad):
+        warnings.warn(f"{name}: {len(bad)} pose(s) with a non-finite or non-orthonormal rotation or translation "
+                      f"(indices {bad[:10].tolist()}{'...' if len(bad) > 10 else ''}); counted as misses",
+                      RuntimeWarning, stacklevel=3)
+    nan = torch.isnan(err) & valid
+    if bool(nan.any()):
+        warnings.warn(f"{name}: {int(nan.sum())} NaN error(s) (points at depth 0?); counted as misses",
+                      RuntimeWarning, stacklevel=3)
+    err = err.clone()
+    err[~valid | torch.isnan(err)] = float("inf")
+    return err
+
+
+def _setup(R_e, t_e, R_g, t_g, pts, syms, dtype, device, name):
+    if device is None:
+        device = R_e.device if torch.is_tensor(R_e) else "cpu"
+    R_e, t_e = _poses(R_e, t_e, dtype, device, f"{name} estimate")
+    R_g, t_g = _poses(R_g, t_g, dtype, device, f"{name} ground truth")
+    if len(R_e) != len(R_g):
+        raise ValueError(f"{name}: {len(R_e)} estimates but {len(R_g)} ground-truth poses")
+    if isinstance(syms, tuple) and len(syms) == 2 and not isinstance(syms[0], dict):
+        Rs, ts = syms
+    else:
+        Rs, ts = stack_symmetries(syms)
+    Rs, ts = _as(Rs, dtype, device).reshape(-1, 3, 3), _as(ts, dtype, device).reshape(-1, 3)
+    pts_np = pts.detach().cpu().numpy() if torch.is_tensor(pts) else np.asarray(pts, dtype=np.float64)
+    subset = torch.as_tensor(farthest_point_subset(pts_np), device=device)
+    pts = _as(pts, dtype, device).reshape(-1, 3)
+    valid = _valid(R_e, t_e) & _valid(R_g, t_g)
+    # Invalid poses are replaced by the identity for the arithmetic, then reported as inf.
+    eye = torch.eye(3, dtype=dtype, device=device)
+    R_e = torch.where(valid[:, None, None], R_e, eye)
+    R_g = torch.where(valid[:, None, None], R_g, eye)
+    t_e = torch.where(valid[:, None], t_e, torch.zeros_like(t_e))
+    t_g = torch.where(valid[:, None], t_g, torch.zeros_like(t_g))
+    return R_e, t_e, R_g, t_g, pts, Rs, ts, subset, valid, device
+
+
+def _chunk(n_per_item: int) -> int:
+    return max(1, _BUDGET // max(1, n_per_item))
+
+
+def mssd_batched(R_e, t_e, R_g, t_g, pts, syms, *, dtype: torch.dtype = torch.float64,
+                 device=None) -> torch.Tensor:
+    """MSSD (mm) of N pose pairs.
+
+    Args:
+        R_e, t_e: ``(N, 3, 3)`` and ``(N, 3)`` (or ``(N, 3, 1)``) estimates, mm.
+        R_g, t_g: the matching ground-truth poses.
+        pts: ``(P, 3)`` model points in mm, shared by all poses.
+        syms: the list of ``{"R", "t"}`` symmetries, or a pair of stacked
+            ``(S, 3, 3)``, ``(S, 3)`` arrays.
+        dtype: float64 by default, so values match the per-pose function.
+        device: where to compute; defaults to ``R_e``'s device, else CPU.
+
+    Returns an ``(N,)`` float64 tensor; ``inf`` (with one warning) for invalid poses.
+    """
+    R_e, t_e, R_g, t_g, pts, Rs, ts, subset, valid, device = _setup(
+        R_e, t_e, R_g, t_g, pts, syms, dtype, device, "mssd_batched")
+    # Distances are invariant under R_g, so compare in the GT-sym model frame:
+    # |R_e p + t_e - (R_g (R_s p + t_s) + t_g)| = |R_g^T (R_e p + t_e - t_g) - (R_s p + t_s)|.
+    u = (pts @ R_e.transpose(1, 2) + (t_e - t_g)[:, None, :]) @ R_g  # (N, P, 3)
+    u_sub = u[:, subset]
+    q_sub = pts[subset] @ Rs.transpose(1, 2) + ts[:, None, :]  # (S, Q, 3)
+
+    def bounds(lo, hi):
+        return torch.linalg.vector_norm(u_sub[lo:hi, None] - q_sub[None], dim=3).amax(dim=2)
+
+    def full(n, s):
+        q = pts @ Rs[s].transpose(1, 2) + ts[s][:, None, :]
+        return torch.linalg.vector_norm(u[n] - q, dim=2).amax(dim=1)
+
+    err = _min_over_symmetries(bounds, full, len(R_e), len(Rs), device,
+                               _chunk(3 * len(Rs) * len(subset)), _chunk(3 * len(pts)))
+    return _finish("mssd_batched", err, valid)
+
+
+def mspd_batched(R_e, t_e, R_g, t_g, K, pts, syms, *, dtype: torch.dtype = torch.float64,
+                 device=None) -> torch.Tensor:
+    """MSPD (pixels) of N pose pairs; ``K`` is one 3x3 camera or ``(N, 3, 3)``, one per pose.
+
+    Other arguments and the result as :func:`mssd_batched`.
+    """
+    R_e, t_e, R_g, t_g, pts, Rs, ts, subset, valid, device = _setup(
+        R_e, t_e, R_g, t_g, pts, syms, dtype, device, "mspd_batched")
+    K = _as(K, dtype, device).reshape(-1, 3, 3).expand(len(R_e), 3, 3)
+    cam_e = pts @ (K @ R_e).transpose(1, 2) + (K @ t_e[..., None])[..., 0][:, None, :]
+    uv_e = cam_e[..., :2] / cam_e[..., 2:3]  # (N, P, 2)
+    uv_e_sub = uv_e[:, subset]
+    KR = K @ R_g  # the GT-sym camera point of model point p is KR (R_s p + t_s) + K t_g
+    Kt = (K @ t_g[..., None])[..., 0]
+    q_sub = pts[subset] @ Rs.transpose(1, 2) + ts[:, None, :]  # (S, Q, 3)
+    S, Q = q_sub.shape[:2]
+
+    def bounds(lo, hi):
+        cam = q_sub.reshape(1, S * Q, 3) @ KR[lo:hi].transpose(1, 2) + Kt[lo:hi, None, :]
+        uv = (cam[..., :2] / cam[..., 2:3]).reshape(hi - lo, S, Q, 2)
+        return torch.linalg.vector_norm(uv_e_sub[lo:hi, None] - uv, dim=3).amax(dim=2)
+
+    def full(n, s):
+        q = pts @ Rs[s].transpose(1, 2) + ts[s][:, None, :]
+        cam = q @ KR[n].transpose(1, 2) + Kt[n][:, None, :]
+        uv = cam[..., :2] / cam[..., 2:3]
+        return torch.linalg.vector_norm(uv_e[n] - uv, dim=2).amax(dim=1)
+
+    err = _min_over_symmetries(bounds, full, len(R_e), len(Rs), device,
+                               _chunk(6 * S * Q), _chunk(6 * len(pts)))
+    return _finish("mspd_batched", err, valid)
