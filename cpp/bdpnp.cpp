@@ -1,0 +1,602 @@
+// BD-PnP: Gauss-Newton on the pose G0 of the crop camera, from dense
+// correspondences in two directions (render -> image, image -> render), with
+// the inverse-depth residual, optionally with each crop pixel's inverse depth
+// as an extra unknown eliminated by the Schur complement.
+//
+// Forward: per step, one pass over pixels accumulates the 6x6 normal
+// equations (no per-pixel Jacobian is stored), then a damped Cholesky solve
+// and G <- exp(delta) G. Backward: the steps are replayed in reverse; each
+// replay pass recomputes the per-pixel Jacobians at the saved pose and
+// applies the adjoint of the assembly by hand. The formulas mirror the torch
+// twin (cir/ops/bdpnp.py) term by term so that the gradients match autograd.
+#include <Eigen/Cholesky>
+#include <Eigen/Core>
+#include <Eigen/Geometry>
+
+#include <cmath>
+#include <vector>
+
+#include "kernels.h"
+
+#include "buffer.h"
+#include "parallel.h"
+#include "se3.h"
+
+namespace cir {
+
+namespace {
+
+using Vec3 = Eigen::Vector3d;
+using Mat3 = Eigen::Matrix3d;
+using Mat4 = Eigen::Matrix4d;
+using Vec6 = Eigen::Matrix<double, 6, 1>;
+using Mat6 = Eigen::Matrix<double, 6, 6>;
+
+constexpr int64_t kChunk = 1024;
+
+template <typename T>
+struct Problem {
+  View<T> G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r;
+  int64_t B = 0, N = 0, H = 0, W = 0;
+  int64_t HW() const { return H * W; }
+};
+
+template <typename T>
+Problem<T> parse(const py::list& in, const BdpnpOptions& o) {
+  if (in.size() != 9) throw std::invalid_argument("bdpnp: expected 9 input arrays");
+  Problem<T> p;
+  p.G0 = view<T>(in[0].cast<py::array>(), "G0", 3);
+  p.Gr = view<T>(in[1].cast<py::array>(), "Gr", 4);
+  p.K = view<T>(in[2].cast<py::array>(), "K", 3);
+  p.invd_r = view<T>(in[3].cast<py::array>(), "invd_r", 4);
+  p.invd_i = view<T>(in[6].cast<py::array>(), "invd_i", 3);
+  p.B = p.G0.dim(0);
+  p.N = p.Gr.dim(1);
+  p.H = p.invd_i.dim(1);
+  p.W = p.invd_i.dim(2);
+  const int64_t B = p.B, N = p.N, H = p.H, W = p.W;
+  expect_shape(p.G0, "G0", {B, 4, 4});
+  expect_shape(p.Gr, "Gr", {B, N, 4, 4});
+  expect_shape(p.K, "K", {B, 3, 3});
+  expect_shape(p.invd_r, "invd_r", {B, N, H, W});
+  expect_shape(p.invd_i, "invd_i", {B, H, W});
+  if (o.use_r2i) {
+    p.tgt_r2i = view<T>(in[4].cast<py::array>(), "tgt_r2i", 5);
+    p.w_r2i = view<T>(in[5].cast<py::array>(), "w_r2i", 5);
+    expect_shape(p.tgt_r2i, "tgt_r2i", {B, N, H, W, 3});
+    expect_shape(p.w_r2i, "w_r2i", {B, N, H, W, 3});
+  }
+  if (o.use_i2r) {
+    p.tgt_i2r = view<T>(in[7].cast<py::array>(), "tgt_i2r", 5);
+    p.w_i2r = view<T>(in[8].cast<py::array>(), "w_i2r", 5);
+    expect_shape(p.tgt_i2r, "tgt_i2r", {B, N, H, W, 3});
+    expect_shape(p.w_i2r, "w_i2r", {B, N, H, W, 3});
+  }
+  if (o.iters < 0) throw std::invalid_argument("bdpnp: iters must be >= 0");
+  return p;
+}
+
+template <typename T>
+Mat4 load4(const T* p) {
+  Mat4 m;
+  for (int i = 0; i < 4; ++i)
+    for (int j = 0; j < 4; ++j) m(i, j) = double(p[4 * i + j]);
+  return m;
+}
+
+template <typename T>
+void store4(const Mat4& m, T* p) {
+  for (int i = 0; i < 4; ++i)
+    for (int j = 0; j < 4; ++j) p[4 * i + j] = static_cast<T>(m(i, j));
+}
+
+struct Affine {
+  Mat3 R;
+  Vec3 t;
+};
+
+// [R^T, -R^T t], the inverse used by cir.geometry.se3_inv.
+inline Affine inverse(const Mat4& G) {
+  Affine a;
+  a.R = G.topLeftCorner<3, 3>().transpose();
+  a.t = -a.R * G.topRightCorner<3, 1>();
+  return a;
+}
+
+inline Affine compose(const Mat3& R1, const Vec3& t1, const Affine& b) { return {R1 * b.R, R1 * b.t + t1}; }
+
+struct Camera {
+  double fx, fy, cx, cy;
+  Vec3 unproject(int64_t pix, int64_t W, double d) const {
+    const double u = double(pix % W), v = double(pix / W);
+    const double z = 1.0 / d;
+    return {(u - cx) / fx * z, (v - cy) / fy * z, z};
+  }
+};
+
+template <typename T>
+Camera camera(const Problem<T>& p, int64_t b) {
+  const T* k = p.K.data + 9 * b;
+  return {double(k[0]), double(k[4]), double(k[2]), double(k[5])};
+}
+
+// Projection of a camera-frame point Y and its Jacobian rows a[c] = d pi_c / d Y.
+struct Projection {
+  Vec3 pi;
+  Vec3 a[3];
+  double iz;
+  Projection(const Vec3& Y, const Camera& c) {
+    iz = 1.0 / Y.z();
+    const double iz2 = iz * iz;
+    pi = {c.fx * Y.x() * iz + c.cx, c.fy * Y.y() * iz + c.cy, iz};
+    a[0] = {c.fx * iz, 0.0, -c.fx * Y.x() * iz2};
+    a[1] = {0.0, c.fy * iz, -c.fy * Y.y() * iz2};
+    a[2] = {0.0, 0.0, -iz2};
+  }
+  // Adjoint of Y -> a[.]: gradient on Y from gradients ga[c] on the rows.
+  Vec3 rows_adjoint(const Vec3 ga[3], const Vec3& Y, const Camera& c) const {
+    const double iz2 = iz * iz, iz3 = iz2 * iz;
+    return {-c.fx * iz2 * ga[0].z(), -c.fy * iz2 * ga[1].z(),
+            -c.fx * iz2 * ga[0].x() + 2 * c.fx * Y.x() * iz3 * ga[0].z() - c.fy * iz2 * ga[1].y() +
+                2 * c.fy * Y.y() * iz3 * ga[1].z() + 2 * iz3 * ga[2].z()};
+  }
+};
+
+inline Vec6 join(const Vec3& a, const Vec3& b) {
+  Vec6 j;
+  j << a, b;
+  return j;
+}
+
+struct Accumulator {
+  Mat6 H = Mat6::Zero();
+  Vec6 g = Vec6::Zero();
+  void add(const Vec6& J, double w, double r) {
+    // upper triangle only; mirrored after the reduction
+    for (int i = 0; i < 6; ++i) {
+      const double wi = w * J[i];
+      for (int j = i; j < 6; ++j) H(i, j) += wi * J[j];
+      g[i] += wi * r;
+    }
+  }
+};
+
+// Items of one batch element: N*HW render pixels (r2i), then HW crop pixels (i2r).
+struct ItemSpace {
+  int64_t n_r2i, n_i2r, per_b, chunks_per_b;
+  ItemSpace(int64_t N, int64_t HW, const BdpnpOptions& o) {
+    n_r2i = o.use_r2i ? N * HW : 0;
+    n_i2r = o.use_i2r ? HW : 0;
+    per_b = n_r2i + n_i2r;
+    chunks_per_b = std::max<int64_t>(1, (per_b + kChunk - 1) / kChunk);
+  }
+};
+
+// Per-view transforms at pose G: render->image A = G Gr^-1, image->render A = Gr G^-1.
+struct ViewTransforms {
+  std::vector<Affine> r2i, i2r;
+};
+
+template <typename T>
+ViewTransforms transforms(const Problem<T>& p, int64_t b, const Mat4& G) {
+  ViewTransforms v;
+  const Affine Ginv = inverse(G);
+  const Mat3 RG = G.topLeftCorner<3, 3>();
+  const Vec3 tG = G.topRightCorner<3, 1>();
+  for (int64_t n = 0; n < p.N; ++n) {
+    const Mat4 Gr = load4(p.Gr.data + 16 * (b * p.N + n));
+    v.r2i.push_back(compose(RG, tG, inverse(Gr)));
+    v.i2r.push_back(compose(Gr.topLeftCorner<3, 3>(), Gr.topRightCorner<3, 1>(), Ginv));
+  }
+  return v;
+}
+
+// One image->render residual component's Jacobians: J (w.r.t. the twist) and Jd
+// (w.r.t. the crop pixel's inverse depth).
+struct I2RTerm {
+  Vec3 b;
+  Vec6 J;
+  double Jd;
+};
+inline I2RTerm i2r_term(const Vec3& a, const Mat3& RA, const Vec3& X, double d) {
+  I2RTerm t;
+  t.b = -RA.transpose() * a;
+  t.J = join(t.b, X.cross(t.b));
+  t.Jd = t.b.dot(X) / d;
+  return t;
+}
+
+template <typename T>
+void assemble(const Problem<T>& p, const BdpnpOptions& o, const ItemSpace& items, int64_t b, int64_t begin,
+              int64_t end, const ViewTransforms& vt, Accumulator& acc) {
+  const Camera cam = camera(p, b);
+  const int64_t HW = p.HW(), N = p.N;
+  for (int64_t it = begin; it < end; ++it) {
+    if (it < items.n_r2i) {
+      const int64_t n = it / HW, pix = it % HW, idx = (b * N + n) * HW + pix;
+      const double d = p.invd_r.data[idx];
+      if (!(d > 0)) continue;
+      const Vec3 X = cam.unproject(pix, p.W, d);
+      const Vec3 Y = vt.r2i[n].R * X + vt.r2i[n].t;
+      if (!(Y.z() > o.min_depth)) continue;
+      const Projection pr(Y, cam);
+      const T* tg = p.tgt_r2i.data + 3 * idx;
+      const T* w = p.w_r2i.data + 3 * idx;
+      for (int c = 0; c < 3; ++c) {
+        if (w[c] == T(0)) continue;
+        acc.add(join(pr.a[c], Y.cross(pr.a[c])), double(w[c]), double(tg[c]) - pr.pi[c]);
+      }
+    } else {
+      const int64_t pix = it - items.n_r2i;
+      const double d = p.invd_i.data[b * HW + pix];
+      if (!(d > 0)) continue;
+      const Vec3 X = cam.unproject(pix, p.W, d);
+      double Hdd = 0, gd = 0;
+      Vec6 e = Vec6::Zero();
+      for (int64_t n = 0; n < N; ++n) {
+        const Vec3 Y = vt.i2r[n].R * X + vt.i2r[n].t;
+        if (!(Y.z() > o.min_depth)) continue;
+        const Projection pr(Y, cam);
+        const int64_t idx = (b * N + n) * HW + pix;
+        const T* tg = p.tgt_i2r.data + 3 * idx;
+        const T* w = p.w_i2r.data + 3 * idx;
+        for (int c = 0; c < 3; ++c) {
+          if (w[c] == T(0)) continue;
+          const I2RTerm t = i2r_term(pr.a[c], vt.i2r[n].R, X, d);
+          const double wc = double(w[c]), r = double(tg[c]) - pr.pi[c];
+          acc.add(t.J, wc, r);
+          if (o.depth_as_variable) {
+            e += wc * t.Jd * t.J;
+            gd += wc * t.Jd * r;
+            Hdd += wc * t.Jd * t.Jd;
+          }
+        }
+      }
+      if (o.depth_as_variable) {
+        const double D = Hdd * (1 + o.lm) + o.ep;
+        if (D > 0) {
+          for (int i = 0; i < 6; ++i)
+            for (int j = i; j < 6; ++j) acc.H(i, j) -= e[i] * e[j] / D;
+          acc.g -= e * (gd / D);
+        }
+      }
+    }
+  }
+}
+
+// Damped system H + lm diag(H) + ep I.
+inline Mat6 damped(const Mat6& H, const BdpnpOptions& o) {
+  Mat6 Hd = H;
+  for (int i = 0; i < 6; ++i) Hd(i, i) += o.lm * H(i, i) + o.ep;
+  return Hd;
+}
+
+}  // namespace
+
+template <typename T>
+void bdpnp_forward(py::list inputs, py::array G_a, py::array states_a, py::array systems_a, py::array steps_a,
+                   py::array ok_a, const BdpnpOptions& o) {
+  const Problem<T> p = parse<T>(inputs, o);
+  auto Gout = view<T>(G_a, "G", 3, true);
+  auto states = view<T>(states_a, "states", 4, true);
+  auto systems = view<T>(systems_a, "systems", 4, true);
+  auto steps = view<T>(steps_a, "steps", 3, true);
+  auto ok = view<T>(ok_a, "ok", 2, true);
+  const int64_t B = p.B;
+  expect_shape(Gout, "G", {B, 4, 4});
+  expect_shape(states, "states", {B, int64_t(o.iters) + 1, 4, 4});
+  expect_shape(systems, "systems", {B, int64_t(o.iters), 6, 6});
+  expect_shape(steps, "steps", {B, int64_t(o.iters), 6});
+  expect_shape(ok, "ok", {B, int64_t(o.iters)});
+  const ItemSpace items(p.N, p.HW(), o);
+  py::gil_scoped_release release;
+
+  std::vector<Mat4> G(B);
+  for (int64_t b = 0; b < B; ++b) {
+    G[b] = load4(p.G0.data + 16 * b);
+    store4(G[b], states.data + 16 * (b * (o.iters + 1)));
+  }
+  std::vector<Accumulator> acc(B * items.chunks_per_b);
+  std::vector<ViewTransforms> vt(B);
+  for (int k = 0; k < o.iters; ++k) {
+    for (int64_t b = 0; b < B; ++b) vt[b] = transforms(p, b, G[b]);
+    parallel_for(B * items.chunks_per_b, 1, o.threads, [&](int64_t begin, int64_t end, int) {
+      for (int64_t c = begin; c < end; ++c) {
+        const int64_t b = c / items.chunks_per_b, j = c % items.chunks_per_b;
+        acc[c] = Accumulator();
+        assemble(p, o, items, b, j * kChunk, std::min(items.per_b, (j + 1) * kChunk), vt[b], acc[c]);
+      }
+    });
+    for (int64_t b = 0; b < B; ++b) {
+      Accumulator total;
+      for (int64_t j = 0; j < items.chunks_per_b; ++j) {  // fixed order: deterministic
+        total.H += acc[b * items.chunks_per_b + j].H;
+        total.g += acc[b * items.chunks_per_b + j].g;
+      }
+      Mat6 H = total.H.template triangularView<Eigen::Upper>();
+      H.template triangularView<Eigen::StrictlyLower>() = H.transpose();
+      const Mat6 Hd = damped(H, o);
+      Vec6 delta = Vec6::Zero();
+      bool good = Hd.allFinite() && total.g.allFinite();
+      if (good) {
+        Eigen::LLT<Mat6> llt(Hd);
+        good = llt.info() == Eigen::Success;
+        if (good) delta = llt.solve(total.g);
+        good = good && delta.allFinite();
+        if (!good) delta.setZero();
+      }
+      const int64_t s = b * o.iters + k;
+      for (int i = 0; i < 6; ++i)
+        for (int j = 0; j < 6; ++j) systems.data[36 * s + 6 * i + j] = static_cast<T>(Hd(i, j));
+      for (int i = 0; i < 6; ++i) steps.data[6 * s + i] = static_cast<T>(delta[i]);
+      ok.data[s] = good ? T(1) : T(0);
+      double xi[6], E[16];
+      for (int i = 0; i < 6; ++i) xi[i] = delta[i];
+      se3_exp(xi, E);
+      Mat4 Em;
+      for (int i = 0; i < 16; ++i) Em(i / 4, i % 4) = E[i];
+      G[b] = Em * G[b];
+      store4(G[b], states.data + 16 * (b * (o.iters + 1) + k + 1));
+    }
+  }
+  for (int64_t b = 0; b < B; ++b) store4(G[b], Gout.data + 16 * b);
+}
+
+namespace {
+
+// Adjoint coefficients of one step: dL/dH = M (Ms = M + M^T) and dL/dg = y.
+struct StepAdjoint {
+  Mat6 M, Ms;
+  Vec6 y;
+};
+
+// Gradients w.r.t. one view's transform A = (R, t), accumulated over pixels.
+struct ViewGrad {
+  Mat3 R = Mat3::Zero();
+  Vec3 t = Vec3::Zero();
+};
+
+struct BackwardAcc {
+  std::vector<ViewGrad> r2i, i2r;
+  explicit BackwardAcc(int64_t N = 0) : r2i(N), i2r(N) {}
+};
+
+template <typename T>
+struct Grads {
+  View<T> tgt_r2i, w_r2i, tgt_i2r, w_i2r;
+};
+
+template <typename T>
+void replay(const Problem<T>& p, const BdpnpOptions& o, const ItemSpace& items, int64_t b, int64_t begin,
+            int64_t end, const ViewTransforms& vt, const StepAdjoint& adj, Grads<T>& g, BackwardAcc& acc) {
+  const Camera cam = camera(p, b);
+  const int64_t HW = p.HW(), N = p.N;
+  const Mat6& M = adj.M;
+  const Mat6& Ms = adj.Ms;
+  const Vec6& y = adj.y;
+  for (int64_t it = begin; it < end; ++it) {
+    if (it < items.n_r2i) {
+      const int64_t n = it / HW, pix = it % HW, idx = (b * N + n) * HW + pix;
+      const double d = p.invd_r.data[idx];
+      if (!(d > 0)) continue;
+      const Vec3 X = cam.unproject(pix, p.W, d);
+      const Vec3 Y = vt.r2i[n].R * X + vt.r2i[n].t;
+      if (!(Y.z() > o.min_depth)) continue;
+      const Projection pr(Y, cam);
+      const T* tg = p.tgt_r2i.data + 3 * idx;
+      const T* w = p.w_r2i.data + 3 * idx;
+      Vec3 gY = Vec3::Zero(), ga[3];
+      for (int c = 0; c < 3; ++c) {
+        const Vec6 J = join(pr.a[c], Y.cross(pr.a[c]));
+        const double wc = double(w[c]), r = double(tg[c]) - pr.pi[c], yJ = y.dot(J);
+        g.w_r2i.data[3 * idx + c] += static_cast<T>(J.dot(M * J) + yJ * r);
+        const double gr = wc * yJ;
+        g.tgt_r2i.data[3 * idx + c] += static_cast<T>(gr);
+        gY -= gr * pr.a[c];  // r = tgt - pi(Y)
+        const Vec6 gJ = wc * (Ms * J + y * r);
+        const Vec3 galpha = gJ.head<3>(), gbeta = gJ.tail<3>();
+        ga[c] = galpha + gbeta.cross(Y);
+        gY += pr.a[c].cross(gbeta);
+      }
+      gY += pr.rows_adjoint(ga, Y, cam);
+      acc.r2i[n].R += gY * X.transpose();
+      acc.r2i[n].t += gY;
+    } else {
+      const int64_t pix = it - items.n_r2i;
+      const double d = p.invd_i.data[b * HW + pix];
+      if (!(d > 0)) continue;
+      const Vec3 X = cam.unproject(pix, p.W, d);
+      // Schur coefficients need the pixel's forward sums first.
+      double ggd = 0, gHdd = 0;
+      Vec6 ge = Vec6::Zero();
+      if (o.depth_as_variable) {
+        double Hdd = 0, gd = 0;
+        Vec6 e = Vec6::Zero();
+        for (int64_t n = 0; n < N; ++n) {
+          const Vec3 Y = vt.i2r[n].R * X + vt.i2r[n].t;
+          if (!(Y.z() > o.min_depth)) continue;
+          const Projection pr(Y, cam);
+          const int64_t idx = (b * N + n) * HW + pix;
+          for (int c = 0; c < 3; ++c) {
+            const double wc = double(p.w_i2r.data[3 * idx + c]);
+            if (wc == 0) continue;
+            const I2RTerm t = i2r_term(pr.a[c], vt.i2r[n].R, X, d);
+            const double r = double(p.tgt_i2r.data[3 * idx + c]) - pr.pi[c];
+            e += wc * t.Jd * t.J;
+            gd += wc * t.Jd * r;
+            Hdd += wc * t.Jd * t.Jd;
+          }
+        }
+        const double D = Hdd * (1 + o.lm) + o.ep;
+        if (D > 0) {
+          const double eMe = e.dot(M * e), ye = y.dot(e);
+          ge = -(Ms * e + y * gd) / D;
+          ggd = -ye / D;
+          gHdd = (eMe + ye * gd) / (D * D) * (1 + o.lm);
+        }
+      }
+      for (int64_t n = 0; n < N; ++n) {
+        const Mat3& RA = vt.i2r[n].R;
+        const Vec3 Y = RA * X + vt.i2r[n].t;
+        if (!(Y.z() > o.min_depth)) continue;
+        const Projection pr(Y, cam);
+        const int64_t idx = (b * N + n) * HW + pix;
+        const T* tg = p.tgt_i2r.data + 3 * idx;
+        const T* w = p.w_i2r.data + 3 * idx;
+        Vec3 gY = Vec3::Zero(), ga[3];
+        Mat3 gRA = Mat3::Zero();
+        for (int c = 0; c < 3; ++c) {
+          const I2RTerm t = i2r_term(pr.a[c], RA, X, d);
+          const double wc = double(w[c]), r = double(tg[c]) - pr.pi[c];
+          const double yJ = y.dot(t.J), geJ = ge.dot(t.J);
+          g.w_i2r.data[3 * idx + c] += static_cast<T>(t.J.dot(M * t.J) + yJ * r + geJ * t.Jd + ggd * t.Jd * r +
+                                                      gHdd * t.Jd * t.Jd);
+          const double gr = wc * (yJ + ggd * t.Jd);
+          g.tgt_i2r.data[3 * idx + c] += static_cast<T>(gr);
+          gY -= gr * pr.a[c];
+          const Vec6 gJ = wc * (Ms * t.J + y * r + ge * t.Jd);
+          const double gJd = wc * (geJ + ggd * r + 2 * gHdd * t.Jd);
+          const Vec3 gb = gJ.head<3>() + gJ.tail<3>().cross(X) + (gJd / d) * X;
+          ga[c] = -(RA * gb);
+          gRA -= pr.a[c] * gb.transpose();
+        }
+        gY += pr.rows_adjoint(ga, Y, cam);
+        acc.i2r[n].R += gRA + gY * X.transpose();
+        acc.i2r[n].t += gY;
+      }
+    }
+  }
+}
+
+// d exp(xi) / d xi contracted with gE (row-major 4x4).
+inline Vec6 exp_adjoint(const Vec6& delta, const Mat4& gE) {
+  Jet<6> xi[6], E[16];
+  for (int i = 0; i < 6; ++i) {
+    xi[i] = Jet<6>(delta[i]);
+    xi[i].d[i] = 1;
+  }
+  se3_exp(xi, E);
+  Vec6 g = Vec6::Zero();
+  for (int e = 0; e < 16; ++e)
+    for (int i = 0; i < 6; ++i) g[i] += gE(e / 4, e % 4) * E[e].d[i];
+  return g;
+}
+
+}  // namespace
+
+template <typename T>
+void bdpnp_backward(py::list inputs, py::array states_a, py::array systems_a, py::array steps_a, py::array ok_a,
+                    py::array grad_G_a, py::array grad_G0_a, py::array gtr_a, py::array gwr_a, py::array gti_a,
+                    py::array gwi_a, const BdpnpOptions& o) {
+  const Problem<T> p = parse<T>(inputs, o);
+  const int64_t B = p.B, N = p.N, H = p.H, W = p.W;
+  auto states = view<T>(states_a, "states", 4);
+  auto systems = view<T>(systems_a, "systems", 4);
+  auto steps = view<T>(steps_a, "steps", 3);
+  auto ok = view<T>(ok_a, "ok", 2);
+  auto gG = view<T>(grad_G_a, "grad_G", 3);
+  auto gG0 = view<T>(grad_G0_a, "grad_G0", 3, true);
+  expect_shape(states, "states", {B, int64_t(o.iters) + 1, 4, 4});
+  expect_shape(systems, "systems", {B, int64_t(o.iters), 6, 6});
+  expect_shape(steps, "steps", {B, int64_t(o.iters), 6});
+  expect_shape(ok, "ok", {B, int64_t(o.iters)});
+  expect_shape(gG, "grad_G", {B, 4, 4});
+  expect_shape(gG0, "grad_G0", {B, 4, 4});
+  Grads<T> g;
+  if (o.use_r2i) {
+    g.tgt_r2i = view<T>(gtr_a, "grad_tgt_r2i", 5, true);
+    g.w_r2i = view<T>(gwr_a, "grad_w_r2i", 5, true);
+    expect_shape(g.tgt_r2i, "grad_tgt_r2i", {B, N, H, W, 3});
+    expect_shape(g.w_r2i, "grad_w_r2i", {B, N, H, W, 3});
+  }
+  if (o.use_i2r) {
+    g.tgt_i2r = view<T>(gti_a, "grad_tgt_i2r", 5, true);
+    g.w_i2r = view<T>(gwi_a, "grad_w_i2r", 5, true);
+    expect_shape(g.tgt_i2r, "grad_tgt_i2r", {B, N, H, W, 3});
+    expect_shape(g.w_i2r, "grad_w_i2r", {B, N, H, W, 3});
+  }
+  const ItemSpace items(N, p.HW(), o);
+  py::gil_scoped_release release;
+
+  std::vector<Mat4> gGk(B);
+  for (int64_t b = 0; b < B; ++b) gGk[b] = load4(gG.data + 16 * b);
+  std::vector<BackwardAcc> acc(B * items.chunks_per_b, BackwardAcc(N));
+  std::vector<ViewTransforms> vt(B);
+  std::vector<StepAdjoint> adj(B);
+  std::vector<char> active(B);
+  for (int k = o.iters - 1; k >= 0; --k) {
+    for (int64_t b = 0; b < B; ++b) {
+      const int64_t s = b * o.iters + k;
+      const Mat4 Gk = load4(states.data + 16 * (b * (o.iters + 1) + k));
+      Vec6 delta;
+      for (int i = 0; i < 6; ++i) delta[i] = double(steps.data[6 * s + i]);
+      double xi[6], E[16];
+      for (int i = 0; i < 6; ++i) xi[i] = delta[i];
+      se3_exp(xi, E);
+      Mat4 Em;
+      for (int i = 0; i < 16; ++i) Em(i / 4, i % 4) = E[i];
+      const Mat4 gE = gGk[b] * Gk.transpose();
+      const Vec6 gdelta = exp_adjoint(delta, gE);
+      gGk[b] = Em.transpose() * gGk[b];  // through G_{k+1} = E G_k directly
+      active[b] = ok.data[s] != T(0);
+      if (!active[b]) continue;
+      Mat6 Hd;
+      for (int i = 0; i < 36; ++i) Hd(i / 6, i % 6) = double(systems.data[36 * s + i]);
+      StepAdjoint& a = adj[b];
+      a.y = Eigen::LLT<Mat6>(Hd).solve(gdelta);
+      a.M = -a.y * delta.transpose();
+      for (int i = 0; i < 6; ++i) a.M(i, i) *= (1 + o.lm);  // H enters as H + lm diag(H)
+      a.Ms = a.M + a.M.transpose();
+      vt[b] = transforms(p, b, Gk);
+    }
+    parallel_for(B * items.chunks_per_b, 1, o.threads, [&](int64_t begin, int64_t end, int) {
+      for (int64_t c = begin; c < end; ++c) {
+        const int64_t b = c / items.chunks_per_b, j = c % items.chunks_per_b;
+        acc[c] = BackwardAcc(N);
+        if (!active[b]) continue;
+        replay(p, o, items, b, j * kChunk, std::min(items.per_b, (j + 1) * kChunk), vt[b], adj[b], g, acc[c]);
+      }
+    });
+    for (int64_t b = 0; b < B; ++b) {
+      if (!active[b]) continue;
+      const Mat4 Gk = load4(states.data + 16 * (b * (o.iters + 1) + k));
+      const Mat3 RG = Gk.topLeftCorner<3, 3>();
+      const Vec3 tG = Gk.topRightCorner<3, 1>();
+      Mat3 gR = Mat3::Zero();
+      Vec3 gt = Vec3::Zero();
+      for (int64_t n = 0; n < N; ++n) {
+        ViewGrad r2i, i2r;
+        for (int64_t j = 0; j < items.chunks_per_b; ++j) {
+          const BackwardAcc& a = acc[b * items.chunks_per_b + j];
+          r2i.R += a.r2i[n].R;
+          r2i.t += a.r2i[n].t;
+          i2r.R += a.i2r[n].R;
+          i2r.t += a.i2r[n].t;
+        }
+        const Mat4 Gr = load4(p.Gr.data + 16 * (b * N + n));
+        const Affine Grinv = inverse(Gr);
+        const Mat3 Rr = Gr.topLeftCorner<3, 3>();
+        // render->image: A = G Gr^-1, R_A = R_G R_r^T, t_A = R_G (-R_r^T t_r) + t_G
+        gR += r2i.R * Grinv.R.transpose() + r2i.t * Grinv.t.transpose();
+        gt += r2i.t;
+        // image->render: A = Gr G^-1, R_A = R_r R_G^T, t_A = -R_r R_G^T t_G + t_r
+        gR += i2r.R.transpose() * Rr - tG * (i2r.t.transpose() * Rr);
+        gt += -RG * (Rr.transpose() * i2r.t);
+      }
+      gGk[b].topLeftCorner<3, 3>() += gR;
+      gGk[b].topRightCorner<3, 1>() += gt;
+    }
+  }
+  for (int64_t b = 0; b < B; ++b) store4(gGk[b], gG0.data + 16 * b);
+}
+
+template void bdpnp_forward<float>(py::list, py::array, py::array, py::array, py::array, py::array,
+                                   const BdpnpOptions&);
+template void bdpnp_forward<double>(py::list, py::array, py::array, py::array, py::array, py::array,
+                                    const BdpnpOptions&);
+template void bdpnp_backward<float>(py::list, py::array, py::array, py::array, py::array, py::array, py::array,
+                                    py::array, py::array, py::array, py::array, const BdpnpOptions&);
+template void bdpnp_backward<double>(py::list, py::array, py::array, py::array, py::array, py::array, py::array,
+                                     py::array, py::array, py::array, py::array, const BdpnpOptions&);
+
+}  // namespace cir

@@ -1,0 +1,288 @@
+// Correlation-pyramid lookup (RAFT / CIR semantics).
+//
+// For each source pixel p and level l, the window of (2r+1)^2 taps centred on
+// coords(p) / 2^l is sampled bilinearly. All taps of one window share the same
+// fractional offsets, so one (2r+2)^2 patch of the level is read once and
+// combined with four fixed weights. Output channel of tap (ox, oy) inside
+// level l is l (2r+1)^2 + (ox + r)(2r+1) + (oy + r): the x offset is outer.
+#include <Eigen/Core>
+
+#include "kernels.h"
+
+#include "bilinear.h"
+#include "buffer.h"
+#include "parallel.h"
+
+namespace cir {
+
+namespace {
+
+constexpr int kMaxRadius = 16;
+constexpr int kMaxPatch = (2 * kMaxRadius + 2) * (2 * kMaxRadius + 2);
+
+void check_radius(int radius) {
+  if (radius < 0 || radius > kMaxRadius)
+    throw std::invalid_argument("radius must be in [0, " + std::to_string(kMaxRadius) + "], got " +
+                                std::to_string(radius));
+}
+
+// Combines a (K+1)x(K+1) patch (row-major, rows = y) into K*K taps, x outer.
+template <typename T>
+inline void taps_from_patch(const double* patch, int K, const Bilinear& s, T* out, int64_t stride) {
+  const int P = K + 1;
+  const double w00 = (1 - s.fx) * (1 - s.fy), w01 = s.fx * (1 - s.fy);
+  const double w10 = (1 - s.fx) * s.fy, w11 = s.fx * s.fy;
+  for (int ix = 0; ix < K; ++ix)
+    for (int iy = 0; iy < K; ++iy) {
+      const double* q = patch + iy * P + ix;
+      out[(ix * K + iy) * stride] = static_cast<T>(w00 * q[0] + w01 * q[1] + w10 * q[P] + w11 * q[P + 1]);
+    }
+}
+
+// Adjoint of taps_from_patch: accumulates tap gradients into patch gradients.
+template <typename T>
+inline void patch_grad_from_taps(const T* g, int64_t stride, int K, const Bilinear& s, double* gpatch) {
+  const int P = K + 1;
+  for (int i = 0; i < P * P; ++i) gpatch[i] = 0;
+  const double w00 = (1 - s.fx) * (1 - s.fy), w01 = s.fx * (1 - s.fy);
+  const double w10 = (1 - s.fx) * s.fy, w11 = s.fx * s.fy;
+  for (int ix = 0; ix < K; ++ix)
+    for (int iy = 0; iy < K; ++iy) {
+      const double gv = g[(ix * K + iy) * stride];
+      double* q = gpatch + iy * P + ix;
+      q[0] += w00 * gv;
+      q[1] += w01 * gv;
+      q[P] += w10 * gv;
+      q[P + 1] += w11 * gv;
+    }
+}
+
+struct Level {
+  int64_t H, W;
+};
+
+template <typename T>
+std::vector<View<T>> level_views(const py::list& levels, const char* name, int ndim, bool writable = false) {
+  std::vector<View<T>> out;
+  for (size_t l = 0; l < levels.size(); ++l) {
+    const std::string n = std::string(name) + "[" + std::to_string(l) + "]";
+    out.push_back(view<T>(levels[l].cast<py::array>(), n.c_str(), ndim, writable));
+  }
+  if (out.empty()) throw std::invalid_argument(std::string(name) + ": need at least one level");
+  return out;
+}
+
+}  // namespace
+
+// levels[l]: (B*H1*W1, H_l, W_l) correlation volumes; coords (B, H1, W1, 2); out (B, L*K*K, H1, W1).
+template <typename T>
+void corr_lookup_forward(py::list levels_l, py::array coords_a, py::array out_a, int radius, int threads) {
+  check_radius(radius);
+  auto levels = level_views<T>(levels_l, "levels", 3);
+  auto coords = view<T>(coords_a, "coords", 4);
+  const int64_t B = coords.dim(0), H1 = coords.dim(1), W1 = coords.dim(2), P = H1 * W1;
+  const int K = 2 * radius + 1, L = static_cast<int>(levels.size());
+  expect_shape(coords, "coords", {B, H1, W1, 2});
+  for (int l = 0; l < L; ++l) {
+    const std::string n = "levels[" + std::to_string(l) + "]";
+    expect_shape(levels[l], n.c_str(), {B * P, levels[l].dim(1), levels[l].dim(2)});
+  }
+  auto out = view<T>(out_a, "out", 4, true);
+  expect_shape(out, "out", {B, int64_t(L) * K * K, H1, W1});
+  py::gil_scoped_release release;
+  parallel_for(B * P, 256, threads, [&](int64_t begin, int64_t end, int) {
+    double patch[kMaxPatch];
+    const int PS = K + 1;
+    for (int64_t i = begin; i < end; ++i) {
+      const int64_t b = i / P, p = i % P;
+      const double x = coords.data[2 * i], y = coords.data[2 * i + 1];
+      for (int l = 0; l < L; ++l) {
+        const int64_t Hl = levels[l].dim(1), Wl = levels[l].dim(2);
+        const double inv = 1.0 / double(int64_t(1) << l);
+        const Bilinear s = Bilinear::at(x * inv, y * inv, Wl, Hl, radius);
+        T* o = out.data + (b * L * K * K + int64_t(l) * K * K) * P + p;
+        if (s.far_outside) {
+          for (int c = 0; c < K * K; ++c) o[c * P] = T(0);
+          continue;
+        }
+        const T* m = levels[l].data + i * Hl * Wl;
+        for (int jy = 0; jy < PS; ++jy) {
+          const int64_t yy = s.y0 - radius + jy;
+          for (int jx = 0; jx < PS; ++jx) {
+            const int64_t xx = s.x0 - radius + jx;
+            patch[jy * PS + jx] = (yy >= 0 && yy < Hl && xx >= 0 && xx < Wl) ? double(m[yy * Wl + xx]) : 0.0;
+          }
+        }
+        taps_from_patch(patch, K, s, o, P);
+      }
+    }
+  });
+}
+
+// grad_levels[l]: (B*H1*W1, H_l, W_l), overwritten (zeros outside each window).
+template <typename T>
+void corr_lookup_backward(py::list grad_levels_l, py::array coords_a, py::array grad_out_a, int radius,
+                          int threads) {
+  check_radius(radius);
+  auto glevels = level_views<T>(grad_levels_l, "grad_levels", 3, true);
+  auto coords = view<T>(coords_a, "coords", 4);
+  auto gout = view<T>(grad_out_a, "grad_out", 4);
+  const int64_t B = coords.dim(0), H1 = coords.dim(1), W1 = coords.dim(2), P = H1 * W1;
+  const int K = 2 * radius + 1, L = static_cast<int>(glevels.size());
+  expect_shape(gout, "grad_out", {B, int64_t(L) * K * K, H1, W1});
+  for (int l = 0; l < L; ++l) {
+    const std::string n = "grad_levels[" + std::to_string(l) + "]";
+    expect_shape(glevels[l], n.c_str(), {B * P, glevels[l].dim(1), glevels[l].dim(2)});
+  }
+  py::gil_scoped_release release;
+  parallel_for(B * P, 256, threads, [&](int64_t begin, int64_t end, int) {
+    double gpatch[kMaxPatch];
+    const int PS = K + 1;
+    for (int64_t i = begin; i < end; ++i) {
+      const int64_t b = i / P, p = i % P;
+      const double x = coords.data[2 * i], y = coords.data[2 * i + 1];
+      for (int l = 0; l < L; ++l) {
+        const int64_t Hl = glevels[l].dim(1), Wl = glevels[l].dim(2);
+        T* gm = glevels[l].data + i * Hl * Wl;
+        std::fill(gm, gm + Hl * Wl, T(0));
+        const double inv = 1.0 / double(int64_t(1) << l);
+        const Bilinear s = Bilinear::at(x * inv, y * inv, Wl, Hl, radius);
+        if (s.far_outside) continue;
+        const T* g = gout.data + (b * L * K * K + int64_t(l) * K * K) * P + p;
+        patch_grad_from_taps(g, P, K, s, gpatch);
+        for (int jy = 0; jy < PS; ++jy) {
+          const int64_t yy = s.y0 - radius + jy;
+          if (yy < 0 || yy >= Hl) continue;
+          for (int jx = 0; jx < PS; ++jx) {
+            const int64_t xx = s.x0 - radius + jx;
+            if (xx >= 0 && xx < Wl) gm[yy * Wl + xx] += static_cast<T>(gpatch[jy * PS + jx]);
+          }
+        }
+      }
+    }
+  });
+}
+
+// On-the-fly correlation: f1 (B, P, C) channels-last; f2 levels (B, H_l, W_l, C).
+template <typename T>
+void corr_otf_forward(py::array f1_a, py::list f2_l, py::array coords_a, py::array out_a, int radius, double scale,
+                      int threads) {
+  check_radius(radius);
+  auto f1 = view<T>(f1_a, "fmap1", 3);
+  auto f2 = level_views<T>(f2_l, "fmap2_levels", 4);
+  auto coords = view<T>(coords_a, "coords", 4);
+  const int64_t B = coords.dim(0), H1 = coords.dim(1), W1 = coords.dim(2), P = H1 * W1, C = f1.dim(2);
+  const int K = 2 * radius + 1, L = static_cast<int>(f2.size());
+  expect_shape(f1, "fmap1", {B, P, C});
+  for (int l = 0; l < L; ++l) {
+    const std::string n = "fmap2_levels[" + std::to_string(l) + "]";
+    expect_shape(f2[l], n.c_str(), {B, f2[l].dim(1), f2[l].dim(2), C});
+  }
+  auto out = view<T>(out_a, "out", 4, true);
+  expect_shape(out, "out", {B, int64_t(L) * K * K, H1, W1});
+  using Vec = Eigen::Matrix<T, Eigen::Dynamic, 1>;
+  py::gil_scoped_release release;
+  parallel_for(B * P, 64, threads, [&](int64_t begin, int64_t end, int) {
+    double patch[kMaxPatch];
+    const int PS = K + 1;
+    for (int64_t i = begin; i < end; ++i) {
+      const int64_t b = i / P, p = i % P;
+      Eigen::Map<const Vec> a(f1.data + i * C, C);
+      const double x = coords.data[2 * i], y = coords.data[2 * i + 1];
+      for (int l = 0; l < L; ++l) {
+        const int64_t Hl = f2[l].dim(1), Wl = f2[l].dim(2);
+        const double inv = 1.0 / double(int64_t(1) << l);
+        const Bilinear s = Bilinear::at(x * inv, y * inv, Wl, Hl, radius);
+        T* o = out.data + (b * L * K * K + int64_t(l) * K * K) * P + p;
+        if (s.far_outside) {
+          for (int c = 0; c < K * K; ++c) o[c * P] = T(0);
+          continue;
+        }
+        const T* m = f2[l].data + b * Hl * Wl * C;
+        for (int jy = 0; jy < PS; ++jy) {
+          const int64_t yy = s.y0 - radius + jy;
+          for (int jx = 0; jx < PS; ++jx) {
+            const int64_t xx = s.x0 - radius + jx;
+            double v = 0;
+            if (yy >= 0 && yy < Hl && xx >= 0 && xx < Wl)
+              v = scale * double(a.dot(Eigen::Map<const Vec>(m + (yy * Wl + xx) * C, C)));
+            patch[jy * PS + jx] = v;
+          }
+        }
+        taps_from_patch(patch, K, s, o, P);
+      }
+    }
+  });
+}
+
+// Gradients of corr_otf_forward; grad_f1 and grad_f2 levels must be zero-filled.
+// Parallel over the batch so that scatters into grad_f2 never race.
+template <typename T>
+void corr_otf_backward(py::array f1_a, py::list f2_l, py::array coords_a, py::array grad_out_a, py::array grad_f1_a,
+                       py::list grad_f2_l, int radius, double scale, int threads) {
+  check_radius(radius);
+  auto f1 = view<T>(f1_a, "fmap1", 3);
+  auto f2 = level_views<T>(f2_l, "fmap2_levels", 4);
+  auto gf1 = view<T>(grad_f1_a, "grad_fmap1", 3, true);
+  auto gf2 = level_views<T>(grad_f2_l, "grad_fmap2_levels", 4, true);
+  auto coords = view<T>(coords_a, "coords", 4);
+  auto gout = view<T>(grad_out_a, "grad_out", 4);
+  const int64_t B = coords.dim(0), H1 = coords.dim(1), W1 = coords.dim(2), P = H1 * W1, C = f1.dim(2);
+  const int K = 2 * radius + 1, L = static_cast<int>(f2.size());
+  expect_shape(f1, "fmap1", {B, P, C});
+  expect_shape(gf1, "grad_fmap1", {B, P, C});
+  expect_shape(gout, "grad_out", {B, int64_t(L) * K * K, H1, W1});
+  if (gf2.size() != f2.size()) throw std::invalid_argument("grad_fmap2_levels: wrong number of levels");
+  for (int l = 0; l < L; ++l) {
+    expect_shape(f2[l], "fmap2_levels", {B, f2[l].dim(1), f2[l].dim(2), C});
+    expect_shape(gf2[l], "grad_fmap2_levels", {B, f2[l].dim(1), f2[l].dim(2), C});
+  }
+  using Vec = Eigen::Matrix<T, Eigen::Dynamic, 1>;
+  py::gil_scoped_release release;
+  parallel_for(B, 1, threads, [&](int64_t begin, int64_t end, int) {
+    double gpatch[kMaxPatch];
+    const int PS = K + 1;
+    for (int64_t b = begin; b < end; ++b)
+      for (int64_t p = 0; p < P; ++p) {
+        const int64_t i = b * P + p;
+        Eigen::Map<const Vec> a(f1.data + i * C, C);
+        Eigen::Map<Vec> ga(gf1.data + i * C, C);
+        const double x = coords.data[2 * i], y = coords.data[2 * i + 1];
+        for (int l = 0; l < L; ++l) {
+          const int64_t Hl = f2[l].dim(1), Wl = f2[l].dim(2);
+          const double inv = 1.0 / double(int64_t(1) << l);
+          const Bilinear s = Bilinear::at(x * inv, y * inv, Wl, Hl, radius);
+          if (s.far_outside) continue;
+          const T* g = gout.data + (b * L * K * K + int64_t(l) * K * K) * P + p;
+          patch_grad_from_taps(g, P, K, s, gpatch);
+          const T* m = f2[l].data + b * Hl * Wl * C;
+          T* gm = gf2[l].data + b * Hl * Wl * C;
+          for (int jy = 0; jy < PS; ++jy) {
+            const int64_t yy = s.y0 - radius + jy;
+            if (yy < 0 || yy >= Hl) continue;
+            for (int jx = 0; jx < PS; ++jx) {
+              const int64_t xx = s.x0 - radius + jx;
+              const T gv = static_cast<T>(scale * gpatch[jy * PS + jx]);
+              if (xx < 0 || xx >= Wl || gv == T(0)) continue;
+              const int64_t off = (yy * Wl + xx) * C;
+              ga += gv * Eigen::Map<const Vec>(m + off, C);
+              Eigen::Map<Vec>(gm + off, C) += gv * a;
+            }
+          }
+        }
+      }
+  });
+}
+
+template void corr_lookup_forward<float>(py::list, py::array, py::array, int, int);
+template void corr_lookup_forward<double>(py::list, py::array, py::array, int, int);
+template void corr_lookup_backward<float>(py::list, py::array, py::array, int, int);
+template void corr_lookup_backward<double>(py::list, py::array, py::array, int, int);
+template void corr_otf_forward<float>(py::array, py::list, py::array, py::array, int, double, int);
+template void corr_otf_forward<double>(py::array, py::list, py::array, py::array, int, double, int);
+template void corr_otf_backward<float>(py::array, py::list, py::array, py::array, py::array, py::list, int, double,
+                                       int);
+template void corr_otf_backward<double>(py::array, py::list, py::array, py::array, py::array, py::list, int, double,
+                                        int);
+
+}  // namespace cir

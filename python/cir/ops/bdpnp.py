@@ -1,0 +1,257 @@
+"""BD-PnP: bidirectional, depth-augmented PnP by Gauss-Newton on SE(3).
+
+Solves for the pose ``G0`` of the object in the crop camera given N renders of
+known pose ``Gr`` and revised dense correspondences in both directions:
+
+* render -> image: a render pixel (u, v) with inverse depth d > 0 lifts to
+  X = Pi^-1(u, v, d); its residual is ``tgt_r2i - Pi(G0 Gr^-1 X)``;
+* image -> render: a crop pixel with inverse depth d > 0 lifts to X; its
+  residual is ``tgt_i2r - Pi(Gr G0^-1 X)``.
+
+Each residual has three components (u, v, inverse depth) with per-component
+weights >= 0. Every step relinearises at the current pose, solves
+``(H + lm diag(H) + ep I) delta = J^T W r`` by Cholesky and applies
+``G0 <- exp(delta) G0``. With ``depth_as_variable`` (the RGB variant) each crop
+pixel's inverse depth is also an unknown of its own image->render residuals;
+it is eliminated per pixel by the Schur complement and its update discarded.
+
+Gradients flow to G0, the targets and the weights through all steps. A step
+whose system is singular or not finite leaves the pose unchanged.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import torch
+from torch.autograd.function import once_differentiable
+
+from ..geometry import hat, pixel_grid, project, project_jacobian, se3_exp, se3_inv, transform_points, unproject
+from ._backend import as_numpy, check_finite, check_same, check_tensor, native_module, num_threads, resolve_backend
+
+DEFAULT_LM = 1e-4
+DEFAULT_EP = 1e-4
+DEFAULT_MIN_DEPTH = 0.05  # metres; points closer to a camera than this are ignored
+
+
+@dataclass(frozen=True)
+class _Options:
+    iters: int
+    lm: float
+    ep: float
+    min_depth: float
+    depth_as_variable: bool
+    use_r2i: bool
+    use_i2r: bool
+
+
+# ---------------------------------------------------------------- torch twin
+
+
+def _lift(invd: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Points X (..., H, W, 3), validity and safe inverse depth of a (..., H, W) inverse-depth map."""
+    H, W = invd.shape[-2:]
+    valid = invd > 0
+    d = torch.where(valid, invd, torch.ones_like(invd))
+    uv = pixel_grid(H, W, dtype=invd.dtype, device=invd.device).expand(*invd.shape, 2)
+    X = unproject(torch.cat([uv, d[..., None]], dim=-1), K)
+    return X, valid, d
+
+
+def _safe_points(Y: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    safe = torch.zeros_like(Y)
+    safe[..., 2] = 1
+    return torch.where(valid[..., None], Y, safe)
+
+
+def _bdpnp_torch(G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r, o: _Options) -> torch.Tensor:
+    B = G0.shape[0]
+    dtype, device = G0.dtype, G0.device
+    Gr, K = Gr.detach(), K.detach()
+    Kp = K[:, None, None, None]  # broadcasts over (B, N, H, W)
+    eye3 = torch.eye(3, dtype=dtype, device=device)
+    eye6 = torch.eye(6, dtype=dtype, device=device).expand(B, 6, 6)
+    if o.use_r2i:
+        X_r, src_r, _ = _lift(invd_r.detach(), Kp)
+    if o.use_i2r:
+        X_i, src_i, d_i = _lift(invd_i.detach()[:, None], Kp)  # (B, 1, H, W, ...)
+        C_i = torch.cat([eye3.expand(*X_i.shape[:-1], 3, 3), -hat(X_i)], dim=-1)  # [I, -[X]x]
+    Gr_inv = se3_inv(Gr)
+    G = G0
+    for _ in range(o.iters):
+        Hsys = torch.zeros(B, 6, 6, dtype=dtype, device=device)
+        g = torch.zeros(B, 6, dtype=dtype, device=device)
+        if o.use_r2i:
+            A = G[:, None] @ Gr_inv  # (B, N, 4, 4)
+            Y = transform_points(A[:, :, None, None], X_r)
+            valid = src_r & (Y[..., 2] > o.min_depth)
+            Y = _safe_points(Y, valid)
+            Jp = project_jacobian(Y, Kp)
+            J = Jp @ torch.cat([eye3.expand(*Y.shape[:-1], 3, 3), -hat(Y)], dim=-1)
+            wv = w_r2i * valid[..., None]
+            r = tgt_r2i - project(Y, Kp)
+            Hsys = Hsys + torch.einsum("bnhwci,bnhwc,bnhwcj->bij", J, wv, J)
+            g = g + torch.einsum("bnhwci,bnhwc->bi", J, wv * r)
+        if o.use_i2r:
+            A = Gr @ se3_inv(G)[:, None]
+            RA = A[:, :, None, None, :3, :3]
+            Y = transform_points(A[:, :, None, None], X_i)
+            valid = src_i & (Y[..., 2] > o.min_depth)
+            Y = _safe_points(Y, valid)
+            Jp = project_jacobian(Y, Kp)
+            J = Jp @ (-RA) @ C_i
+            wv = w_i2r * valid[..., None]
+            r = tgt_i2r - project(Y, Kp)
+            Hsys = Hsys + torch.einsum("bnhwci,bnhwc,bnhwcj->bij", J, wv, J)
+            g = g + torch.einsum("bnhwci,bnhwc->bi", J, wv * r)
+            if o.depth_as_variable:
+                Jd = (Jp @ RA @ (-X_i / d_i[..., None])[..., None])[..., 0]  # d r / d(inverse depth)
+                e = torch.einsum("bnhwci,bnhwc->bhwi", J, wv * Jd)
+                gd = (wv * Jd * r).sum(dim=(1, 4))
+                Hdd = (wv * Jd * Jd).sum(dim=(1, 4))
+                D = Hdd * (1 + o.lm) + o.ep
+                inv_D = torch.where(D > 0, 1 / torch.where(D > 0, D, torch.ones_like(D)), torch.zeros_like(D))
+                Hsys = Hsys - torch.einsum("bhwi,bhw,bhwj->bij", e, inv_D, e)
+                g = g - torch.einsum("bhwi,bhw->bi", e, inv_D * gd)
+        Hd = Hsys + o.lm * torch.diag_embed(torch.diagonal(Hsys, dim1=-2, dim2=-1)) + o.ep * eye6
+        finite = torch.isfinite(Hd).all(dim=(-1, -2)) & torch.isfinite(g).all(dim=-1)
+        _, info = torch.linalg.cholesky_ex(torch.where(finite[:, None, None], Hd, eye6).detach())
+        ok = finite & (info == 0)
+        L = torch.linalg.cholesky(torch.where(ok[:, None, None], Hd, eye6))
+        delta = torch.cholesky_solve(torch.where(ok[:, None], g, torch.zeros_like(g))[..., None], L)[..., 0]
+        G = se3_exp(delta) @ G
+    return G
+
+
+# ---------------------------------------------------------------- native
+
+
+class _BdpnpNative(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, G0, tgt_r2i, w_r2i, tgt_i2r, w_i2r, Gr, K, invd_r, invd_i, o: _Options):
+        B = G0.shape[0]
+        inputs = [G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r]
+        inputs = [t.detach().contiguous() for t in inputs]
+        G = G0.new_empty(B, 4, 4)
+        states = G0.new_empty(B, o.iters + 1, 4, 4)
+        systems = G0.new_empty(B, o.iters, 6, 6)
+        steps = G0.new_empty(B, o.iters, 6)
+        ok = G0.new_empty(B, o.iters)
+        native_module().bdpnp_forward(
+            [t.numpy() for t in inputs], G.numpy(), states.numpy(), systems.numpy(), steps.numpy(), ok.numpy(),
+            o.iters, o.lm, o.ep, o.min_depth, o.depth_as_variable, o.use_r2i, o.use_i2r, num_threads(),
+        )
+        ctx.save_for_backward(*inputs, states, systems, steps, ok)
+        ctx.options = o
+        return G
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_G):
+        *inputs, states, systems, steps, ok = ctx.saved_tensors
+        o: _Options = ctx.options
+        tgt_r2i, tgt_i2r = inputs[4], inputs[7]
+        g_G0 = torch.empty_like(inputs[0])
+        g_tr, g_wr = torch.zeros_like(tgt_r2i), torch.zeros_like(tgt_r2i)
+        g_ti, g_wi = torch.zeros_like(tgt_i2r), torch.zeros_like(tgt_i2r)
+        native_module().bdpnp_backward(
+            [t.numpy() for t in inputs], states.numpy(), systems.numpy(), steps.numpy(), ok.numpy(),
+            as_numpy(grad_G), g_G0.numpy(), g_tr.numpy(), g_wr.numpy(), g_ti.numpy(), g_wi.numpy(),
+            o.iters, o.lm, o.ep, o.min_depth, o.depth_as_variable, o.use_r2i, o.use_i2r, num_threads(),
+        )
+        return g_G0, g_tr, g_wr, g_ti, g_wi, None, None, None, None, None
+
+
+# ---------------------------------------------------------------- public API
+
+
+def bdpnp(
+    G0: torch.Tensor,
+    Gr: torch.Tensor,
+    K: torch.Tensor,
+    invd_r: Optional[torch.Tensor],
+    tgt_r2i: Optional[torch.Tensor],
+    w_r2i: Optional[torch.Tensor],
+    invd_i: Optional[torch.Tensor],
+    tgt_i2r: Optional[torch.Tensor],
+    w_i2r: Optional[torch.Tensor],
+    iters: int = 10,
+    lm: float = DEFAULT_LM,
+    ep: float = DEFAULT_EP,
+    depth_as_variable: bool = False,
+    min_depth: float = DEFAULT_MIN_DEPTH,
+    backend: str = "auto",
+) -> torch.Tensor:
+    """Refine ``G0`` (B, 4, 4) with ``iters`` Gauss-Newton steps of BD-PnP; returns (B, 4, 4).
+
+    Args:
+        G0: initial object-to-crop-camera poses (B, 4, 4).
+        Gr: render poses (B, N, 4, 4), fixed.
+        K: intrinsics (B, 3, 3) of the correspondence grid (shared by crop and renders).
+        invd_r: render inverse depths (B, N, H, W), 0 where empty.
+        tgt_r2i, w_r2i: render->image targets (u, v, inverse depth) and weights, (B, N, H, W, 3).
+        invd_i: crop inverse depth (B, H, W), 0 where missing.
+        tgt_i2r, w_i2r: image->render targets and weights, (B, N, H, W, 3).
+        iters: Gauss-Newton steps (training 3, inference 10).
+        lm, ep: Levenberg-Marquardt (relative) and constant damping.
+        depth_as_variable: RGB mode; crop inverse depths become Schur-eliminated unknowns.
+        min_depth: points closer than this (metres) to either camera are ignored.
+        backend: "auto" | "native" | "torch".
+
+    Pass ``None`` for both target and weight of a direction to leave it out.
+    """
+    op = "bdpnp"
+    use_r2i = tgt_r2i is not None or w_r2i is not None
+    use_i2r = tgt_i2r is not None or w_i2r is not None
+    if not (use_r2i or use_i2r):
+        raise ValueError(f"{op}: give targets and weights for at least one direction")
+    check_tensor(op, "G0", G0, (None, 4, 4), ("B", "4", "4"))
+    B = G0.shape[0]
+    check_tensor(op, "Gr", Gr, (B, None, 4, 4), ("B", "N", "4", "4"))
+    N = Gr.shape[1]
+    check_tensor(op, "K", K, (B, 3, 3), ("B", "3", "3"))
+    if use_r2i and (tgt_r2i is None or w_r2i is None or invd_r is None):
+        raise ValueError(f"{op}: the render->image direction needs invd_r, tgt_r2i and w_r2i together")
+    if use_i2r and (tgt_i2r is None or w_i2r is None or invd_i is None):
+        raise ValueError(f"{op}: the image->render direction needs invd_i, tgt_i2r and w_i2r together")
+    ref = invd_r if invd_r is not None else invd_i
+    if ref is None:
+        raise ValueError(f"{op}: need invd_r or invd_i")
+    H, W = ref.shape[-2:]
+    named = {"G0": G0, "Gr": Gr, "K": K}
+    if invd_r is not None:
+        named["invd_r"] = check_tensor(op, "invd_r", invd_r, (B, N, None, None), ("B", "N", "H", "W"))
+        H, W = invd_r.shape[-2:]
+    if invd_i is not None:
+        named["invd_i"] = check_tensor(op, "invd_i", invd_i, (B, H, W), ("B", "H", "W"))
+    for name, t, on in (("tgt_r2i", tgt_r2i, use_r2i), ("w_r2i", w_r2i, use_r2i),
+                        ("tgt_i2r", tgt_i2r, use_i2r), ("w_i2r", w_i2r, use_i2r)):
+        if on:
+            named[name] = check_tensor(op, name, t, (B, N, H, W, 3), ("B", "N", "H", "W", "3"))
+    check_same(op, named)
+    for name, t in named.items():
+        check_finite(op, name, t)
+    for name in ("w_r2i", "w_i2r"):
+        if name in named and bool((named[name] < 0).any()):
+            raise ValueError(f"{op}: {name} must be >= 0")
+    if not bool(((K[:, 0, 0] > 0) & (K[:, 1, 1] > 0)).all()):
+        raise ValueError(f"{op}: K must have positive focal lengths fx = K[:, 0, 0] and fy = K[:, 1, 1]")
+    if not isinstance(iters, int) or iters < 0:
+        raise ValueError(f"{op}: iters must be an int >= 0, got {iters!r}")
+    if lm < 0 or ep < 0:
+        raise ValueError(f"{op}: lm and ep must be >= 0, got lm={lm}, ep={ep}")
+    if depth_as_variable and not use_i2r:
+        raise ValueError(f"{op}: depth_as_variable needs the image->render direction")
+    o = _Options(iters, float(lm), float(ep), float(min_depth), bool(depth_as_variable), use_r2i, use_i2r)
+
+    if resolve_backend(backend, op, list(named.values())) == "torch":
+        return _bdpnp_torch(G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r, o)
+    empty5 = G0.new_zeros(B, N, H, W, 3)
+    empty3 = G0.new_zeros(B, H, W)
+    empty4 = G0.new_zeros(B, N, H, W)
+    return _BdpnpNative.apply(
+        G0,
+        tgt_r2i if use_r2i else empty5, w_r2i if use_r2i else empty5,
+        tgt_i2r if use_i2r else empty5, w_i2r if use_i2r else empty5,
+        Gr, K, invd_r if invd_r is not None else empty4, invd_i if invd_i is not None else empty3, o,
+    )

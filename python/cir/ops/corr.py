@@ -1,0 +1,224 @@
+"""Correlation pyramids between two feature maps, as in RAFT and CIR.
+
+The volume is ``scale * <f1(p), f2(q)>`` for every pixel p of fmap1 and q of
+fmap2; level l average-pools the q dimensions l times (2x2, stride 2, floor).
+A lookup at coords (pixel (x, y) in fmap2's level-0 grid) samples, per level,
+the (2r+1)^2 window ``coords / 2^l + (ox, oy)`` bilinearly (zeros outside),
+and stacks levels (level 0 first) with channel ``(ox+r)(2r+1) + (oy+r)``
+inside each level. Gradients reach both feature maps, never the coordinates.
+
+``mode="all_pairs"`` builds the (H1 W1) x (H2 W2) volume once (fast repeated
+lookups); ``mode="on_the_fly"`` pools fmap2 instead (correlation is linear in
+f2) and takes the dot products at lookup time, without the volume.
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+import torch.nn.functional as F
+from torch.autograd.function import once_differentiable
+
+from ._backend import as_numpy, check_finite, check_same, check_tensor, native_module, num_threads, resolve_backend
+from .sampling import grid_sample_pixels
+
+MODES = ("all_pairs", "on_the_fly")
+
+
+def window_offsets(radius: int, dtype: torch.dtype, device) -> torch.Tensor:
+    """(2r+1, 2r+1, 2) offsets (ox, oy) indexed [ox + r, oy + r]: x offset outer."""
+    d = torch.arange(-radius, radius + 1, dtype=dtype, device=device)
+    ox, oy = torch.meshgrid(d, d, indexing="ij")
+    return torch.stack([ox, oy], dim=-1)
+
+
+def _lookup_torch(levels: list[torch.Tensor], coords: torch.Tensor, radius: int) -> torch.Tensor:
+    """Reference lookup in an all-pairs pyramid; levels[l] is (B*H1*W1, 1, H_l, W_l)."""
+    B, H1, W1, _ = coords.shape
+    K = 2 * radius + 1
+    delta = window_offsets(radius, coords.dtype, coords.device).view(1, K, K, 2)
+    out = []
+    for l, vol in enumerate(levels):
+        centre = coords.reshape(B * H1 * W1, 1, 1, 2) / 2**l
+        taps = grid_sample_pixels(vol, centre + delta)  # (BP, 1, K, K)
+        out.append(taps.view(B, H1, W1, K * K).permute(0, 3, 1, 2))
+    return torch.cat(out, dim=1)
+
+
+class _LookupNative(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, coords: torch.Tensor, radius: int, *levels: torch.Tensor) -> torch.Tensor:
+        B, H1, W1, _ = coords.shape
+        K = 2 * radius + 1
+        coords = coords.detach().contiguous()
+        out = coords.new_empty(B, len(levels) * K * K, H1, W1)
+        arrays = [as_numpy(v.view(v.shape[0], v.shape[-2], v.shape[-1])) for v in levels]
+        native_module().corr_lookup_forward(arrays, as_numpy(coords), out.numpy(), radius, num_threads())
+        ctx.save_for_backward(coords)
+        ctx.radius = radius
+        ctx.level_shapes = [v.shape for v in levels]
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out: torch.Tensor):
+        (coords,) = ctx.saved_tensors
+        grads = [grad_out.new_empty(s) for s in ctx.level_shapes]  # filled by the kernel
+        arrays = [g.view(s[0], s[-2], s[-1]).numpy() for g, s in zip(grads, ctx.level_shapes)]
+        native_module().corr_lookup_backward(arrays, as_numpy(coords), as_numpy(grad_out), ctx.radius, num_threads())
+        return (None, None, *grads)
+
+
+def _pooled_levels(x: torch.Tensor, num_levels: int) -> list[torch.Tensor]:
+    levels = [x]
+    for _ in range(num_levels - 1):
+        levels.append(F.avg_pool2d(levels[-1], 2, stride=2))
+    return levels
+
+
+def _otf_torch_forward(f1, f2_levels, coords, radius, scale):
+    B, H1, W1, _ = coords.shape
+    K = 2 * radius + 1
+    delta = window_offsets(radius, coords.dtype, coords.device).view(K * K, 2)
+    out = f1.new_empty(B, len(f2_levels) * K * K, H1, W1)
+    for l, f2 in enumerate(f2_levels):
+        centre = coords / 2**l
+        for k in range(K * K):
+            sampled = grid_sample_pixels(f2, centre + delta[k])  # (B, C, H1, W1)
+            out[:, l * K * K + k] = scale * (f1 * sampled).sum(1)
+    return out
+
+
+class _OnTheFlyTorch(torch.autograd.Function):
+    """Torch twin of the on-the-fly lookup; recomputes in backward to keep memory flat."""
+
+    @staticmethod
+    def forward(ctx, coords, radius, scale, f1, *f2_levels):
+        coords = coords.detach()
+        ctx.save_for_backward(coords, f1, *f2_levels)
+        ctx.radius, ctx.scale = radius, scale
+        return _otf_torch_forward(f1, f2_levels, coords, radius, scale)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out):
+        coords, f1, *f2_levels = ctx.saved_tensors
+        radius, scale = ctx.radius, ctx.scale
+        K = 2 * radius + 1
+        delta = window_offsets(radius, coords.dtype, coords.device).view(K * K, 2)
+        g1 = torch.zeros_like(f1)
+        g2 = [torch.zeros_like(f) for f in f2_levels]
+        for l, f2 in enumerate(f2_levels):
+            centre = coords / 2**l
+            for k in range(K * K):
+                with torch.enable_grad():
+                    f1_ = f1.detach().requires_grad_(True)
+                    f2_ = f2.detach().requires_grad_(True)
+                    val = scale * (f1_ * grid_sample_pixels(f2_, centre + delta[k])).sum(1)
+                    a, b = torch.autograd.grad(val, (f1_, f2_), grad_out[:, l * K * K + k])
+                g1 += a
+                g2[l] += b
+        return (None, None, None, g1, *g2)
+
+
+class _OnTheFlyNative(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, coords, radius, scale, f1_cl, *f2_cl):
+        # f1_cl: (B, P, C); f2_cl[l]: (B, H_l, W_l, C) channels-last for contiguous dot products
+        B, H1, W1, _ = coords.shape
+        K = 2 * radius + 1
+        coords = coords.detach().contiguous()
+        out = coords.new_empty(B, len(f2_cl) * K * K, H1, W1)
+        native_module().corr_otf_forward(
+            as_numpy(f1_cl), [as_numpy(f) for f in f2_cl], as_numpy(coords), out.numpy(), radius, scale, num_threads()
+        )
+        ctx.save_for_backward(coords, f1_cl, *f2_cl)
+        ctx.radius, ctx.scale = radius, scale
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out):
+        coords, f1_cl, *f2_cl = ctx.saved_tensors
+        g1 = torch.zeros_like(f1_cl)
+        g2 = [torch.zeros_like(f) for f in f2_cl]
+        native_module().corr_otf_backward(
+            as_numpy(f1_cl), [as_numpy(f) for f in f2_cl], as_numpy(coords), as_numpy(grad_out), g1.numpy(),
+            [g.numpy() for g in g2], ctx.radius, ctx.scale, num_threads(),
+        )
+        return (None, None, None, g1, *g2)
+
+
+class CorrPyramid:
+    """Multi-level correlation between ``fmap1`` (B, C, H1, W1) and ``fmap2`` (B, C, H2, W2).
+
+    Call it with coords (B, H1, W1, 2) to get (B, num_levels * (2r+1)^2, H1, W1).
+    """
+
+    def __init__(
+        self,
+        fmap1: torch.Tensor,
+        fmap2: torch.Tensor,
+        num_levels: int = 4,
+        radius: int = 3,
+        scale: float = 1.0 / 16,
+        mode: str = "all_pairs",
+        backend: str = "auto",
+    ) -> None:
+        op = "CorrPyramid"
+        check_tensor(op, "fmap1", fmap1, (None, None, None, None), ("B", "C", "H1", "W1"))
+        check_tensor(op, "fmap2", fmap2, (fmap1.shape[0], fmap1.shape[1], None, None), ("B", "C", "H2", "W2"))
+        check_same(op, {"fmap1": fmap1, "fmap2": fmap2})
+        if mode not in MODES:
+            raise ValueError(f"{op}: mode must be one of {MODES}, got {mode!r}")
+        if not isinstance(num_levels, int) or num_levels < 1:
+            raise ValueError(f"{op}: num_levels must be a positive int, got {num_levels!r}")
+        if not isinstance(radius, int) or not 0 <= radius <= 16:
+            raise ValueError(f"{op}: radius must be an int in [0, 16], got {radius!r}")
+        H2, W2 = fmap2.shape[-2:]
+        if (H2 >> (num_levels - 1)) < 2 or (W2 >> (num_levels - 1)) < 2:
+            raise ValueError(
+                f"{op}: fmap2 of {H2}x{W2} is too small for num_levels={num_levels} "
+                f"(the coarsest level must be at least 2x2)"
+            )
+        self.num_levels, self.radius, self.scale, self.mode = num_levels, radius, float(scale), mode
+        self.backend = resolve_backend(backend, op, (fmap1, fmap2))
+        self.batch, self.height, self.width = fmap1.shape[0], fmap1.shape[2], fmap1.shape[3]
+        self.dtype, self.device = fmap1.dtype, fmap1.device
+        self.levels: list[torch.Tensor] = []
+        self._f1_cl: Optional[torch.Tensor] = None
+        if mode == "all_pairs":
+            B, C, H1, W1 = fmap1.shape
+            volume = torch.matmul(fmap1.reshape(B, C, H1 * W1).transpose(1, 2) * self.scale, fmap2.reshape(B, C, H2 * W2))
+            self.levels = _pooled_levels(volume.reshape(B * H1 * W1, 1, H2, W2), num_levels)
+        else:
+            f2_levels = _pooled_levels(fmap2, num_levels)
+            if self.backend == "native":
+                B, C, H1, W1 = fmap1.shape
+                self._f1_cl = fmap1.permute(0, 2, 3, 1).reshape(B, H1 * W1, C).contiguous()
+                self.levels = [f.permute(0, 2, 3, 1).contiguous() for f in f2_levels]
+            else:
+                self._f1 = fmap1
+                self.levels = f2_levels
+
+    @property
+    def channels(self) -> int:
+        return self.num_levels * (2 * self.radius + 1) ** 2
+
+    def __call__(self, coords: torch.Tensor) -> torch.Tensor:
+        op = "CorrPyramid"
+        check_tensor(op, "coords", coords, (self.batch, self.height, self.width, 2), ("B", "H1", "W1", "2"))
+        if coords.dtype != self.dtype or coords.device != self.device:
+            raise TypeError(
+                f"{op}: coords must be {self.dtype} on {self.device} like the feature maps, "
+                f"got {coords.dtype} on {coords.device}"
+            )
+        check_finite(op, "coords", coords)
+        coords = coords.detach()
+        if self.mode == "all_pairs":
+            if self.backend == "native":
+                return _LookupNative.apply(coords, self.radius, *self.levels)
+            return _lookup_torch(self.levels, coords, self.radius)
+        if self.backend == "native":
+            return _OnTheFlyNative.apply(coords, self.radius, self.scale, self._f1_cl, *self.levels)
+        return _OnTheFlyTorch.apply(coords, self.radius, self.scale, self._f1, *self.levels)
