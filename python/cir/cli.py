@@ -12,6 +12,8 @@ import sys
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
+    "eval": ("cir.eval.cli", "BOP19 scores (VSD, MSSD, MSPD recall and their average) of a results CSV"),
+    "synth": ("cir.data.synth", "write a synthetic BOP-format dataset (procedural or given objects)"),
 }
 
 

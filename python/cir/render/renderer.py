@@ -135,6 +135,9 @@ class Renderer:
         smooth: interpolate vertex normals (True) or shade faces flat.
         antialias: 4x multisampling of colour edges (twice slower on CPU);
             off by default, so depth and masks are sampled at pixel centres.
+        cull_faces: skip triangles facing away from the camera (twice faster
+            for textured meshes); turn off for meshes whose faces are not
+            consistently oriented outwards.
 
     Example::
 
@@ -158,6 +161,7 @@ class Renderer:
         lighting: Lighting | None = None,
         smooth: bool = True,
         antialias: bool = False,
+        cull_faces: bool = True,
     ):
         if not (int(width) > 0 and int(height) > 0):
             raise ValueError(f"image size must be positive, got {width}x{height}")
@@ -168,6 +172,7 @@ class Renderer:
         self.lighting = lighting or Lighting()
         self.smooth = smooth
         self.antialias = antialias
+        self.cull_faces = cull_faces
         if isinstance(objects, Mapping):
             items = list(objects.items())
         else:
@@ -231,7 +236,7 @@ class Renderer:
 
     def __getstate__(self) -> dict:
         # GL objects cannot cross processes; the meshes can.
-        keep = ("width", "height", "znear", "zfar", "lighting", "smooth", "antialias", "_meshes")
+        keep = ("width", "height", "znear", "zfar", "lighting", "smooth", "antialias", "cull_faces", "_meshes")
         return {k: self.__dict__[k] for k in keep}
 
     def __setstate__(self, state: dict) -> None:
@@ -263,6 +268,8 @@ class Renderer:
     def _draw(self, width: int, height: int, rgb: bool, seg: dict | None = None):
         self._gl.viewport_width, self._gl.viewport_height = width, height
         flags = pyrender.RenderFlags.OFFSCREEN
+        if not self.cull_faces:
+            flags |= pyrender.RenderFlags.SKIP_CULL_FACES
         if seg is not None:
             flags |= pyrender.RenderFlags.SEG
         elif not rgb:
