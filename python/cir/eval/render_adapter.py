@@ -26,6 +26,11 @@ class DepthRenderer:
 
     def __init__(self, renderer: Any):
         self.renderer = renderer
+        self.width, self.height = renderer.width, renderer.height
+
+    def resize(self, width: int, height: int) -> None:
+        """Render at ``width`` x ``height`` from now on (the test image's size)."""
+        self.width, self.height = int(width), int(height)
 
     @classmethod
     def from_objects(cls, objects: Mapping[Hashable, Any], width: int, height: int, **kwargs: Any) -> "DepthRenderer":
@@ -40,5 +45,5 @@ class DepthRenderer:
         pose[:3, :3] = np.asarray(R, dtype=np.float64).reshape(3, 3)
         pose[:3, 3] = np.asarray(t, dtype=np.float64).reshape(3) / 1000.0
         K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=np.float64)
-        views = self.renderer.render(obj_id, pose, K, rgb=False)
+        views = self.renderer.render(obj_id, pose, K, rgb=False, width=self.width, height=self.height)
         return {"depth": views.depth[0] * np.float32(1000.0)}

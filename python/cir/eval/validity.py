@@ -12,7 +12,7 @@ import warnings
 
 import numpy as np
 
-__all__ = ["ORTHONORMAL_TOL", "invalid_pose_reason", "warn_invalid"]
+__all__ = ["ORTHONORMAL_TOL", "invalid_pose_reason", "warn_invalid", "describe_estimate"]
 
 # Largest |R^T R - I| entry accepted as a rotation.
 ORTHONORMAL_TOL = 1e-2
@@ -45,3 +45,11 @@ def invalid_pose_reason(R, t, tol: float = ORTHONORMAL_TOL) -> str | None:
 def warn_invalid(where: str, reason: str) -> None:
     """Warn that a pose is counted as a miss."""
     warnings.warn(f"{where}: {reason}; counted as a miss", RuntimeWarning, stacklevel=3)
+
+
+def describe_estimate(e, index: int) -> str:
+    """Where an estimate came from, for messages: its CSV line when known."""
+    line = getattr(e, "line", None)
+    if line is not None:
+        return f"results line {line}"
+    return f"estimate {index} (scene {e.scene_id}, image {e.im_id}, object {e.obj_id})"
