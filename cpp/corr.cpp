@@ -5,8 +5,6 @@
 // fractional offsets, so one (2r+2)^2 patch of the level is read once and
 // combined with four fixed weights. Output channel of tap (ox, oy) inside
 // level l is l (2r+1)^2 + (ox + r)(2r+1) + (oy + r): the x offset is outer.
-#include <Eigen/Core>
-
 #include "kernels.h"
 
 #include "bilinear.h"
@@ -25,6 +23,41 @@ void check_radius(int radius) {
     throw std::invalid_argument("radius must be in [0, " + std::to_string(kMaxRadius) + "], got " +
                                 std::to_string(radius));
 }
+
+// Dot products and their adjoint over channels, for the cells of one patch.
+// Plain loops so the compiler vectorises them; on x86-64 GCC also emits an
+// AVX2/FMA clone picked at load time, keeping the binary portable.
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__)
+#define CIR_CLONES __attribute__((target_clones("arch=x86-64-v3", "default")))
+#else
+#define CIR_CLONES
+#endif
+
+#define CIR_PATCH_KERNELS(T)                                                                                \
+  CIR_CLONES void patch_dots(const T* a, const T* level, const int64_t* offsets, int count, int64_t C,      \
+                             double scale, double* out) {                                                   \
+    for (int k = 0; k < count; ++k) {                                                                       \
+      const T* m = level + offsets[k];                                                                      \
+      T acc = 0;                                                                                            \
+      _Pragma("omp simd reduction(+ : acc)") for (int64_t c = 0; c < C; ++c) acc += a[c] * m[c];           \
+      out[k] = scale * double(acc);                                                                         \
+    }                                                                                                       \
+  }                                                                                                         \
+  CIR_CLONES void patch_dots_adjoint(const T* a, T* ga, const T* level, T* glevel, const int64_t* offsets,  \
+                                     const T* gv, int count, int64_t C) {                                   \
+    for (int k = 0; k < count; ++k) {                                                                       \
+      const T* m = level + offsets[k];                                                                      \
+      T* gm = glevel + offsets[k];                                                                          \
+      const T g = gv[k];                                                                                    \
+      _Pragma("omp simd") for (int64_t c = 0; c < C; ++c) {                                                 \
+        ga[c] += g * m[c];                                                                                  \
+        gm[c] += g * a[c];                                                                                  \
+      }                                                                                                     \
+    }                                                                                                       \
+  }
+CIR_PATCH_KERNELS(float)
+CIR_PATCH_KERNELS(double)
+#undef CIR_PATCH_KERNELS
 
 // Combines a (K+1)x(K+1) patch (row-major, rows = y) into K*K taps, x outer.
 template <typename T>
@@ -180,14 +213,14 @@ void corr_otf_forward(py::array f1_a, py::list f2_l, py::array coords_a, py::arr
   }
   auto out = view<T>(out_a, "out", 4, true);
   expect_shape(out, "out", {B, int64_t(L) * K * K, H1, W1});
-  using Vec = Eigen::Matrix<T, Eigen::Dynamic, 1>;
   py::gil_scoped_release release;
   parallel_for(B * P, 64, threads, [&](int64_t begin, int64_t end, int) {
-    double patch[kMaxPatch];
+    double patch[kMaxPatch], dots[kMaxPatch];
+    int64_t offsets[kMaxPatch];
+    int cells[kMaxPatch];
     const int PS = K + 1;
     for (int64_t i = begin; i < end; ++i) {
       const int64_t b = i / P, p = i % P;
-      Eigen::Map<const Vec> a(f1.data + i * C, C);
       const double x = coords.data[2 * i], y = coords.data[2 * i + 1];
       for (int l = 0; l < L; ++l) {
         const int64_t Hl = f2[l].dim(1), Wl = f2[l].dim(2);
@@ -199,16 +232,20 @@ void corr_otf_forward(py::array f1_a, py::list f2_l, py::array coords_a, py::arr
           continue;
         }
         const T* m = f2[l].data + b * Hl * Wl * C;
+        int count = 0;
         for (int jy = 0; jy < PS; ++jy) {
           const int64_t yy = s.y0 - radius + jy;
           for (int jx = 0; jx < PS; ++jx) {
             const int64_t xx = s.x0 - radius + jx;
-            double v = 0;
-            if (yy >= 0 && yy < Hl && xx >= 0 && xx < Wl)
-              v = scale * double(a.dot(Eigen::Map<const Vec>(m + (yy * Wl + xx) * C, C)));
-            patch[jy * PS + jx] = v;
+            patch[jy * PS + jx] = 0;
+            if (yy >= 0 && yy < Hl && xx >= 0 && xx < Wl) {
+              cells[count] = jy * PS + jx;
+              offsets[count++] = (yy * Wl + xx) * C;
+            }
           }
         }
+        patch_dots(f1.data + i * C, m, offsets, count, C, scale, dots);
+        for (int k = 0; k < count; ++k) patch[cells[k]] = dots[k];
         taps_from_patch(patch, K, s, o, P);
       }
     }
@@ -237,16 +274,15 @@ void corr_otf_backward(py::array f1_a, py::list f2_l, py::array coords_a, py::ar
     expect_shape(f2[l], "fmap2_levels", {B, f2[l].dim(1), f2[l].dim(2), C});
     expect_shape(gf2[l], "grad_fmap2_levels", {B, f2[l].dim(1), f2[l].dim(2), C});
   }
-  using Vec = Eigen::Matrix<T, Eigen::Dynamic, 1>;
   py::gil_scoped_release release;
   parallel_for(B, 1, threads, [&](int64_t begin, int64_t end, int) {
     double gpatch[kMaxPatch];
+    T gvals[kMaxPatch];
+    int64_t offsets[kMaxPatch];
     const int PS = K + 1;
     for (int64_t b = begin; b < end; ++b)
       for (int64_t p = 0; p < P; ++p) {
         const int64_t i = b * P + p;
-        Eigen::Map<const Vec> a(f1.data + i * C, C);
-        Eigen::Map<Vec> ga(gf1.data + i * C, C);
         const double x = coords.data[2 * i], y = coords.data[2 * i + 1];
         for (int l = 0; l < L; ++l) {
           const int64_t Hl = f2[l].dim(1), Wl = f2[l].dim(2);
@@ -255,20 +291,20 @@ void corr_otf_backward(py::array f1_a, py::list f2_l, py::array coords_a, py::ar
           if (s.far_outside) continue;
           const T* g = gout.data + (b * L * K * K + int64_t(l) * K * K) * P + p;
           patch_grad_from_taps(g, P, K, s, gpatch);
-          const T* m = f2[l].data + b * Hl * Wl * C;
-          T* gm = gf2[l].data + b * Hl * Wl * C;
+          int count = 0;
           for (int jy = 0; jy < PS; ++jy) {
             const int64_t yy = s.y0 - radius + jy;
             if (yy < 0 || yy >= Hl) continue;
             for (int jx = 0; jx < PS; ++jx) {
               const int64_t xx = s.x0 - radius + jx;
-              const T gv = static_cast<T>(scale * gpatch[jy * PS + jx]);
-              if (xx < 0 || xx >= Wl || gv == T(0)) continue;
-              const int64_t off = (yy * Wl + xx) * C;
-              ga += gv * Eigen::Map<const Vec>(m + off, C);
-              Eigen::Map<Vec>(gm + off, C) += gv * a;
+              const double gv = scale * gpatch[jy * PS + jx];
+              if (xx < 0 || xx >= Wl || gv == 0) continue;
+              gvals[count] = static_cast<T>(gv);
+              offsets[count++] = (yy * Wl + xx) * C;
             }
           }
+          patch_dots_adjoint(f1.data + i * C, gf1.data + i * C, f2[l].data + b * Hl * Wl * C,
+                             gf2[l].data + b * Hl * Wl * C, offsets, gvals, count, C);
         }
       }
   });

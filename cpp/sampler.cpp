@@ -2,6 +2,8 @@
 // forward and backward (gradients to the map and to the coordinates).
 #include "kernels.h"
 
+#include <algorithm>
+
 #include "bilinear.h"
 #include "buffer.h"
 #include "parallel.h"
@@ -19,30 +21,35 @@ void bilinear_forward(py::array image_a, py::array coords_a, py::array out_a, in
   expect_shape(out, "out", {B, C, Ho, Wo});
   const int64_t Q = Ho * Wo;
   py::gil_scoped_release release;
-  parallel_for(B * Q, 2048, threads, [&](int64_t begin, int64_t end, int) {
-    for (int64_t i = begin; i < end; ++i) {
-      const int64_t b = i / Q, q = i % Q;
-      const T* c = coords.data + 2 * i;
-      const Bilinear s = Bilinear::at(c[0], c[1], W, H);
+  // rows of the output grid, so the (b, q) indices need no division per sample
+  parallel_for(B * Ho, 8, threads, [&](int64_t begin, int64_t end, int) {
+    for (int64_t row = begin; row < end; ++row) {
+      const int64_t b = row / Ho;
       const T* img = image.data + b * C * H * W;
-      T* o = out.data + b * C * Q + q;
-      if (s.far_outside) {
-        for (int64_t ch = 0; ch < C; ++ch) o[ch * Q] = T(0);
-        continue;
-      }
-      const bool in_x0 = s.x0 >= 0 && s.x0 < W, in_x1 = s.x0 + 1 >= 0 && s.x0 + 1 < W;
-      const bool in_y0 = s.y0 >= 0 && s.y0 < H, in_y1 = s.y0 + 1 >= 0 && s.y0 + 1 < H;
-      const double w00 = (1 - s.fx) * (1 - s.fy), w01 = s.fx * (1 - s.fy);
-      const double w10 = (1 - s.fx) * s.fy, w11 = s.fx * s.fy;
-      const int64_t i00 = s.y0 * W + s.x0;
-      for (int64_t ch = 0; ch < C; ++ch) {
-        const T* m = img + ch * H * W;
-        double v = 0;
-        if (in_y0 && in_x0) v += w00 * m[i00];
-        if (in_y0 && in_x1) v += w01 * m[i00 + 1];
-        if (in_y1 && in_x0) v += w10 * m[i00 + W];
-        if (in_y1 && in_x1) v += w11 * m[i00 + W + 1];
-        o[ch * Q] = static_cast<T>(v);
+      for (int64_t q = (row % Ho) * Wo, qe = q + Wo; q < qe; ++q) {
+        const T* c = coords.data + 2 * (b * Q + q);
+        const Bilinear s = Bilinear::at(c[0], c[1], W, H);
+        T* o = out.data + b * C * Q + q;
+        if (s.far_outside) {
+          for (int64_t ch = 0; ch < C; ++ch) o[ch * Q] = T(0);
+          continue;
+        }
+        const bool in_x0 = s.x0 >= 0 && s.x0 < W, in_x1 = s.x0 + 1 >= 0 && s.x0 + 1 < W;
+        const bool in_y0 = s.y0 >= 0 && s.y0 < H, in_y1 = s.y0 + 1 >= 0 && s.y0 + 1 < H;
+        const double w00 = (in_y0 && in_x0) ? (1 - s.fx) * (1 - s.fy) : 0.0;
+        const double w01 = (in_y0 && in_x1) ? s.fx * (1 - s.fy) : 0.0;
+        const double w10 = (in_y1 && in_x0) ? (1 - s.fx) * s.fy : 0.0;
+        const double w11 = (in_y1 && in_x1) ? s.fx * s.fy : 0.0;
+        // clamp the corner indices so masked corners read a valid (ignored) address
+        const int64_t x0 = std::min<int64_t>(std::max<int64_t>(s.x0, 0), W - 1);
+        const int64_t x1 = std::min<int64_t>(std::max<int64_t>(s.x0 + 1, 0), W - 1);
+        const int64_t y0 = std::min<int64_t>(std::max<int64_t>(s.y0, 0), H - 1);
+        const int64_t y1 = std::min<int64_t>(std::max<int64_t>(s.y0 + 1, 0), H - 1);
+        for (int64_t ch = 0; ch < C; ++ch) {
+          const T* m = img + ch * H * W;
+          o[ch * Q] = static_cast<T>(w00 * m[y0 * W + x0] + w01 * m[y0 * W + x1] + w10 * m[y1 * W + x0] +
+                                     w11 * m[y1 * W + x1]);
+        }
       }
     }
   });

@@ -45,28 +45,43 @@ def _lookup_torch(levels: list[torch.Tensor], coords: torch.Tensor, radius: int)
     return torch.cat(out, dim=1)
 
 
+def _otf_native_backward(ctx, grad_out):
+    """Gradients to channels-last f1 and pooled f2 levels from the looked-up windows only."""
+    coords, f1_cl, *f2_cl = ctx.saved_tensors
+    g1 = torch.zeros_like(f1_cl)
+    g2 = [torch.zeros_like(f) for f in f2_cl]
+    native_module().corr_otf_backward(
+        as_numpy(f1_cl), [as_numpy(f) for f in f2_cl], as_numpy(coords), as_numpy(grad_out), g1.numpy(),
+        [g.numpy() for g in g2], ctx.radius, ctx.scale, num_threads(),
+    )
+    return (None, None, None, None, g1, *g2)
+
+
 class _LookupNative(torch.autograd.Function):
+    """All-pairs lookup: forward reads the precomputed volume levels.
+
+    The backward never forms the dense (H1 W1) x (H2 W2) gradient of the
+    volume: since level l of the volume is scale * <f1(p), pool^l(f2)(q)>, the
+    gradient w.r.t. f1 and the pooled f2 follows from the looked-up windows
+    alone (the same computation as the on-the-fly backward).
+    """
+
     @staticmethod
-    def forward(ctx, coords: torch.Tensor, radius: int, *levels: torch.Tensor) -> torch.Tensor:
+    def forward(ctx, coords, radius, scale, volume_levels, f1_cl, *f2_cl):
         B, H1, W1, _ = coords.shape
         K = 2 * radius + 1
         coords = coords.detach().contiguous()
-        out = coords.new_empty(B, len(levels) * K * K, H1, W1)
-        arrays = [as_numpy(v.view(v.shape[0], v.shape[-2], v.shape[-1])) for v in levels]
+        out = coords.new_empty(B, len(volume_levels) * K * K, H1, W1)
+        arrays = [as_numpy(v.view(v.shape[0], v.shape[-2], v.shape[-1])) for v in volume_levels]
         native_module().corr_lookup_forward(arrays, as_numpy(coords), out.numpy(), radius, num_threads())
-        ctx.save_for_backward(coords)
-        ctx.radius = radius
-        ctx.level_shapes = [v.shape for v in levels]
+        ctx.save_for_backward(coords, f1_cl, *f2_cl)
+        ctx.radius, ctx.scale = radius, scale
         return out
 
     @staticmethod
     @once_differentiable
-    def backward(ctx, grad_out: torch.Tensor):
-        (coords,) = ctx.saved_tensors
-        grads = [grad_out.new_empty(s) for s in ctx.level_shapes]  # filled by the kernel
-        arrays = [g.view(s[0], s[-2], s[-1]).numpy() for g, s in zip(grads, ctx.level_shapes)]
-        native_module().corr_lookup_backward(arrays, as_numpy(coords), as_numpy(grad_out), ctx.radius, num_threads())
-        return (None, None, *grads)
+    def backward(ctx, grad_out):
+        return _otf_native_backward(ctx, grad_out)
 
 
 def _pooled_levels(x: torch.Tensor, num_levels: int) -> list[torch.Tensor]:
@@ -123,7 +138,7 @@ class _OnTheFlyTorch(torch.autograd.Function):
 
 class _OnTheFlyNative(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, coords, radius, scale, f1_cl, *f2_cl):
+    def forward(ctx, coords, radius, scale, unused, f1_cl, *f2_cl):
         # f1_cl: (B, P, C); f2_cl[l]: (B, H_l, W_l, C) channels-last for contiguous dot products
         B, H1, W1, _ = coords.shape
         K = 2 * radius + 1
@@ -139,14 +154,7 @@ class _OnTheFlyNative(torch.autograd.Function):
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_out):
-        coords, f1_cl, *f2_cl = ctx.saved_tensors
-        g1 = torch.zeros_like(f1_cl)
-        g2 = [torch.zeros_like(f) for f in f2_cl]
-        native_module().corr_otf_backward(
-            as_numpy(f1_cl), [as_numpy(f) for f in f2_cl], as_numpy(coords), as_numpy(grad_out), g1.numpy(),
-            [g.numpy() for g in g2], ctx.radius, ctx.scale, num_threads(),
-        )
-        return (None, None, None, g1, *g2)
+        return _otf_native_backward(ctx, grad_out)
 
 
 class CorrPyramid:
@@ -185,21 +193,23 @@ class CorrPyramid:
         self.backend = resolve_backend(backend, op, (fmap1, fmap2))
         self.batch, self.height, self.width = fmap1.shape[0], fmap1.shape[2], fmap1.shape[3]
         self.dtype, self.device = fmap1.dtype, fmap1.device
-        self.levels: list[torch.Tensor] = []
-        self._f1_cl: Optional[torch.Tensor] = None
-        if mode == "all_pairs":
-            B, C, H1, W1 = fmap1.shape
-            volume = torch.matmul(fmap1.reshape(B, C, H1 * W1).transpose(1, 2) * self.scale, fmap2.reshape(B, C, H2 * W2))
-            self.levels = _pooled_levels(volume.reshape(B * H1 * W1, 1, H2, W2), num_levels)
+        B, C, H1, W1 = fmap1.shape
+        f2_levels = _pooled_levels(fmap2, num_levels)
+        if self.backend == "native":
+            # channels-last copies make every dot product over C contiguous
+            self._f1 = fmap1.permute(0, 2, 3, 1).reshape(B, H1 * W1, C).contiguous()
+            self._f2_levels = [f.permute(0, 2, 3, 1).contiguous() for f in f2_levels]
         else:
-            f2_levels = _pooled_levels(fmap2, num_levels)
-            if self.backend == "native":
-                B, C, H1, W1 = fmap1.shape
-                self._f1_cl = fmap1.permute(0, 2, 3, 1).reshape(B, H1 * W1, C).contiguous()
-                self.levels = [f.permute(0, 2, 3, 1).contiguous() for f in f2_levels]
+            self._f1, self._f2_levels = fmap1, f2_levels
+        self.volume_levels: list[torch.Tensor] = []
+        if mode == "all_pairs":
+            f1s = fmap1.reshape(B, C, H1 * W1).transpose(1, 2) * self.scale
+            if self.backend == "native":  # gradients go through the windows, not the volume
+                with torch.no_grad():
+                    volume = torch.matmul(f1s, fmap2.reshape(B, C, H2 * W2))
             else:
-                self._f1 = fmap1
-                self.levels = f2_levels
+                volume = torch.matmul(f1s, fmap2.reshape(B, C, H2 * W2))
+            self.volume_levels = _pooled_levels(volume.reshape(B * H1 * W1, 1, H2, W2), num_levels)
 
     @property
     def channels(self) -> int:
@@ -215,10 +225,9 @@ class CorrPyramid:
             )
         check_finite(op, "coords", coords)
         coords = coords.detach()
-        if self.mode == "all_pairs":
-            if self.backend == "native":
-                return _LookupNative.apply(coords, self.radius, *self.levels)
-            return _lookup_torch(self.levels, coords, self.radius)
-        if self.backend == "native":
-            return _OnTheFlyNative.apply(coords, self.radius, self.scale, self._f1_cl, *self.levels)
-        return _OnTheFlyTorch.apply(coords, self.radius, self.scale, self._f1, *self.levels)
+        if self.backend == "torch":
+            if self.mode == "all_pairs":
+                return _lookup_torch(self.volume_levels, coords, self.radius)
+            return _OnTheFlyTorch.apply(coords, self.radius, self.scale, self._f1, *self._f2_levels)
+        fn = _LookupNative if self.mode == "all_pairs" else _OnTheFlyNative
+        return fn.apply(coords, self.radius, self.scale, self.volume_levels, self._f1, *self._f2_levels)

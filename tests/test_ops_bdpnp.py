@@ -1,0 +1,171 @@
+import math
+
+import pytest
+import torch
+
+from cir.geometry import se3_inv, se3_log
+from cir.ops import bdpnp
+from cir.ops.problems import bdpnp_problem
+from conftest import requires_native
+
+f64 = torch.float64
+BACKENDS = ["torch", pytest.param("native", marks=requires_native)]
+MODES = ["both", "r2i", "i2r", "depth_as_variable"]
+
+
+def call(p, mode, backend, **kw):
+    a = list(p.args())
+    if mode == "r2i":
+        a[6] = a[7] = a[8] = None
+    if mode == "i2r":
+        a[3] = a[4] = a[5] = None
+    if mode == "depth_as_variable":
+        kw["depth_as_variable"] = True
+    return bdpnp(*a, backend=backend, **kw)
+
+
+def pose_error(G, G_true):
+    x = se3_log(G @ se3_inv(G_true))
+    return x[:, 3:].norm(dim=-1).max().item(), x[:, :3].norm(dim=-1).max().item()
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("mode", MODES)
+def test_oracle_recovers_pose(backend, mode):
+    # targets made exactly from a known pose; start 15 deg and 3 cm away
+    p = bdpnp_problem(B=2, N=7, H=24, W=32, rot_deg=15, trans_m=0.03, seed=1)
+    rot0, trans0 = pose_error(p.G0, p.G_true)
+    assert rot0 == pytest.approx(math.radians(15)) and trans0 == pytest.approx(0.03)
+    G = call(p, mode, backend, iters=15)
+    rot, trans = pose_error(G, p.G_true)
+    assert rot < 1e-6 and trans < 1e-6, (rot, trans)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_oracle_with_missing_depth(backend):
+    p = bdpnp_problem(B=1, N=3, H=20, W=24, holes=0.5, seed=2)
+    rot, trans = pose_error(call(p, "both", backend, iters=12), p.G_true)
+    assert rot < 1e-6 and trans < 1e-6
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_fewer_steps_are_not_converged(backend):
+    # a check that the oracle test can fail: one step from 15 deg is not at 1e-6
+    p = bdpnp_problem(B=1, N=7, H=24, W=32, seed=1)
+    rot, trans = pose_error(call(p, "both", backend, iters=1), p.G_true)
+    assert rot > 1e-4 or trans > 1e-4
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_empty_system_leaves_pose_unchanged(backend):
+    p = bdpnp_problem(B=2, N=2, H=8, W=8)
+    p.w_r2i.zero_()
+    p.w_i2r.zero_()
+    G = bdpnp(*p.args(), iters=3, backend=backend)
+    assert torch.equal(G, p.G0)
+    # singular without damping: Cholesky fails, the step is skipped rather than producing NaN
+    G = bdpnp(*p.args(), iters=3, lm=0.0, ep=0.0, backend=backend)
+    assert torch.equal(G, p.G0)
+    p.invd_r.zero_()
+    p.invd_i.zero_()
+    G = bdpnp(*p.args(), iters=3, lm=0.0, ep=0.0, backend=backend)
+    assert torch.isfinite(G).all() and torch.equal(G, p.G0)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_singular_batch_element_does_not_affect_others(backend):
+    p = bdpnp_problem(B=2, N=3, H=12, W=12)
+    p.w_r2i[1].zero_()
+    p.w_i2r[1].zero_()
+    G = bdpnp(*p.args(), iters=10, lm=0.0, ep=0.0, backend=backend)
+    assert torch.equal(G[1], p.G0[1])
+    assert pose_error(G[:1], p.G_true[:1])[0] < 1e-6
+
+
+def _with_grads(p, mode, backend, iters, seed=3):
+    a = [t.clone() if t is not None else None for t in p.args()]
+    g = torch.Generator().manual_seed(seed)
+    for i in (5, 8):  # random non-negative weights, some exactly zero
+        a[i] = a[i] * torch.rand(a[i].shape, generator=g, dtype=a[i].dtype) * (torch.rand(a[i].shape, generator=g) > 0.1)
+    leaves = [0, 4, 5, 7, 8]
+    for i in leaves:
+        a[i].requires_grad_(True)
+    kw = {}
+    if mode == "r2i":
+        a[6] = a[7] = a[8] = None
+    if mode == "i2r":
+        a[3] = a[4] = a[5] = None
+    if mode == "depth_as_variable":
+        kw["depth_as_variable"] = True
+    G = bdpnp(*a, iters=iters, backend=backend, **kw)
+    w = torch.randn(G.shape, generator=torch.Generator().manual_seed(4), dtype=G.dtype)
+    (G * w).sum().backward()
+    return G.detach(), [a[i].grad if a[i] is not None else None for i in leaves]
+
+
+@requires_native
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("shape", [(1, 2, 6, 7), (3, 3, 9, 5)])
+def test_native_matches_torch_values_and_gradients(mode, shape):
+    B, N, H, W = shape
+    p = bdpnp_problem(B=B, N=N, H=H, W=W, noise=0.7, holes=0.2, seed=5)
+    Gn, gn = _with_grads(p, mode, "native", iters=4)
+    Gt, gt = _with_grads(p, mode, "torch", iters=4)
+    assert torch.allclose(Gn, Gt, atol=1e-12)
+    for a, b in zip(gn, gt):
+        if b is None:
+            assert a is None or bool((a == 0).all())
+            continue
+        assert a is not None
+        assert torch.allclose(a, b, atol=1e-10 * b.abs().max().item(), rtol=1e-8)
+        assert b.abs().max() > 0
+
+
+@requires_native
+@pytest.mark.parametrize("mode", MODES)
+def test_gradcheck_native(mode):
+    p = bdpnp_problem(B=1, N=2, H=4, W=5, noise=0.5, seed=6)
+    a = list(p.args())
+    kw = {"depth_as_variable": True} if mode == "depth_as_variable" else {}
+    if mode == "r2i":
+        a[6] = a[7] = a[8] = None
+    if mode == "i2r":
+        a[3] = a[4] = a[5] = None
+    idx = [i for i in (0, 4, 5, 7, 8) if a[i] is not None]
+    for i in (5, 8):  # weights away from 0 so finite differences stay >= 0
+        if a[i] is not None:
+            a[i] = 0.5 + 0.5 * torch.rand(a[i].shape, dtype=f64)
+    for i in idx:
+        a[i] = a[i].clone().requires_grad_(True)
+
+    def fn(*leaves):
+        args = list(a)
+        for i, leaf in zip(idx, leaves):
+            args[i] = leaf
+        return bdpnp(*args, iters=2, backend="native", **kw)
+
+    assert torch.autograd.gradcheck(fn, tuple(a[i] for i in idx), eps=1e-6, atol=1e-5, rtol=1e-4)
+
+
+@requires_native
+def test_float32_runs_and_agrees():
+    p = bdpnp_problem(B=2, N=7, H=30, W=40, dtype=torch.float32, seed=7)
+    Gn = bdpnp(*p.args(), backend="native")
+    Gt = bdpnp(*p.args(), backend="torch")
+    assert Gn.dtype == torch.float32
+    assert torch.allclose(Gn, Gt, atol=1e-4)
+    assert pose_error(Gn.double(), p.G_true.double())[0] < 1e-3
+
+
+@requires_native
+def test_native_is_deterministic_across_thread_counts():
+    p = bdpnp_problem(B=1, N=7, H=30, W=40, noise=0.5, seed=8)
+    old = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        G1 = bdpnp(*p.args(), backend="native")
+        torch.set_num_threads(2)
+        G2 = bdpnp(*p.args(), backend="native")
+    finally:
+        torch.set_num_threads(old)
+    assert torch.equal(G1, G2)

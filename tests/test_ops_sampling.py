@@ -1,0 +1,81 @@
+import numpy as np
+import pytest
+import torch
+
+from cir.ops import bilinear_sample
+from conftest import requires_native
+
+f64 = torch.float64
+
+
+def reference_bilinear(image: np.ndarray, coords: np.ndarray) -> np.ndarray:
+    """Direct per-sample bilinear interpolation, integer pixel centres, zeros outside."""
+    B, C, H, W = image.shape
+    _, Ho, Wo, _ = coords.shape
+    out = np.zeros((B, C, Ho, Wo))
+    for b in range(B):
+        for i in range(Ho):
+            for j in range(Wo):
+                x, y = coords[b, i, j]
+                x0, y0 = int(np.floor(x)), int(np.floor(y))
+                for dy in (0, 1):
+                    for dx in (0, 1):
+                        xx, yy = x0 + dx, y0 + dy
+                        if 0 <= xx < W and 0 <= yy < H:
+                            w = (1 - abs(x - xx)) * (1 - abs(y - yy))
+                            out[b, :, i, j] += w * image[b, :, yy, xx]
+    return out
+
+
+def random_inputs(B, C, H, W, Ho, Wo, dtype=f64, margin=3.0, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    image = torch.randn(B, C, H, W, generator=g, dtype=dtype)
+    scale = torch.tensor([W - 1 + 2 * margin, H - 1 + 2 * margin], dtype=dtype)
+    coords = torch.rand(B, Ho, Wo, 2, generator=g, dtype=dtype) * scale - margin  # some outside the map
+    return image, coords
+
+
+@pytest.mark.parametrize("backend", ["torch", pytest.param("native", marks=requires_native)])
+@pytest.mark.parametrize("shape", [(1, 1, 5, 7, 4, 3), (2, 3, 9, 4, 6, 6), (3, 2, 2, 2, 5, 1)])
+def test_matches_direct_reference(backend, shape):
+    image, coords = random_inputs(*shape)
+    got = bilinear_sample(image, coords, backend=backend)
+    assert torch.allclose(got, torch.from_numpy(reference_bilinear(image.numpy(), coords.numpy())), atol=1e-12)
+
+
+@requires_native
+@pytest.mark.parametrize("shape", [(1, 1, 5, 7, 4, 3), (2, 3, 9, 4, 6, 6), (4, 1, 60, 80, 10, 12)])
+def test_native_matches_torch_values_and_gradients(shape):
+    image, coords = random_inputs(*shape, seed=1)
+    res = {}
+    for backend in ("native", "torch"):
+        im, co = image.clone().requires_grad_(True), coords.clone().requires_grad_(True)
+        out = bilinear_sample(im, co, backend=backend)
+        weights = torch.randn(out.shape, generator=torch.Generator().manual_seed(2), dtype=f64)
+        (out * weights).sum().backward()
+        res[backend] = (out.detach(), im.grad, co.grad)
+    for a, b in zip(res["native"], res["torch"]):
+        assert torch.allclose(a, b, atol=1e-12, rtol=1e-12)
+
+
+@requires_native
+def test_native_float32_close_to_torch():
+    image, coords = random_inputs(2, 4, 12, 16, 8, 8, dtype=torch.float32)
+    assert torch.allclose(bilinear_sample(image, coords, backend="native"),
+                          bilinear_sample(image, coords, backend="torch"), atol=1e-5)
+
+
+@requires_native
+def test_gradcheck_native():
+    image, coords = random_inputs(2, 2, 4, 5, 3, 3, seed=3)
+    image.requires_grad_(True)
+    coords.requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda i, c: bilinear_sample(i, c, backend="native"), (image, coords))
+
+
+@requires_native
+def test_only_requested_gradients():
+    image, coords = random_inputs(1, 1, 4, 4, 2, 2)
+    image.requires_grad_(True)
+    bilinear_sample(image, coords, backend="native").sum().backward()
+    assert image.grad is not None and coords.grad is None
