@@ -229,6 +229,7 @@ def bdpnp(
         if on:
             named[name] = check_tensor(op, name, t, (B, N, H, W, 3), ("B", "N", "H", "W", "3"))
     check_same(op, named)
+    use_native = resolve_backend(backend, op, list(named.values())) == "native"
     for name, t in named.items():
         check_finite(op, name, t)
     for name in ("w_r2i", "w_i2r"):
@@ -244,7 +245,7 @@ def bdpnp(
         raise ValueError(f"{op}: depth_as_variable needs the image->render direction")
     o = _Options(iters, float(lm), float(ep), float(min_depth), bool(depth_as_variable), use_r2i, use_i2r)
 
-    if resolve_backend(backend, op, list(named.values())) == "torch":
+    if not use_native:
         return _bdpnp_torch(G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r, o)
     empty5 = G0.new_zeros(B, N, H, W, 3)
     empty3 = G0.new_zeros(B, H, W)

@@ -55,7 +55,8 @@ def bilinear_sample(image: torch.Tensor, coords: torch.Tensor, backend: str = "a
     check_same(op, {"image": image, "coords": coords})
     if image.shape[2] < 2 or image.shape[3] < 2:
         raise ValueError(f"{op}: image must be at least 2x2 pixels, got {tuple(image.shape[2:])}")
+    use_native = resolve_backend(backend, op, (image, coords)) == "native"
     check_finite(op, "coords", coords)
-    if resolve_backend(backend, op, (image, coords)) == "native":
+    if use_native:
         return _BilinearNative.apply(image, coords)
     return grid_sample_pixels(image, coords)
