@@ -49,19 +49,22 @@ def test_batched_equals_per_pose(case, spread):
     np.testing.assert_allclose(mspd_batched(R_e, t_e, R_g, t_g, K, pts, syms).numpy(), loop_p, rtol=1e-10, atol=1e-9)
 
 
-def test_pruning_does_not_change_the_minimum(monkeypatch):
-    # With the 'subset' being every point, the bounds are the exact values of all symmetries,
-    # so the result is the exhaustive minimum; pruning on the real subset must agree.
+@pytest.mark.parametrize("coarse", [1, 8, 64])
+def test_pruning_does_not_change_the_minimum(monkeypatch, coarse):
+    # A nearly rotation-symmetric object: many symmetries have close values, so
+    # every pruning level is exercised; the result must still be the exact minimum.
     import cir.eval.batched as b
 
+    monkeypatch.setattr(b, "_COARSE", coarse)
     syms = symmetries(SYMMETRY_CASES["both"], max_sym_disc_step=0.05)
-    pts = _points(3, n=200)
-    R_e, t_e, R_g, t_g = _poses(20, 4, 0.3)
-    pruned = (mssd_batched(R_e, t_e, R_g, t_g, pts, syms), mspd_batched(R_e, t_e, R_g, t_g, K, pts, syms))
-    monkeypatch.setattr(b, "farthest_point_subset", lambda p, count=64: np.arange(len(p)))
-    exhaustive = (mssd_batched(R_e, t_e, R_g, t_g, pts, syms), mspd_batched(R_e, t_e, R_g, t_g, K, pts, syms))
-    for a, e in zip(pruned, exhaustive):
-        torch.testing.assert_close(a, e, rtol=1e-12, atol=1e-12)
+    rng = np.random.default_rng(3)
+    phi = rng.uniform(0, 2 * np.pi, 300)
+    pts = np.c_[40 * np.cos(phi), (40 + rng.normal(size=300) * 0.5) * np.sin(phi), rng.uniform(-30, 30, 300)]
+    R_e, t_e, R_g, t_g = _poses(15, 4, 0.3)
+    want_s = [mssd(R_e[i], t_e[i], R_g[i], t_g[i], pts, syms) for i in range(15)]
+    want_p = [mspd(R_e[i], t_e[i], R_g[i], t_g[i], K, pts, syms) for i in range(15)]
+    np.testing.assert_allclose(mssd_batched(R_e, t_e, R_g, t_g, pts, syms).numpy(), want_s, rtol=1e-12)
+    np.testing.assert_allclose(mspd_batched(R_e, t_e, R_g, t_g, K, pts, syms).numpy(), want_p, rtol=1e-12)
 
 
 def test_small_chunks_give_the_same_values(monkeypatch):

@@ -27,6 +27,8 @@ __all__ = ["mssd_batched", "mspd_batched", "farthest_point_subset"]
 
 # Elements per intermediate tensor; keeps each near 30 MB in float64.
 _BUDGET = 1 << 22
+# Points of the subset used for the first, cheapest bounds on every symmetry.
+_COARSE = 8
 
 
 def farthest_point_subset(pts: np.ndarray, count: int = 64) -> np.ndarray:
@@ -65,33 +67,52 @@ def _valid(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     return finite & (dev <= ORTHONORMAL_TOL) & (torch.linalg.det(Rz) > 0)
 
 
-def _min_over_symmetries(bounds: Callable, full: Callable, n_poses: int, n_syms: int, device,
-                         pose_chunk: int, pair_chunk: int) -> torch.Tensor:
-    """``min_s full(n, s)`` for every pose n, with exact pruning.
+def _min_over_symmetries(bounds: Callable, pair_max: Callable, subset: torch.Tensor, n_poses: int,
+                         n_syms: int, device, pose_chunk: int, pair_chunk: int) -> torch.Tensor:
+    """``min_s pair_max(n, s, all points)`` for every pose n, with exact pruning.
 
-    ``bounds(lo, hi)`` gives the ``(hi - lo, S)`` lower bounds of poses lo..hi;
-    ``full(n_idx, s_idx)`` the exact value of each listed (pose, symmetry) pair.
+    ``bounds(lo, hi)``: the ``(hi - lo, S)`` maxima over the first
+    ``_COARSE`` points of ``subset`` for poses lo..hi, every symmetry;
+    ``pair_max(n_idx, s_idx, point_idx)``: the maximum over the given points
+    (``None``: all) of each listed (pose, symmetry) pair.
+
+    Three levels: coarse bounds for all symmetries; the best-bounded
+    symmetry evaluated in full gives a first answer; survivors get bounds on
+    the whole subset, and those still below the answer are evaluated in full,
+    best bound first, until no bound is below the answer.
     """
-    best = torch.full((n_poses,), float("inf"), dtype=torch.float64, device=device)
-    if n_poses == 0:
+    def pairs(n_idx, s_idx, idx):
+        out = [pair_max(n_idx[i:i + pair_chunk], s_idx[i:i + pair_chunk], idx)
+               for i in range(0, len(n_idx), pair_chunk)]
+        return torch.cat(out).to(torch.float64) if out else torch.empty(0, dtype=torch.float64, device=device)
+
+    every = torch.arange(n_poses, device=device)
+    if n_poses == 0 or n_syms == 1:
+        return pairs(every, torch.zeros_like(every), None)
+    coarse = torch.cat([bounds(lo, min(lo + pose_chunk, n_poses)) for lo in range(0, n_poses, pose_chunk)])
+    coarse, order = coarse.to(torch.float64).sort(dim=1)
+    best = pairs(every, order[:, 0], None)
+
+    alive = coarse[:, 1:] < best[:, None]  # sorted, so a prefix of each row
+    width = int(alive.sum(dim=1).max())
+    if width == 0:
         return best
-    if n_syms == 1:
-        order = torch.zeros((n_poses, 1), dtype=torch.long, device=device)
-        bound = torch.full((n_poses, 1), -float("inf"), dtype=torch.float64, device=device)
-    else:
-        bound = torch.cat([bounds(lo, min(lo + pose_chunk, n_poses)) for lo in range(0, n_poses, pose_chunk)])
-        bound, order = bound.to(torch.float64).sort(dim=1)
-    start, width = 0, 1
-    while start < n_syms:
-        active = bound[:, start:start + width] < best[:, None]
+    cand, alive = order[:, 1:1 + width], alive[:, :width]
+    n_idx, j = alive.nonzero(as_tuple=True)
+    fine = torch.full((n_poses, width), float("inf"), dtype=torch.float64, device=device)
+    fine[n_idx, j] = pairs(n_idx, cand[n_idx, j], subset)
+    fine, o2 = fine.sort(dim=1)
+    cand = cand.gather(1, o2)
+
+    start, step = 0, 1
+    while start < width:
+        active = fine[:, start:start + step] < best[:, None]
         if not bool(active.any()):
             break
         n_idx, j = active.nonzero(as_tuple=True)
-        s_idx = order[:, start:start + width][n_idx, j]
-        vals = torch.cat([full(n_idx[i:i + pair_chunk], s_idx[i:i + pair_chunk])
-                          for i in range(0, len(n_idx), pair_chunk)])
-        best.scatter_reduce_(0, n_idx, vals.to(torch.float64), reduce="amin")
-        start, width = start + width, width * 4
+        vals = pairs(n_idx, cand[:, start:start + step][n_idx, j], None)
+        best.scatter_reduce_(0, n_idx, vals, reduce="amin")
+        start, step = start + step, step * 4
     return best
 
 
@@ -159,18 +180,20 @@ def mssd_batched(R_e, t_e, R_g, t_g, pts, syms, *, dtype: torch.dtype = torch.fl
     # Distances are invariant under R_g, so compare in the GT-sym model frame:
     # |R_e p + t_e - (R_g (R_s p + t_s) + t_g)| = |R_g^T (R_e p + t_e - t_g) - (R_s p + t_s)|.
     u = (pts @ R_e.transpose(1, 2) + (t_e - t_g)[:, None, :]) @ R_g  # (N, P, 3)
-    u_sub = u[:, subset]
-    q_sub = pts[subset] @ Rs.transpose(1, 2) + ts[:, None, :]  # (S, Q, 3)
+    coarse = subset[:_COARSE]
+    u_c = u[:, coarse]
+    q_c = pts[coarse] @ Rs.transpose(1, 2) + ts[:, None, :]  # (S, Q, 3)
 
     def bounds(lo, hi):
-        return torch.linalg.vector_norm(u_sub[lo:hi, None] - q_sub[None], dim=3).amax(dim=2)
+        return torch.linalg.vector_norm(u_c[lo:hi, None] - q_c[None], dim=3).amax(dim=2)
 
-    def full(n, s):
-        q = pts @ Rs[s].transpose(1, 2) + ts[s][:, None, :]
-        return torch.linalg.vector_norm(u[n] - q, dim=2).amax(dim=1)
+    def pair_max(n, s, idx):
+        p, un = (pts, u[n]) if idx is None else (pts[idx], u[n][:, idx])
+        q = p @ Rs[s].transpose(1, 2) + ts[s][:, None, :]
+        return torch.linalg.vector_norm(un - q, dim=2).amax(dim=1)
 
-    err = _min_over_symmetries(bounds, full, len(R_e), len(Rs), device,
-                               _chunk(3 * len(Rs) * len(subset)), _chunk(3 * len(pts)))
+    err = _min_over_symmetries(bounds, pair_max, subset, len(R_e), len(Rs), device,
+                               _chunk(3 * len(Rs) * len(coarse)), _chunk(3 * len(pts)))
     return _finish("mssd_batched", err, valid)
 
 
@@ -185,23 +208,25 @@ def mspd_batched(R_e, t_e, R_g, t_g, K, pts, syms, *, dtype: torch.dtype = torch
     K = _as(K, dtype, device).reshape(-1, 3, 3).expand(len(R_e), 3, 3)
     cam_e = pts @ (K @ R_e).transpose(1, 2) + (K @ t_e[..., None])[..., 0][:, None, :]
     uv_e = cam_e[..., :2] / cam_e[..., 2:3]  # (N, P, 2)
-    uv_e_sub = uv_e[:, subset]
     KR = K @ R_g  # the GT-sym camera point of model point p is KR (R_s p + t_s) + K t_g
     Kt = (K @ t_g[..., None])[..., 0]
-    q_sub = pts[subset] @ Rs.transpose(1, 2) + ts[:, None, :]  # (S, Q, 3)
-    S, Q = q_sub.shape[:2]
+    coarse = subset[:_COARSE]
+    uv_e_c = uv_e[:, coarse]
+    q_c = pts[coarse] @ Rs.transpose(1, 2) + ts[:, None, :]  # (S, Q, 3)
+    S, Q = q_c.shape[:2]
 
     def bounds(lo, hi):
-        cam = q_sub.reshape(1, S * Q, 3) @ KR[lo:hi].transpose(1, 2) + Kt[lo:hi, None, :]
+        cam = q_c.reshape(1, S * Q, 3) @ KR[lo:hi].transpose(1, 2) + Kt[lo:hi, None, :]
         uv = (cam[..., :2] / cam[..., 2:3]).reshape(hi - lo, S, Q, 2)
-        return torch.linalg.vector_norm(uv_e_sub[lo:hi, None] - uv, dim=3).amax(dim=2)
+        return torch.linalg.vector_norm(uv_e_c[lo:hi, None] - uv, dim=3).amax(dim=2)
 
-    def full(n, s):
-        q = pts @ Rs[s].transpose(1, 2) + ts[s][:, None, :]
+    def pair_max(n, s, idx):
+        p, ue = (pts, uv_e[n]) if idx is None else (pts[idx], uv_e[n][:, idx])
+        q = p @ Rs[s].transpose(1, 2) + ts[s][:, None, :]
         cam = q @ KR[n].transpose(1, 2) + Kt[n][:, None, :]
         uv = cam[..., :2] / cam[..., 2:3]
-        return torch.linalg.vector_norm(uv_e[n] - uv, dim=2).amax(dim=1)
+        return torch.linalg.vector_norm(ue - uv, dim=2).amax(dim=1)
 
-    err = _min_over_symmetries(bounds, full, len(R_e), len(Rs), device,
+    err = _min_over_symmetries(bounds, pair_max, subset, len(R_e), len(Rs), device,
                                _chunk(6 * S * Q), _chunk(6 * len(pts)))
     return _finish("mspd_batched", err, valid)
