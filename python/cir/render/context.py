@@ -6,6 +6,12 @@ machines, the NVIDIA driver on GPU machines) and OSMesa when no EGL library is
 installed, unless the user already chose. The context is created lazily and
 keyed by process id, so a renderer built in a parent process and used inside a
 forked ``DataLoader`` worker gets a fresh context of its own there.
+
+Mesa's software rasteriser (llvmpipe) runs helper threads that do not survive
+``fork()``: a child process that renders after its parent did would hang. We
+therefore default ``LP_NUM_THREADS=0`` (rasterise in the calling thread),
+which is no slower for the small images the refiner renders; other drivers
+ignore the variable.
 """
 from __future__ import annotations
 
@@ -14,7 +20,7 @@ import os
 import sys
 from typing import Any
 
-_HELP = (
+PLATFORM_HELP = (
     "cir renders headlessly with pyrender and needs either EGL (libEGL, e.g. Mesa's "
     "libegl1 or the NVIDIA driver; PYOPENGL_PLATFORM=egl) or OSMesa (libOSMesa; "
     "PYOPENGL_PLATFORM=osmesa)."
@@ -29,6 +35,7 @@ def select_platform() -> str:
 
     Must run before ``OpenGL`` is imported; :mod:`cir.render` calls it on import.
     """
+    os.environ.setdefault("LP_NUM_THREADS", "0")  # fork-safe llvmpipe (see module docstring)
     chosen = os.environ.get("PYOPENGL_PLATFORM")
     if chosen:
         return chosen
@@ -40,7 +47,7 @@ def select_platform() -> str:
     elif ctypes.util.find_library("OSMesa"):
         os.environ["PYOPENGL_PLATFORM"] = "osmesa"
     else:
-        raise RuntimeError(f"no headless OpenGL library found. {_HELP}")
+        raise RuntimeError(f"no headless OpenGL library found. {PLATFORM_HELP}")
     return os.environ["PYOPENGL_PLATFORM"]
 
 
@@ -60,7 +67,7 @@ def _create_platform(width: int, height: int) -> Any:
         ctx.init_context()
         ctx.make_current()
     except Exception as err:  # any GL/EGL failure: say what to install or set
-        raise RuntimeError(f"could not create a headless OpenGL context with PYOPENGL_PLATFORM={platform!r}: {err}. {_HELP}") from err
+        raise RuntimeError(f"could not create a headless OpenGL context with PYOPENGL_PLATFORM={platform!r}: {err}. {PLATFORM_HELP}") from err
     return ctx
 
 

@@ -18,11 +18,14 @@ from typing import Any, Hashable, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from .context import gl_context, select_platform
+from .context import PLATFORM_HELP, gl_context, select_platform
 
 select_platform()  # before pyrender imports OpenGL
 
-import pyrender  # noqa: E402
+try:
+    import pyrender  # noqa: E402
+except Exception as err:  # PyOpenGL fails at import when the chosen library is missing
+    raise RuntimeError(f"could not load OpenGL for PYOPENGL_PLATFORM={os.environ.get('PYOPENGL_PLATFORM')!r}: {err}. {PLATFORM_HELP}") from err
 import trimesh  # noqa: E402
 
 # OpenCV camera (x right, y down, z forward) -> OpenGL camera (x right, y up, z back).
