@@ -5,12 +5,14 @@ pose, computed much faster. The error is ``min over symmetries s of max over
 points p of d(n, s, p)``; evaluating every (pose, symmetry, point) triple is
 what makes objects with continuous symmetries (hundreds of symmetries) slow.
 
-We prune instead, exactly: the max over a small, well-spread subset of the
-points is a lower bound of the max over all points. Symmetries are visited in
-increasing order of that bound, and a symmetry whose bound is not below the
-best full value found so far cannot win, so it is skipped. Only the few
-surviving symmetries are evaluated on all points. The result is the same
-minimum, not an approximation.
+We prune instead, exactly: the max over some of the points is a lower bound
+of the max over all of them. The points are ordered by farthest-point
+sampling, so that every prefix is well spread; bounds on the first 8 points
+rank all symmetries, the best-ranked one evaluated on all points gives a
+first answer, and a symmetry whose bound is not below the answer cannot win,
+so it is dropped. Survivors get bounds on longer prefixes (64, 256, 512
+points) before the last few are evaluated on all points. The result is the
+same minimum, not an approximation.
 """
 from __future__ import annotations
 
@@ -27,8 +29,12 @@ __all__ = ["mssd_batched", "mspd_batched", "farthest_point_subset"]
 
 # Elements per intermediate tensor; keeps each near 30 MB in float64.
 _BUDGET = 1 << 22
-# Points of the subset used for the first, cheapest bounds on every symmetry.
+# Points of the subset used for the first, cheapest bounds on every symmetry,
+# then the sizes of the larger subsets that bound the surviving symmetries.
 _COARSE = 8
+_LEVELS = (64, 256, 512)
+# Symmetric model points are precomputed, (S, P, 3), up to this many elements.
+_TABLE = 1 << 22
 
 
 def farthest_point_subset(pts: np.ndarray, count: int = 64) -> np.ndarray:
@@ -67,46 +73,56 @@ def _valid(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     return finite & (dev <= ORTHONORMAL_TOL) & (torch.linalg.det(Rz) > 0)
 
 
-def _min_over_symmetries(bounds: Callable, pair_max: Callable, subset: torch.Tensor, n_poses: int,
-                         n_syms: int, device, pose_chunk: int, pair_chunk: int) -> torch.Tensor:
+def _min_over_symmetries(bounds: Callable, pair_max: Callable, n_poses: int, n_syms: int, n_points: int,
+                         device, pose_chunk: int, pair_chunk: int) -> torch.Tensor:
     """``min_s pair_max(n, s, all points)`` for every pose n, with exact pruning.
 
+    The model points are ordered so that every prefix is well spread.
     ``bounds(lo, hi)``: the ``(hi - lo, S)`` maxima over the first
-    ``_COARSE`` points of ``subset`` for poses lo..hi, every symmetry;
-    ``pair_max(n_idx, s_idx, point_idx)``: the maximum over the given points
-    (``None``: all) of each listed (pose, symmetry) pair.
+    ``_COARSE`` points for poses lo..hi and every symmetry;
+    ``pair_max(n_idx, s_idx, count)``: the maximum over the first ``count``
+    points (``None``: all) of each listed (pose, symmetry) pair.
 
-    Three levels: coarse bounds for all symmetries; the best-bounded
-    symmetry evaluated in full gives a first answer; survivors get bounds on
-    the whole subset, and those still below the answer are evaluated in full,
-    best bound first, until no bound is below the answer.
+    Coarse bounds for all symmetries; the best-bounded symmetry evaluated in
+    full gives a first answer; the surviving symmetries get bounds on longer
+    prefixes (``_LEVELS``), the best-bounded of them lowering the answer at
+    each level, and those still below the answer are evaluated in full, best
+    bound first, until no bound is below the answer.
     """
-    def pairs(n_idx, s_idx, idx):
-        out = [pair_max(n_idx[i:i + pair_chunk], s_idx[i:i + pair_chunk], idx)
+    def pairs(n_idx, s_idx, count):
+        out = [pair_max(n_idx[i:i + pair_chunk], s_idx[i:i + pair_chunk], count)
                for i in range(0, len(n_idx), pair_chunk)]
         return torch.cat(out).to(torch.float64) if out else torch.empty(0, dtype=torch.float64, device=device)
 
     every = torch.arange(n_poses, device=device)
     if n_poses == 0 or n_syms == 1:
         return pairs(every, torch.zeros_like(every), None)
-    coarse = torch.cat([bounds(lo, min(lo + pose_chunk, n_poses)) for lo in range(0, n_poses, pose_chunk)])
-    coarse, order = coarse.to(torch.float64).sort(dim=1)
-    best = pairs(every, order[:, 0], None)
+    bound = torch.cat([bounds(lo, min(lo + pose_chunk, n_poses)) for lo in range(0, n_poses, pose_chunk)])
+    bound, cand = bound.to(torch.float64).sort(dim=1)
+    best = pairs(every, cand[:, 0], None)
+    bound, cand = bound[:, 1:], cand[:, 1:]
 
-    alive = coarse[:, 1:] < best[:, None]  # sorted, so a prefix of each row
-    width = int(alive.sum(dim=1).max())
-    if width == 0:
-        return best
-    cand, alive = order[:, 1:1 + width], alive[:, :width]
-    n_idx, j = alive.nonzero(as_tuple=True)
-    fine = torch.full((n_poses, width), float("inf"), dtype=torch.float64, device=device)
-    fine[n_idx, j] = pairs(n_idx, cand[n_idx, j], subset)
-    fine, o2 = fine.sort(dim=1)
-    cand = cand.gather(1, o2)
+    for count in [q for q in _LEVELS if _COARSE < q < n_points] + [None]:
+        alive = bound < best[:, None]  # rows are sorted: a prefix of each row
+        width = int(alive.sum(dim=1).max())
+        if width == 0:
+            return best
+        bound, cand, alive = bound[:, :width], cand[:, :width], alive[:, :width]
+        if count is None:
+            break
+        n_idx, j = alive.nonzero(as_tuple=True)
+        bound = torch.full_like(bound, float("inf"))
+        bound[n_idx, j] = pairs(n_idx, cand[n_idx, j], count)
+        bound, order = bound.sort(dim=1)
+        cand = cand.gather(1, order)
+        # The best-bounded survivor, evaluated in full, lowers the answer before the next level.
+        first = (bound[:, 0] < best).nonzero().flatten()
+        best[first] = torch.minimum(best[first], pairs(first, cand[first, 0], None))
+        bound, cand = bound[:, 1:], cand[:, 1:]
 
-    start, step = 0, 1
+    start, step, width = 0, 1, bound.shape[1]
     while start < width:
-        active = fine[:, start:start + step] < best[:, None]
+        active = bound[:, start:start + step] < best[:, None]
         if not bool(active.any()):
             break
         n_idx, j = active.nonzero(as_tuple=True)
@@ -144,8 +160,12 @@ def _setup(R_e, t_e, R_g, t_g, pts, syms, dtype, device, name):
         Rs, ts = stack_symmetries(syms)
     Rs, ts = _as(Rs, dtype, device).reshape(-1, 3, 3), _as(ts, dtype, device).reshape(-1, 3)
     pts_np = pts.detach().cpu().numpy() if torch.is_tensor(pts) else np.asarray(pts, dtype=np.float64)
-    subset = torch.as_tensor(farthest_point_subset(pts_np), device=device)
-    pts = _as(pts, dtype, device).reshape(-1, 3)
+    pts_np = pts_np.reshape(-1, 3)
+    # Reorder the points (the max over all of them doesn't change) so that
+    # every prefix is well spread: prefixes give the lower bounds.
+    first = farthest_point_subset(pts_np, max(_LEVELS))
+    rest = np.setdiff1d(np.arange(len(pts_np)), first)
+    pts = _as(pts_np[np.concatenate([first, rest])], dtype, device)
     valid = _valid(R_e, t_e) & _valid(R_g, t_g)
     # Invalid poses are replaced by the identity for the arithmetic, then reported as inf.
     eye = torch.eye(3, dtype=dtype, device=device)
@@ -153,11 +173,19 @@ def _setup(R_e, t_e, R_g, t_g, pts, syms, dtype, device, name):
     R_g = torch.where(valid[:, None, None], R_g, eye)
     t_e = torch.where(valid[:, None], t_e, torch.zeros_like(t_e))
     t_g = torch.where(valid[:, None], t_g, torch.zeros_like(t_g))
-    return R_e, t_e, R_g, t_g, pts, Rs, ts, subset, valid, device
+    return R_e, t_e, R_g, t_g, pts, Rs, ts, valid, device
 
 
 def _chunk(n_per_item: int) -> int:
     return max(1, _BUDGET // max(1, n_per_item))
+
+
+def _symmetric_points(pts: torch.Tensor, Rs: torch.Tensor, ts: torch.Tensor):
+    """``q(s_idx, count)``: model points under symmetries s_idx, ``(k, count, 3)``; tabulated when small."""
+    if len(Rs) * len(pts) * 3 <= _TABLE:
+        table = pts @ Rs.transpose(1, 2) + ts[:, None, :]  # (S, P, 3)
+        return lambda s, count: table[s, :count]
+    return lambda s, count: pts[:count] @ Rs[s].transpose(1, 2) + ts[s][:, None, :]
 
 
 def mssd_batched(R_e, t_e, R_g, t_g, pts, syms, *, dtype: torch.dtype = torch.float64,
@@ -175,25 +203,23 @@ def mssd_batched(R_e, t_e, R_g, t_g, pts, syms, *, dtype: torch.dtype = torch.fl
 
     Returns an ``(N,)`` float64 tensor; ``inf`` (with one warning) for invalid poses.
     """
-    R_e, t_e, R_g, t_g, pts, Rs, ts, subset, valid, device = _setup(
+    R_e, t_e, R_g, t_g, pts, Rs, ts, valid, device = _setup(
         R_e, t_e, R_g, t_g, pts, syms, dtype, device, "mssd_batched")
     # Distances are invariant under R_g, so compare in the GT-sym model frame:
     # |R_e p + t_e - (R_g (R_s p + t_s) + t_g)| = |R_g^T (R_e p + t_e - t_g) - (R_s p + t_s)|.
     u = (pts @ R_e.transpose(1, 2) + (t_e - t_g)[:, None, :]) @ R_g  # (N, P, 3)
-    coarse = subset[:_COARSE]
-    u_c = u[:, coarse]
-    q_c = pts[coarse] @ Rs.transpose(1, 2) + ts[:, None, :]  # (S, Q, 3)
+    q = _symmetric_points(pts, Rs, ts)
+    q_c = q(torch.arange(len(Rs), device=device), _COARSE)  # (S, C, 3)
+    u_c = u[:, :_COARSE]
 
     def bounds(lo, hi):
         return torch.linalg.vector_norm(u_c[lo:hi, None] - q_c[None], dim=3).amax(dim=2)
 
-    def pair_max(n, s, idx):
-        p, un = (pts, u[n]) if idx is None else (pts[idx], u[n][:, idx])
-        q = p @ Rs[s].transpose(1, 2) + ts[s][:, None, :]
-        return torch.linalg.vector_norm(un - q, dim=2).amax(dim=1)
+    def pair_max(n, s, count):
+        return torch.linalg.vector_norm(u[n, :count] - q(s, count), dim=2).amax(dim=1)
 
-    err = _min_over_symmetries(bounds, pair_max, subset, len(R_e), len(Rs), device,
-                               _chunk(3 * len(Rs) * len(coarse)), _chunk(3 * len(pts)))
+    err = _min_over_symmetries(bounds, pair_max, len(R_e), len(Rs), len(pts), device,
+                               _chunk(3 * len(Rs) * _COARSE), _chunk(3 * len(pts)))
     return _finish("mssd_batched", err, valid)
 
 
@@ -203,30 +229,28 @@ def mspd_batched(R_e, t_e, R_g, t_g, K, pts, syms, *, dtype: torch.dtype = torch
 
     Other arguments and the result as :func:`mssd_batched`.
     """
-    R_e, t_e, R_g, t_g, pts, Rs, ts, subset, valid, device = _setup(
+    R_e, t_e, R_g, t_g, pts, Rs, ts, valid, device = _setup(
         R_e, t_e, R_g, t_g, pts, syms, dtype, device, "mspd_batched")
     K = _as(K, dtype, device).reshape(-1, 3, 3).expand(len(R_e), 3, 3)
     cam_e = pts @ (K @ R_e).transpose(1, 2) + (K @ t_e[..., None])[..., 0][:, None, :]
     uv_e = cam_e[..., :2] / cam_e[..., 2:3]  # (N, P, 2)
     KR = K @ R_g  # the GT-sym camera point of model point p is KR (R_s p + t_s) + K t_g
     Kt = (K @ t_g[..., None])[..., 0]
-    coarse = subset[:_COARSE]
-    uv_e_c = uv_e[:, coarse]
-    q_c = pts[coarse] @ Rs.transpose(1, 2) + ts[:, None, :]  # (S, Q, 3)
-    S, Q = q_c.shape[:2]
+    q = _symmetric_points(pts, Rs, ts)
+    q_c = q(torch.arange(len(Rs), device=device), _COARSE)  # (S, C, 3)
+    S, C = q_c.shape[:2]
+    uv_e_c = uv_e[:, :_COARSE]
 
     def bounds(lo, hi):
-        cam = q_c.reshape(1, S * Q, 3) @ KR[lo:hi].transpose(1, 2) + Kt[lo:hi, None, :]
-        uv = (cam[..., :2] / cam[..., 2:3]).reshape(hi - lo, S, Q, 2)
+        cam = q_c.reshape(1, S * C, 3) @ KR[lo:hi].transpose(1, 2) + Kt[lo:hi, None, :]
+        uv = (cam[..., :2] / cam[..., 2:3]).reshape(hi - lo, S, C, 2)
         return torch.linalg.vector_norm(uv_e_c[lo:hi, None] - uv, dim=3).amax(dim=2)
 
-    def pair_max(n, s, idx):
-        p, ue = (pts, uv_e[n]) if idx is None else (pts[idx], uv_e[n][:, idx])
-        q = p @ Rs[s].transpose(1, 2) + ts[s][:, None, :]
-        cam = q @ KR[n].transpose(1, 2) + Kt[n][:, None, :]
+    def pair_max(n, s, count):
+        cam = q(s, count) @ KR[n].transpose(1, 2) + Kt[n][:, None, :]
         uv = cam[..., :2] / cam[..., 2:3]
-        return torch.linalg.vector_norm(ue - uv, dim=2).amax(dim=1)
+        return torch.linalg.vector_norm(uv_e[n, :count] - uv, dim=2).amax(dim=1)
 
-    err = _min_over_symmetries(bounds, pair_max, subset, len(R_e), len(Rs), device,
-                               _chunk(6 * S * Q), _chunk(6 * len(pts)))
+    err = _min_over_symmetries(bounds, pair_max, len(R_e), len(Rs), len(pts), device,
+                               _chunk(6 * S * C), _chunk(6 * len(pts)))
     return _finish("mspd_batched", err, valid)
