@@ -17,7 +17,7 @@ same minimum, not an approximation.
 from __future__ import annotations
 
 import warnings
-from typing import Callable, Sequence
+from typing import Callable
 
 import numpy as np
 import torch

@@ -10,7 +10,6 @@ import warnings
 from typing import Any
 
 import numpy as np
-import torch
 
 from cir.geometry.symmetry import symmetries
 
