@@ -100,3 +100,34 @@ def test_settings_are_the_bop19_ones():
     assert s.vsd_delta == 15.0 and s.visib_gt_min == -1.0
     with pytest.raises(ValueError, match="metrics"):
         EvalSettings(metrics=("add",))
+
+
+def _greedy_reference(errors, valid, th):
+    """The rule read literally, one threshold at a time."""
+    matched = set()
+    for e in range(errors.shape[0]):
+        best_gt, best_err = -1, th
+        for g in range(errors.shape[1]):
+            if valid[g] and g not in matched and errors[e, g] < best_err:
+                best_gt, best_err = g, errors[e, g]
+        if best_gt >= 0:
+            matched.add(best_gt)
+    return len(matched)
+
+
+def test_vectorised_matching_equals_the_literal_rule():
+    from hypothesis import given, settings, strategies as st
+
+    values = st.sampled_from([0.05, 0.1, 0.15, 0.2, 0.3, np.inf])  # few values: many ties
+
+    @settings(max_examples=200, deadline=None)
+    @given(st.integers(0, 4), st.integers(1, 4), st.data())
+    def check(E, G, data):
+        errors = np.array(data.draw(st.lists(st.lists(values, min_size=G, max_size=G), min_size=E, max_size=E)),
+                          dtype=np.float64).reshape(E, G)
+        valid = np.array(data.draw(st.lists(st.booleans(), min_size=G, max_size=G)))
+        ths = np.array([0.1, 0.15, 0.25])
+        got = match_counts(errors[:, :, None], valid, ths)[0]
+        assert got.tolist() == [_greedy_reference(errors, valid, th) for th in ths]
+
+    check()

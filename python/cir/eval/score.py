@@ -73,6 +73,7 @@ class Scores:
         out["bop19_average_recall"] = self.average_recall
         out["bop19_average_time_per_image"] = self.average_time_per_image
         out["per_object_average_recall"] = {str(k): v for k, v in self.per_object().items()}
+        out["metrics"] = list(self.tables)  # bop19_average_recall is the mean over these
         out["targets_count"] = self.targets_count
         out["estimates_scored"] = self.estimates_scored
         out["recall_curves"] = {m: {"thresholds": list(t.thresholds), "recall": t.recall.tolist()}
