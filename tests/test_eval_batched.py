@@ -131,3 +131,16 @@ def test_farthest_point_subset_is_spread_and_deterministic():
     far = np.linalg.norm(pts - pts.mean(0), axis=1).argmax()
     assert idx[0] == far
     assert math.isclose(len(farthest_point_subset(pts[:5], 16)), 5)
+
+
+def test_pose_chunks_give_the_same_values(monkeypatch):
+    import cir.eval.batched as b
+
+    syms = symmetries(SYMMETRY_CASES["both"], max_sym_disc_step=0.1)
+    pts = _points(15, n=120)
+    R_e, t_e, R_g, t_g = _poses(10, 16, 0.3)
+    whole = (mssd_batched(R_e, t_e, R_g, t_g, pts, syms), mspd_batched(R_e, t_e, R_g, t_g, K, pts, syms))
+    monkeypatch.setattr(b, "_POSE_MEMORY", 3 * 120 * 3)  # three poses per chunk
+    chunked = (mssd_batched(R_e, t_e, R_g, t_g, pts, syms), mspd_batched(R_e, t_e, R_g, t_g, K, pts, syms))
+    for a, c in zip(whole, chunked):
+        torch.testing.assert_close(a, c, rtol=0, atol=0)

@@ -35,6 +35,8 @@ _COARSE = 8
 _LEVELS = (64, 256, 512)
 # Symmetric model points are precomputed, (S, P, 3), up to this many elements.
 _TABLE = 1 << 22
+# Elements of the per-pose point arrays (N, P, 3) held at once (~200 MB in float64).
+_POSE_MEMORY = 1 << 25
 
 
 def farthest_point_subset(pts: np.ndarray, count: int = 64) -> np.ndarray:
@@ -180,6 +182,15 @@ def _chunk(n_per_item: int) -> int:
     return max(1, _BUDGET // max(1, n_per_item))
 
 
+def _in_pose_chunks(run: Callable, n_points: int, *per_pose: torch.Tensor) -> torch.Tensor:
+    """``run`` on slices of the poses, so per-pose point arrays ``(N, P, 3)`` stay within ``_POSE_MEMORY``."""
+    n = len(per_pose[0])
+    step = max(1, _POSE_MEMORY // (3 * max(1, n_points)))
+    if n <= step:
+        return run(*per_pose)
+    return torch.cat([run(*(a[i:i + step] for a in per_pose)) for i in range(0, n, step)])
+
+
 def _symmetric_points(pts: torch.Tensor, Rs: torch.Tensor, ts: torch.Tensor):
     """``q(s_idx, count)``: model points under symmetries s_idx, ``(k, count, 3)``; tabulated when small."""
     if len(Rs) * len(pts) * 3 <= _TABLE:
@@ -207,19 +218,23 @@ def mssd_batched(R_e, t_e, R_g, t_g, pts, syms, *, dtype: torch.dtype = torch.fl
         R_e, t_e, R_g, t_g, pts, syms, dtype, device, "mssd_batched")
     # Distances are invariant under R_g, so compare in the GT-sym model frame:
     # |R_e p + t_e - (R_g (R_s p + t_s) + t_g)| = |R_g^T (R_e p + t_e - t_g) - (R_s p + t_s)|.
-    u = (pts @ R_e.transpose(1, 2) + (t_e - t_g)[:, None, :]) @ R_g  # (N, P, 3)
     q = _symmetric_points(pts, Rs, ts)
     q_c = q(torch.arange(len(Rs), device=device), _COARSE)  # (S, C, 3)
-    u_c = u[:, :_COARSE]
 
-    def bounds(lo, hi):
-        return torch.linalg.vector_norm(u_c[lo:hi, None] - q_c[None], dim=3).amax(dim=2)
+    def run(R_e, t_e, R_g, t_g):
+        u = (pts @ R_e.transpose(1, 2) + (t_e - t_g)[:, None, :]) @ R_g  # (N, P, 3)
+        u_c = u[:, :_COARSE]
 
-    def pair_max(n, s, count):
-        return torch.linalg.vector_norm(u[n, :count] - q(s, count), dim=2).amax(dim=1)
+        def bounds(lo, hi):
+            return torch.linalg.vector_norm(u_c[lo:hi, None] - q_c[None], dim=3).amax(dim=2)
 
-    err = _min_over_symmetries(bounds, pair_max, len(R_e), len(Rs), len(pts), device,
-                               _chunk(3 * len(Rs) * _COARSE), _chunk(3 * len(pts)))
+        def pair_max(n, s, count):
+            return torch.linalg.vector_norm(u[n, :count] - q(s, count), dim=2).amax(dim=1)
+
+        return _min_over_symmetries(bounds, pair_max, len(R_e), len(Rs), len(pts), device,
+                                    _chunk(3 * len(Rs) * _COARSE), _chunk(3 * len(pts)))
+
+    err = _in_pose_chunks(run, len(pts), R_e, t_e, R_g, t_g)
     return _finish("mssd_batched", err, valid)
 
 
@@ -231,26 +246,33 @@ def mspd_batched(R_e, t_e, R_g, t_g, K, pts, syms, *, dtype: torch.dtype = torch
     """
     R_e, t_e, R_g, t_g, pts, Rs, ts, valid, device = _setup(
         R_e, t_e, R_g, t_g, pts, syms, dtype, device, "mspd_batched")
-    K = _as(K, dtype, device).reshape(-1, 3, 3).expand(len(R_e), 3, 3)
-    cam_e = pts @ (K @ R_e).transpose(1, 2) + (K @ t_e[..., None])[..., 0][:, None, :]
-    uv_e = cam_e[..., :2] / cam_e[..., 2:3]  # (N, P, 2)
-    KR = K @ R_g  # the GT-sym camera point of model point p is KR (R_s p + t_s) + K t_g
-    Kt = (K @ t_g[..., None])[..., 0]
+    K = _as(K, dtype, device).reshape(-1, 3, 3)
+    if len(K) not in (1, len(R_e)):
+        raise ValueError(f"mspd_batched: {len(K)} cameras for {len(R_e)} poses (give one, or one per pose)")
+    K = K.expand(len(R_e), 3, 3)
     q = _symmetric_points(pts, Rs, ts)
     q_c = q(torch.arange(len(Rs), device=device), _COARSE)  # (S, C, 3)
     S, C = q_c.shape[:2]
-    uv_e_c = uv_e[:, :_COARSE]
 
-    def bounds(lo, hi):
-        cam = q_c.reshape(1, S * C, 3) @ KR[lo:hi].transpose(1, 2) + Kt[lo:hi, None, :]
-        uv = (cam[..., :2] / cam[..., 2:3]).reshape(hi - lo, S, C, 2)
-        return torch.linalg.vector_norm(uv_e_c[lo:hi, None] - uv, dim=3).amax(dim=2)
+    def run(R_e, t_e, R_g, t_g, K):
+        cam_e = pts @ (K @ R_e).transpose(1, 2) + (K @ t_e[..., None])[..., 0][:, None, :]
+        uv_e = cam_e[..., :2] / cam_e[..., 2:3]  # (N, P, 2)
+        KR = K @ R_g  # the GT-sym camera point of model point p is KR (R_s p + t_s) + K t_g
+        Kt = (K @ t_g[..., None])[..., 0]
+        uv_e_c = uv_e[:, :_COARSE]
 
-    def pair_max(n, s, count):
-        cam = q(s, count) @ KR[n].transpose(1, 2) + Kt[n][:, None, :]
-        uv = cam[..., :2] / cam[..., 2:3]
-        return torch.linalg.vector_norm(uv_e[n, :count] - uv, dim=2).amax(dim=1)
+        def bounds(lo, hi):
+            cam = q_c.reshape(1, S * C, 3) @ KR[lo:hi].transpose(1, 2) + Kt[lo:hi, None, :]
+            uv = (cam[..., :2] / cam[..., 2:3]).reshape(hi - lo, S, C, 2)
+            return torch.linalg.vector_norm(uv_e_c[lo:hi, None] - uv, dim=3).amax(dim=2)
 
-    err = _min_over_symmetries(bounds, pair_max, len(R_e), len(Rs), len(pts), device,
-                               _chunk(6 * S * C), _chunk(6 * len(pts)))
+        def pair_max(n, s, count):
+            cam = q(s, count) @ KR[n].transpose(1, 2) + Kt[n][:, None, :]
+            uv = cam[..., :2] / cam[..., 2:3]
+            return torch.linalg.vector_norm(uv_e[n, :count] - uv, dim=2).amax(dim=1)
+
+        return _min_over_symmetries(bounds, pair_max, len(R_e), len(Rs), len(pts), device,
+                                    _chunk(6 * S * C), _chunk(6 * len(pts)))
+
+    err = _in_pose_chunks(run, len(pts), R_e, t_e, R_g, t_g, K)
     return _finish("mspd_batched", err, valid)
