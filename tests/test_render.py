@@ -223,3 +223,13 @@ def test_user_platform_is_kept_or_clear_error():
             _platform_in_fresh_process(env)
         message = str(info.value)
         assert "RuntimeError" in message and "PYOPENGL_PLATFORM=egl" in message and "PYOPENGL_PLATFORM=osmesa" in message
+
+
+def test_pickles_without_gl_state(renderer):
+    import pickle
+
+    T = pose(np.eye(3), [0, 0, 0.4])
+    before = renderer.render(7, T, K, rgb=False).depth
+    clone = pickle.loads(pickle.dumps(renderer))  # what a spawn-started worker receives
+    assert clone.keys == renderer.keys
+    np.testing.assert_array_equal(clone.render(7, T, K, rgb=False).depth, before)
