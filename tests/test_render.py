@@ -168,6 +168,8 @@ def test_bad_input(renderer):
         Renderer({1: trimesh.Trimesh(vertices=np.zeros((3, 3)), faces=np.zeros((0, 3), int))})
     with pytest.raises(ValueError, match="obj_ids"):
         renderer.render_scene([7], np.stack([np.eye(4)] * 2), K)
+    with pytest.raises(TypeError, match="mapping"):
+        Renderer([trimesh.creation.box()])
 
 
 class _RenderDataset:

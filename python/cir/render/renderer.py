@@ -179,7 +179,9 @@ class Renderer:
         if isinstance(objects, Mapping):
             items = list(objects.items())
         else:
-            items = [(getattr(o, "obj_id"), o) for o in objects]
+            if not all(hasattr(o, "obj_id") for o in objects):
+                raise TypeError("objects: pass a mapping {key: ObjectModel or trimesh.Trimesh} or a sequence of ObjectModel")
+            items = [(o.obj_id, o) for o in objects]
         self._meshes: dict[Hashable, trimesh.Trimesh] = {}
         for key, obj in items:
             self._meshes[key] = _as_trimesh(obj, key)
