@@ -21,6 +21,7 @@
 #include "buffer.h"
 #include "parallel.h"
 #include "se3.h"
+#include "simd.h"
 
 namespace cir {
 
@@ -148,16 +149,35 @@ inline Vec6 join(const Vec3& a, const Vec3& b) {
   return j;
 }
 
+// Normal equations of a chunk of pixels. Residual rows are buffered by
+// column and folded into H and g a block at a time by a vectorised kernel.
 struct Accumulator {
-  Mat6 H = Mat6::Zero();
+  static constexpr int kBlock = 128;
+  Mat6 H = Mat6::Zero();  // upper triangle; mirrored after the reduction
   Vec6 g = Vec6::Zero();
-  void add(const Vec6& J, double w, double r) {
-    // upper triangle only; mirrored after the reduction
+  double J[6 * kBlock], Jw[6 * kBlock], rw[kBlock];
+  int n = 0;
+  void add(const Vec6& row, double w, double r) {
     for (int i = 0; i < 6; ++i) {
-      const double wi = w * J[i];
-      for (int j = i; j < 6; ++j) H(i, j) += wi * J[j];
-      g[i] += wi * r;
+      J[i * kBlock + n] = row[i];
+      Jw[i * kBlock + n] = w * row[i];
     }
+    rw[n] = w * r;
+    if (++n == kBlock) flush();
+  }
+  void flush() {
+    if (n == 0) return;
+    double Hr[36], gr[6];
+    for (int i = 0; i < 6; ++i) {
+      gr[i] = g[i];
+      for (int j = 0; j < 6; ++j) Hr[6 * i + j] = H(i, j);
+    }
+    accumulate_normal_equations(J, Jw, rw, n, kBlock, Hr, gr);
+    for (int i = 0; i < 6; ++i) {
+      g[i] = gr[i];
+      for (int j = 0; j < 6; ++j) H(i, j) = Hr[6 * i + j];
+    }
+    n = 0;
   }
 };
 
@@ -262,6 +282,7 @@ void assemble(const Problem<T>& p, const BdpnpOptions& o, const ItemSpace& items
       }
     }
   }
+  acc.flush();
 }
 
 // Damped system H + lm diag(H) + ep I.
@@ -303,7 +324,9 @@ void bdpnp_forward(py::list inputs, py::array G_a, py::array states_a, py::array
     parallel_for(B * items.chunks_per_b, 1, o.threads, [&](int64_t begin, int64_t end, int) {
       for (int64_t c = begin; c < end; ++c) {
         const int64_t b = c / items.chunks_per_b, j = c % items.chunks_per_b;
-        acc[c] = Accumulator();
+        acc[c].H.setZero();
+        acc[c].g.setZero();
+        acc[c].n = 0;
         assemble(p, o, items, b, j * kChunk, std::min(items.per_b, (j + 1) * kChunk), vt[b], acc[c]);
       }
     });
@@ -344,10 +367,17 @@ void bdpnp_forward(py::list inputs, py::array G_a, py::array states_a, py::array
 
 namespace {
 
-// Adjoint coefficients of one step: dL/dH = M (Ms = M + M^T) and dL/dg = y.
+// Adjoint of one step, dL/dg = y and dL/dH = M. With delta = Hd^-1 g and
+// Hd = H + lm diag(H) + ep I, M = -y delta^T - lm diag(y o delta): rank one
+// plus diagonal, which the per-pixel products below exploit.
 struct StepAdjoint {
-  Mat6 M, Ms;
-  Vec6 y;
+  Vec6 y, delta, dl;  // dl = lm * (y o delta)
+  double quad(const Vec6& J) const {  // J^T M J
+    return -y.dot(J) * delta.dot(J) - (dl.array() * J.array() * J.array()).sum();
+  }
+  Vec6 sym(const Vec6& J) const {  // (M + M^T) J
+    return -y * delta.dot(J) - delta * y.dot(J) - 2 * dl.cwiseProduct(J);
+  }
 };
 
 // Gradients w.r.t. one view's transform A = (R, t), accumulated over pixels.
@@ -371,8 +401,6 @@ void replay(const Problem<T>& p, const BdpnpOptions& o, const ItemSpace& items, 
             int64_t end, const ViewTransforms& vt, const StepAdjoint& adj, Grads<T>& g, BackwardAcc& acc) {
   const Camera cam = camera(p, b);
   const int64_t HW = p.HW(), N = p.N;
-  const Mat6& M = adj.M;
-  const Mat6& Ms = adj.Ms;
   const Vec6& y = adj.y;
   for (int64_t it = begin; it < end; ++it) {
     if (it < items.n_r2i) {
@@ -389,11 +417,11 @@ void replay(const Problem<T>& p, const BdpnpOptions& o, const ItemSpace& items, 
       for (int c = 0; c < 3; ++c) {
         const Vec6 J = join(pr.a[c], Y.cross(pr.a[c]));
         const double wc = double(w[c]), r = double(tg[c]) - pr.pi[c], yJ = y.dot(J);
-        g.w_r2i.data[3 * idx + c] += static_cast<T>(J.dot(M * J) + yJ * r);
+        g.w_r2i.data[3 * idx + c] += static_cast<T>(adj.quad(J) + yJ * r);
         const double gr = wc * yJ;
         g.tgt_r2i.data[3 * idx + c] += static_cast<T>(gr);
         gY -= gr * pr.a[c];  // r = tgt - pi(Y)
-        const Vec6 gJ = wc * (Ms * J + y * r);
+        const Vec6 gJ = wc * (adj.sym(J) + y * r);
         const Vec3 galpha = gJ.head<3>(), gbeta = gJ.tail<3>();
         ga[c] = galpha + gbeta.cross(Y);
         gY += pr.a[c].cross(gbeta);
@@ -429,8 +457,8 @@ void replay(const Problem<T>& p, const BdpnpOptions& o, const ItemSpace& items, 
         }
         const double D = Hdd * (1 + o.lm) + o.ep;
         if (D > 0) {
-          const double eMe = e.dot(M * e), ye = y.dot(e);
-          ge = -(Ms * e + y * gd) / D;
+          const double eMe = adj.quad(e), ye = y.dot(e);
+          ge = -(adj.sym(e) + y * gd) / D;
           ggd = -ye / D;
           gHdd = (eMe + ye * gd) / (D * D) * (1 + o.lm);
         }
@@ -449,12 +477,12 @@ void replay(const Problem<T>& p, const BdpnpOptions& o, const ItemSpace& items, 
           const I2RTerm t = i2r_term(pr.a[c], RA, X, d);
           const double wc = double(w[c]), r = double(tg[c]) - pr.pi[c];
           const double yJ = y.dot(t.J), geJ = ge.dot(t.J);
-          g.w_i2r.data[3 * idx + c] += static_cast<T>(t.J.dot(M * t.J) + yJ * r + geJ * t.Jd + ggd * t.Jd * r +
+          g.w_i2r.data[3 * idx + c] += static_cast<T>(adj.quad(t.J) + yJ * r + geJ * t.Jd + ggd * t.Jd * r +
                                                       gHdd * t.Jd * t.Jd);
           const double gr = wc * (yJ + ggd * t.Jd);
           g.tgt_i2r.data[3 * idx + c] += static_cast<T>(gr);
           gY -= gr * pr.a[c];
-          const Vec6 gJ = wc * (Ms * t.J + y * r + ge * t.Jd);
+          const Vec6 gJ = wc * (adj.sym(t.J) + y * r + ge * t.Jd);
           const double gJd = wc * (geJ + ggd * r + 2 * gHdd * t.Jd);
           const Vec3 gb = gJ.head<3>() + gJ.tail<3>().cross(X) + (gJd / d) * X;
           ga[c] = -(RA * gb);
@@ -544,9 +572,8 @@ void bdpnp_backward(py::list inputs, py::array states_a, py::array systems_a, py
       for (int i = 0; i < 36; ++i) Hd(i / 6, i % 6) = double(systems.data[36 * s + i]);
       StepAdjoint& a = adj[b];
       a.y = Eigen::LLT<Mat6>(Hd).solve(gdelta);
-      a.M = -a.y * delta.transpose();
-      for (int i = 0; i < 6; ++i) a.M(i, i) *= (1 + o.lm);  // H enters as H + lm diag(H)
-      a.Ms = a.M + a.M.transpose();
+      a.delta = delta;
+      a.dl = o.lm * a.y.cwiseProduct(delta);
       vt[b] = transforms(p, b, Gk);
     }
     parallel_for(B * items.chunks_per_b, 1, o.threads, [&](int64_t begin, int64_t end, int) {

@@ -10,6 +10,7 @@
 #include "bilinear.h"
 #include "buffer.h"
 #include "parallel.h"
+#include "simd.h"
 
 namespace cir {
 
@@ -23,41 +24,6 @@ void check_radius(int radius) {
     throw std::invalid_argument("radius must be in [0, " + std::to_string(kMaxRadius) + "], got " +
                                 std::to_string(radius));
 }
-
-// Dot products and their adjoint over channels, for the cells of one patch.
-// Plain loops so the compiler vectorises them; on x86-64 GCC also emits an
-// AVX2/FMA clone picked at load time, keeping the binary portable.
-#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__)
-#define CIR_CLONES __attribute__((target_clones("arch=x86-64-v3", "default")))
-#else
-#define CIR_CLONES
-#endif
-
-#define CIR_PATCH_KERNELS(T)                                                                                \
-  CIR_CLONES void patch_dots(const T* a, const T* level, const int64_t* offsets, int count, int64_t C,      \
-                             double scale, double* out) {                                                   \
-    for (int k = 0; k < count; ++k) {                                                                       \
-      const T* m = level + offsets[k];                                                                      \
-      T acc = 0;                                                                                            \
-      _Pragma("omp simd reduction(+ : acc)") for (int64_t c = 0; c < C; ++c) acc += a[c] * m[c];           \
-      out[k] = scale * double(acc);                                                                         \
-    }                                                                                                       \
-  }                                                                                                         \
-  CIR_CLONES void patch_dots_adjoint(const T* a, T* ga, const T* level, T* glevel, const int64_t* offsets,  \
-                                     const T* gv, int count, int64_t C) {                                   \
-    for (int k = 0; k < count; ++k) {                                                                       \
-      const T* m = level + offsets[k];                                                                      \
-      T* gm = glevel + offsets[k];                                                                          \
-      const T g = gv[k];                                                                                    \
-      _Pragma("omp simd") for (int64_t c = 0; c < C; ++c) {                                                 \
-        ga[c] += g * m[c];                                                                                  \
-        gm[c] += g * a[c];                                                                                  \
-      }                                                                                                     \
-    }                                                                                                       \
-  }
-CIR_PATCH_KERNELS(float)
-CIR_PATCH_KERNELS(double)
-#undef CIR_PATCH_KERNELS
 
 // Combines a (K+1)x(K+1) patch (row-major, rows = y) into K*K taps, x outer.
 template <typename T>

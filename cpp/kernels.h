@@ -8,8 +8,9 @@
 namespace cir {
 namespace py = pybind11;
 
+// Returns the number of non-finite coordinates (their samples read 0).
 template <typename T>
-void bilinear_forward(py::array image, py::array coords, py::array out, int threads);
+int64_t bilinear_forward(py::array image, py::array coords, py::array out, int threads);
 template <typename T>
 void bilinear_backward(py::array image, py::array coords, py::array grad_out, py::array grad_image,
                        py::array grad_coords, bool need_image, bool need_coords, int threads);

@@ -48,8 +48,8 @@ PYBIND11_MODULE(_native, m) {
   });
 
   m.def("bilinear_forward", [](py::array image, py::array coords, py::array out, int threads) {
-    by_dtype(image, "image", [&] { bilinear_forward<float>(image, coords, out, threads); },
-             [&] { bilinear_forward<double>(image, coords, out, threads); });
+    return by_dtype(image, "image", [&] { return bilinear_forward<float>(image, coords, out, threads); },
+                    [&] { return bilinear_forward<double>(image, coords, out, threads); });
   });
   m.def("bilinear_backward", [](py::array image, py::array coords, py::array gout, py::array gimg, py::array gcrd,
                                 bool need_image, bool need_coords, int threads) {

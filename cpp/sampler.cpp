@@ -1,17 +1,49 @@
 // Bilinear sampling of (B, C, H, W) maps at (B, H', W', 2) pixel coordinates,
 // forward and backward (gradients to the map and to the coordinates).
+//
+// Work goes row by row of the output grid: the corner indices and weights of
+// a row are computed once, then every channel is a gather-and-blend over the
+// row (vectorised, see simd.h). Corners outside the map get weight 0 and a
+// clamped, valid index. Non-finite coordinates are counted and reported so
+// the Python layer can raise instead of returning garbage.
+#include <algorithm>
+#include <cmath>
+#include <vector>
+
 #include "kernels.h"
 
-#include <algorithm>
-
-#include "bilinear.h"
 #include "buffer.h"
 #include "parallel.h"
+#include "simd.h"
 
 namespace cir {
 
+namespace {
+
 template <typename T>
-void bilinear_forward(py::array image_a, py::array coords_a, py::array out_a, int threads) {
+struct RowTaps {
+  std::vector<int32_t> idx;  // 4 x n corner indices, clamped into the map
+  std::vector<T> w;          // 4 x n corner weights (0 outside the map)
+  std::vector<T> inside;     // 4 x n: 1 where the corner lies in the map
+  std::vector<T> fx, fy;     // fractional offsets, for the coordinate gradient
+  int64_t nonfinite = 0;
+  explicit RowTaps(int64_t n) : idx(4 * n), w(4 * n), inside(4 * n), fx(n), fy(n) {}
+  void compute(const T* coords, int64_t n, int64_t W, int64_t H) {
+    nonfinite += bilinear_taps(coords, n, int32_t(W), int32_t(H), idx.data(), w.data(), inside.data(), fx.data(),
+                               fy.data());
+  }
+};
+
+void check_map_size(int64_t H, int64_t W) {
+  if (H < 1 || W < 1) throw std::invalid_argument("image: empty spatial size");
+  if (H * W >= (int64_t(1) << 31) || W > (1 << 30) || H > (1 << 30))
+    throw std::invalid_argument("image: maps of 2^31 pixels or more are not supported");
+}
+
+}  // namespace
+
+template <typename T>
+int64_t bilinear_forward(py::array image_a, py::array coords_a, py::array out_a, int threads) {
   auto image = view<T>(image_a, "image", 4);
   auto coords = view<T>(coords_a, "coords", 4);
   auto out = view<T>(out_a, "out", 4, true);
@@ -19,40 +51,24 @@ void bilinear_forward(py::array image_a, py::array coords_a, py::array out_a, in
   const int64_t Ho = coords.dim(1), Wo = coords.dim(2);
   expect_shape(coords, "coords", {B, Ho, Wo, 2});
   expect_shape(out, "out", {B, C, Ho, Wo});
+  check_map_size(H, W);
   const int64_t Q = Ho * Wo;
+  std::vector<int64_t> nonfinite(std::max(1, threads), 0);
   py::gil_scoped_release release;
-  // rows of the output grid, so the (b, q) indices need no division per sample
-  parallel_for(B * Ho, 8, threads, [&](int64_t begin, int64_t end, int) {
+  parallel_for(B * Ho, 4, threads, [&](int64_t begin, int64_t end, int thread) {
+    RowTaps<T> taps(Wo);
     for (int64_t row = begin; row < end; ++row) {
-      const int64_t b = row / Ho;
-      const T* img = image.data + b * C * H * W;
-      for (int64_t q = (row % Ho) * Wo, qe = q + Wo; q < qe; ++q) {
-        const T* c = coords.data + 2 * (b * Q + q);
-        const Bilinear s = Bilinear::at(c[0], c[1], W, H);
-        T* o = out.data + b * C * Q + q;
-        if (s.far_outside) {
-          for (int64_t ch = 0; ch < C; ++ch) o[ch * Q] = T(0);
-          continue;
-        }
-        const bool in_x0 = s.x0 >= 0 && s.x0 < W, in_x1 = s.x0 + 1 >= 0 && s.x0 + 1 < W;
-        const bool in_y0 = s.y0 >= 0 && s.y0 < H, in_y1 = s.y0 + 1 >= 0 && s.y0 + 1 < H;
-        const double w00 = (in_y0 && in_x0) ? (1 - s.fx) * (1 - s.fy) : 0.0;
-        const double w01 = (in_y0 && in_x1) ? s.fx * (1 - s.fy) : 0.0;
-        const double w10 = (in_y1 && in_x0) ? (1 - s.fx) * s.fy : 0.0;
-        const double w11 = (in_y1 && in_x1) ? s.fx * s.fy : 0.0;
-        // clamp the corner indices so masked corners read a valid (ignored) address
-        const int64_t x0 = std::min<int64_t>(std::max<int64_t>(s.x0, 0), W - 1);
-        const int64_t x1 = std::min<int64_t>(std::max<int64_t>(s.x0 + 1, 0), W - 1);
-        const int64_t y0 = std::min<int64_t>(std::max<int64_t>(s.y0, 0), H - 1);
-        const int64_t y1 = std::min<int64_t>(std::max<int64_t>(s.y0 + 1, 0), H - 1);
-        for (int64_t ch = 0; ch < C; ++ch) {
-          const T* m = img + ch * H * W;
-          o[ch * Q] = static_cast<T>(w00 * m[y0 * W + x0] + w01 * m[y0 * W + x1] + w10 * m[y1 * W + x0] +
-                                     w11 * m[y1 * W + x1]);
-        }
-      }
+      const int64_t b = row / Ho, q0 = (row % Ho) * Wo;
+      taps.compute(coords.data + 2 * (b * Q + q0), Wo, W, H);
+      for (int64_t ch = 0; ch < C; ++ch)
+        blend_row(image.data + (b * C + ch) * H * W, taps.idx.data(), taps.w.data(), Wo,
+                  out.data + (b * C + ch) * Q + q0);
     }
+    nonfinite[thread] += taps.nonfinite;
   });
+  int64_t total = 0;
+  for (auto n : nonfinite) total += n;
+  return total;
 }
 
 // grad_image must be zero-filled by the caller. Parallel over the batch: one
@@ -71,50 +87,45 @@ void bilinear_backward(py::array image_a, py::array coords_a, py::array grad_out
   expect_shape(gout, "grad_out", {B, C, Ho, Wo});
   if (need_image) expect_shape(gimg, "grad_image", {B, C, H, W});
   if (need_coords) expect_shape(gcrd, "grad_coords", {B, Ho, Wo, 2});
+  check_map_size(H, W);
   const int64_t Q = Ho * Wo;
   py::gil_scoped_release release;
   parallel_for(B, 1, threads, [&](int64_t begin, int64_t end, int) {
-    for (int64_t b = begin; b < end; ++b) {
-      const T* img = image.data + b * C * H * W;
-      T* gi = need_image ? gimg.data + b * C * H * W : nullptr;
-      for (int64_t q = 0; q < Q; ++q) {
-        const T* c = coords.data + 2 * (b * Q + q);
-        const Bilinear s = Bilinear::at(c[0], c[1], W, H);
-        double gx = 0, gy = 0;
-        if (!s.far_outside) {
-          const bool in_x0 = s.x0 >= 0 && s.x0 < W, in_x1 = s.x0 + 1 >= 0 && s.x0 + 1 < W;
-          const bool in_y0 = s.y0 >= 0 && s.y0 < H, in_y1 = s.y0 + 1 >= 0 && s.y0 + 1 < H;
-          const bool k00 = in_y0 && in_x0, k01 = in_y0 && in_x1, k10 = in_y1 && in_x0, k11 = in_y1 && in_x1;
-          const double w00 = (1 - s.fx) * (1 - s.fy), w01 = s.fx * (1 - s.fy);
-          const double w10 = (1 - s.fx) * s.fy, w11 = s.fx * s.fy;
-          const int64_t i00 = s.y0 * W + s.x0;
-          for (int64_t ch = 0; ch < C; ++ch) {
-            const double g = gout.data[(b * C + ch) * Q + q];
-            const T* m = img + ch * H * W;
-            const double v00 = k00 ? m[i00] : 0.0, v01 = k01 ? m[i00 + 1] : 0.0;
-            const double v10 = k10 ? m[i00 + W] : 0.0, v11 = k11 ? m[i00 + W + 1] : 0.0;
-            gx += g * ((v01 - v00) * (1 - s.fy) + (v11 - v10) * s.fy);
-            gy += g * ((v10 - v00) * (1 - s.fx) + (v11 - v01) * s.fx);
-            if (gi) {
-              T* gm = gi + ch * H * W;
-              if (k00) gm[i00] += static_cast<T>(g * w00);
-              if (k01) gm[i00 + 1] += static_cast<T>(g * w01);
-              if (k10) gm[i00 + W] += static_cast<T>(g * w10);
-              if (k11) gm[i00 + W + 1] += static_cast<T>(g * w11);
+    RowTaps<T> taps(Wo);
+    std::vector<T> gx(Wo), gy(Wo);
+    for (int64_t b = begin; b < end; ++b)
+      for (int64_t r = 0; r < Ho; ++r) {
+        const int64_t q0 = r * Wo;
+        taps.compute(coords.data + 2 * (b * Q + q0), Wo, W, H);
+        std::fill(gx.begin(), gx.end(), T(0));
+        std::fill(gy.begin(), gy.end(), T(0));
+        for (int64_t ch = 0; ch < C; ++ch) {
+          const T* m = image.data + (b * C + ch) * H * W;
+          const T* g = gout.data + (b * C + ch) * Q + q0;
+          if (need_coords) blend_row_coord_grad(m, taps.idx.data(), taps.inside.data(), taps.fx.data(), taps.fy.data(),
+                                                g, Wo, gx.data(), gy.data());
+          if (need_image) {
+            T* gm = gimg.data + (b * C + ch) * H * W;
+            for (int k = 0; k < 4; ++k) {
+              const int32_t* idx = taps.idx.data() + k * Wo;
+              const T* w = taps.w.data() + k * Wo;
+              for (int64_t q = 0; q < Wo; ++q) gm[idx[q]] += w[q] * g[q];
             }
           }
         }
         if (need_coords) {
-          gcrd.data[2 * (b * Q + q)] = static_cast<T>(gx);
-          gcrd.data[2 * (b * Q + q) + 1] = static_cast<T>(gy);
+          T* gc = gcrd.data + 2 * (b * Q + q0);
+          for (int64_t q = 0; q < Wo; ++q) {
+            gc[2 * q] = gx[q];
+            gc[2 * q + 1] = gy[q];
+          }
         }
       }
-    }
   });
 }
 
-template void bilinear_forward<float>(py::array, py::array, py::array, int);
-template void bilinear_forward<double>(py::array, py::array, py::array, int);
+template int64_t bilinear_forward<float>(py::array, py::array, py::array, int);
+template int64_t bilinear_forward<double>(py::array, py::array, py::array, int);
 template void bilinear_backward<float>(py::array, py::array, py::array, py::array, py::array, bool, bool, int);
 template void bilinear_backward<double>(py::array, py::array, py::array, py::array, py::array, bool, bool, int);
 

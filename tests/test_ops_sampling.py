@@ -79,3 +79,30 @@ def test_only_requested_gradients():
     image.requires_grad_(True)
     bilinear_sample(image, coords, backend="native").sum().backward()
     assert image.grad is not None and coords.grad is None
+
+
+@requires_native
+@pytest.mark.parametrize("shape", [(3, 2, 7, 9, 5, 13), (1, 1, 60, 80, 3, 7), (2, 1, 5, 5, 1, 3)])
+def test_native_float32_vector_path_with_remainders(shape):
+    # widths not a multiple of 8 exercise the AVX2 block and its scalar remainder
+    image, coords = random_inputs(*shape, dtype=torch.float32, margin=5.0, seed=4)
+    coords[0, 0, :2] = torch.tensor([[1e30, 2.0], [-1e30, -7.5]])  # far outside: zeros, no overflow
+    image.requires_grad_(True)
+    coords.requires_grad_(True)
+    outs = {}
+    for backend in ("native", "torch"):
+        out = bilinear_sample(image, coords, backend=backend)
+        g_img, g_crd = torch.autograd.grad((out * out).sum(), (image, coords))
+        outs[backend] = (out, g_img, g_crd)
+    for a, b in zip(outs["native"], outs["torch"]):
+        assert torch.allclose(a, b, atol=1e-4, rtol=1e-4)
+
+
+@requires_native
+@pytest.mark.parametrize("dtype", [torch.float32, f64])
+def test_native_counts_non_finite_coords(dtype):
+    image, coords = random_inputs(1, 1, 6, 6, 3, 11, dtype=dtype)
+    coords[0, 1, 9, 0] = float("nan")
+    coords[0, 2, 3, 1] = float("inf")
+    with pytest.raises(ValueError, match="2 NaN or infinite"):
+        bilinear_sample(image, coords, backend="native")

@@ -20,22 +20,29 @@ COMMANDS: dict[str, tuple[str, str]] = {
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cir", description="Coupled Iterative Refinement for 6D object pose.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name, (module, help_text) in COMMANDS.items():
-        p = sub.add_parser(name, help=help_text)
-        p.set_defaults(_module=module)
+    for name, (_, help_text) in COMMANDS.items():
+        # no -h here: the command's own parser answers --help with its options
+        sub.add_parser(name, help=help_text, add_help=False)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
-    # Two passes: find the command first, then let its module add its own options.
-    known, _ = parser.parse_known_args(argv)
-    if known.command is None:
+    if not argv or argv[0] in ("-h", "--help"):
         parser.print_help()
-        return 2
-    module = importlib.import_module(known._module)
-    full = argparse.ArgumentParser(prog=f"cir {known.command}", description=COMMANDS[known.command][1])
+        return 0 if argv else 2
+    if argv[0] == "--version":
+        from . import __version__
+
+        print(f"cir {__version__}")
+        return 0
+    if argv[0] not in COMMANDS:
+        parser.error(f"unknown command {argv[0]!r}; choose from {', '.join(COMMANDS)}")
+    # the command's module adds its own options, imported only now
+    name = argv[0]
+    module = importlib.import_module(COMMANDS[name][0])
+    full = argparse.ArgumentParser(prog=f"cir {name}", description=COMMANDS[name][1])
     module.configure_parser(full)
     args = full.parse_args(argv[1:])
     return int(module.run(args) or 0)

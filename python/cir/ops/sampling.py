@@ -25,7 +25,9 @@ class _BilinearNative(torch.autograd.Function):
         image, coords = image.contiguous(), coords.contiguous()
         B, C = image.shape[:2]
         out = image.new_empty(B, C, coords.shape[1], coords.shape[2])
-        native_module().bilinear_forward(as_numpy(image), as_numpy(coords), out.numpy(), num_threads())
+        bad = native_module().bilinear_forward(as_numpy(image), as_numpy(coords), out.numpy(), num_threads())
+        if bad:
+            raise ValueError(f"bilinear_sample: coords contains {bad} NaN or infinite values")
         ctx.save_for_backward(image, coords)
         return out
 
@@ -55,8 +57,7 @@ def bilinear_sample(image: torch.Tensor, coords: torch.Tensor, backend: str = "a
     check_same(op, {"image": image, "coords": coords})
     if image.shape[2] < 2 or image.shape[3] < 2:
         raise ValueError(f"{op}: image must be at least 2x2 pixels, got {tuple(image.shape[2:])}")
-    use_native = resolve_backend(backend, op, (image, coords)) == "native"
+    if resolve_backend(backend, op, (image, coords)) == "native":
+        return _BilinearNative.apply(image, coords)  # checks finiteness inside the kernel, for free
     check_finite(op, "coords", coords)
-    if use_native:
-        return _BilinearNative.apply(image, coords)
     return grid_sample_pixels(image, coords)
