@@ -47,7 +47,13 @@ def textured_mesh(faces: int = 10000) -> trimesh.Trimesh:
 def time_renders(repeats: int) -> list[dict]:
     mesh = textured_mesh()
     assert len(mesh.faces) == 10000
-    r = Renderer({1: mesh}, 320, 240)
+    rows = []
+    for unlit in (False, True):
+        rows += _time_renders(Renderer({1: mesh}, 320, 240, unlit=unlit), repeats, "unlit " if unlit else "")
+    return rows
+
+
+def _time_renders(r: Renderer, repeats: int, label: str) -> list[dict]:
     K = np.array([[400.0, 0, 159.5], [0, 400.0, 119.5], [0, 0, 1]])
     rng = np.random.default_rng(0)
     rows = []
@@ -56,7 +62,7 @@ def time_renders(repeats: int) -> list[dict]:
         for i in range(views):
             poses[i, :3, :3] = random_rotation(rng)
             poses[i, :3, 3] = [rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02), rng.uniform(0.2, 0.4)]
-        for rgb in (True, False):
+        for rgb in ((True, False) if not label else (True,)):
             out = r.render(1, poses, K, rgb=rgb)  # warm-up: uploads buffers, compiles shaders
             assert out.mask.any(axis=(1, 2)).all()
             times = []
@@ -64,8 +70,8 @@ def time_renders(repeats: int) -> list[dict]:
                 t = time.perf_counter()
                 r.render(1, poses, K, rgb=rgb)
                 times.append(time.perf_counter() - t)
-            rows.append({"what": f"render {views} views 320x240, 10k-face textured, {'rgb+depth' if rgb else 'depth only'}",
-                         "views": views, "rgb": rgb, "median_ms": 1e3 * statistics.median(times),
+            rows.append({"what": f"render {views} views 320x240, 10k-face textured, {label + 'rgb+depth' if rgb else 'depth only'}",
+                         "views": views, "rgb": rgb, "unlit": bool(label), "median_ms": 1e3 * statistics.median(times),
                          "min_ms": 1e3 * min(times), "max_ms": 1e3 * max(times)})
     return rows
 
@@ -96,7 +102,7 @@ def main() -> None:
     for row in renders:
         print(f"{row['what']:72s} {row['median_ms']:8.1f}ms {row['min_ms']:6.1f}ms {row['max_ms']:6.1f}ms")
     print(f"{synth['what']:72s} {synth['images_per_s']:6.2f} img/s ({synth['seconds']:.1f} s total)")
-    seven = next(r for r in renders if r["views"] == 7 and r["rgb"])
+    seven = next(r for r in renders if r["views"] == 7 and r["rgb"] and not r["unlit"])
     print(f"target 7 views < 50 ms: {'met' if seven['median_ms'] < 50 else 'NOT met'} ({seven['median_ms']:.1f} ms); "
           f"target synth >= 2 img/s: {'met' if synth['images_per_s'] >= 2 else 'NOT met'} ({synth['images_per_s']:.2f} img/s)")
 

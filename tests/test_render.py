@@ -153,6 +153,9 @@ def test_texture_colours_are_rendered():
     rgb = r.render(1, pose(np.eye(3), [0, 0, 0.5]), K).rgb[0].astype(int)
     left, right = rgb[120, 100], rgb[120, 220]
     assert left[0] > 2 * left[2] and right[2] > 2 * right[0]
+    # Unlit shading shows the texture colours themselves.
+    unlit = Renderer({1: m}, W, H, unlit=True).render(1, pose(np.eye(3), [0, 0, 0.5]), K).rgb[0].astype(int)
+    assert np.abs(unlit[120, 100] - [255, 0, 0]).max() <= 2 and np.abs(unlit[120, 220] - [0, 0, 255]).max() <= 2
 
 
 def test_bad_input(renderer):

@@ -162,7 +162,7 @@ class SceneGenerator:
             for key in self._extras[1:]:
                 T = np.eye(4)
                 T[:3, :3] = random_rotation(rng)
-                z = float(np.mean([p[2, 3] for p in poses])) + rng.uniform(-0.25, 0.3)
+                z = max(0.35, float(np.mean([p[2, 3] for p in poses])) + rng.uniform(-0.25, 0.3))
                 T[:3, 3] = [*rng.uniform(-0.4, 0.4, size=2) * z, z]
                 extra_keys.append(key)
                 extra_poses.append(T)
