@@ -1,5 +1,14 @@
-"""cir.data: object models, BOP datasets (read/write), results files, synthetic data, crops.
+"""cir.data: object models, BOP datasets, results files, synthetic data and crops.
 
-Modules are imported on use (``from cir.data.bop import BopDataset``) so that
-importing :mod:`cir.data` stays light.
+Modules (imported on use, so ``import cir.data`` stays light):
+
+* :mod:`cir.data.objects` -- ``load_objects(models_dir)``, ``load_object(path)``,
+  ``make_object(mesh)``: meshes in metres with diameter, bbox, surface points, symmetries.
+* :mod:`cir.data.bop` -- ``BopDataset(root, split)`` (lazy per-image / per-instance
+  iteration), ``BopWriter``, ``read_results`` / ``write_results``.
+* :mod:`cir.data.synth` -- ``generate(out, ...)``, the ``cir synth`` command.
+* :mod:`cir.data.procedural` -- ``procedural_objects(count, seed)``.
+* :mod:`cir.data.sensor` -- ``sensor_depth(depth, rng)``: sensor-like depth noise.
+* :mod:`cir.data.crops` -- ``crop_inputs``, ``crop_boxes``, ``crop_intrinsics``,
+  ``translation_from_box``, ``mask_to_box``.
 """

@@ -306,7 +306,7 @@ def run(args: argparse.Namespace) -> int:
             width=args.width, height=args.height, split=args.split, num_procedural=args.num_objects,
             objects_per_image=(args.min_per_image, args.max_per_image), progress=not args.quiet,
         )
-    except (ValueError, KeyError, FileNotFoundError, RuntimeError) as err:
+    except (ValueError, KeyError, OSError, RuntimeError) as err:
         print(f"cir synth: error: {err}")
         return 1
     print(f"wrote {summary.images} images ({summary.instances} object instances) in {summary.scenes} scene(s) "
