@@ -130,21 +130,24 @@ def bench_on_the_fly(repeats: int, limits: dict, shape=(14, 128, 60, 80), levels
 
 _MEMORY_PROBE = textwrap.dedent(
     """
-    import os, resource, sys, torch
+    import os, sys, torch
     import cir
     mode, backward, B, C, H, W = sys.argv[1], sys.argv[2] == "1", *map(int, sys.argv[3:7])
     torch.manual_seed(0)
     f1 = torch.randn(B, C, H, W, requires_grad=True)
     f2 = torch.randn(B, C, H, W, requires_grad=True)
     coords = torch.rand(B, H, W, 2) * torch.tensor([W - 1.0, H - 1.0])
-    with open("/proc/self/statm") as f:
-        before = int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    def status(key):  # kB fields of /proc/self/status; VmHWM is this process's peak RSS
+        with open("/proc/self/status") as f:
+            return next(int(l.split()[1]) * 1024 for l in f if l.startswith(key + ":"))
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")  # reset the peak to the current RSS
+    before = status("VmRSS")
     pyr = cir.ops.CorrPyramid(f1, f2, mode=mode)
     out = pyr(coords)
     if backward:
         out.backward(torch.ones_like(out))
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-    print(peak - before)
+    print(status("VmHWM") - before)
     """
 )
 

@@ -402,6 +402,9 @@ void replay(const Problem<T>& p, const BdpnpOptions& o, const ItemSpace& items, 
   const Camera cam = camera(p, b);
   const int64_t HW = p.HW(), N = p.N;
   const Vec6& y = adj.y;
+  const Vec3 yv = y.head<3>(), yw = y.tail<3>(), dv = adj.delta.head<3>(), dw = adj.delta.tail<3>();
+  const Vec3 dlv = adj.dl.head<3>(), dlw = adj.dl.tail<3>();
+  const bool has_lm = o.lm != 0;
   for (int64_t it = begin; it < end; ++it) {
     if (it < items.n_r2i) {
       const int64_t n = it / HW, pix = it % HW, idx = (b * N + n) * HW + pix;
@@ -413,19 +416,30 @@ void replay(const Problem<T>& p, const BdpnpOptions& o, const ItemSpace& items, 
       const Projection pr(Y, cam);
       const T* tg = p.tgt_r2i.data + 3 * idx;
       const T* w = p.w_r2i.data + 3 * idx;
-      Vec3 gY = Vec3::Zero(), ga[3];
+      // y.J = a.(y_v + y_w x Y) for J = [a, Y x a]: 3-vectors shared by the three rows
+      const Vec3 yt = yv + yw.cross(Y), dt = dv + dw.cross(Y);
+      Vec3 gY = Vec3::Zero(), P = Vec3::Zero(), Q = Vec3::Zero(), ga[3];
       for (int c = 0; c < 3; ++c) {
-        const Vec6 J = join(pr.a[c], Y.cross(pr.a[c]));
-        const double wc = double(w[c]), r = double(tg[c]) - pr.pi[c], yJ = y.dot(J);
-        g.w_r2i.data[3 * idx + c] += static_cast<T>(adj.quad(J) + yJ * r);
-        const double gr = wc * yJ;
+        const Vec3& a = pr.a[c];
+        const double wc = double(w[c]), r = double(tg[c]) - pr.pi[c];
+        const double yJ = a.dot(yt), dJ = a.dot(dt);
+        double quad = -yJ * dJ;  // J^T M J
+        ga[c].setZero();
+        if (has_lm) {
+          const Vec3 b = Y.cross(a), sb = dlw.cwiseProduct(b);
+          quad -= dlv.dot(a.cwiseProduct(a)) + dlw.dot(b.cwiseProduct(b));
+          ga[c] = -2 * wc * (dlv.cwiseProduct(a) + sb.cross(Y));
+          gY -= 2 * wc * a.cross(sb);
+        }
+        g.w_r2i.data[3 * idx + c] += static_cast<T>(quad + yJ * r);
+        const double gr = wc * yJ, c1 = wc * (r - dJ);
         g.tgt_r2i.data[3 * idx + c] += static_cast<T>(gr);
-        gY -= gr * pr.a[c];  // r = tgt - pi(Y)
-        const Vec6 gJ = wc * (adj.sym(J) + y * r);
-        const Vec3 galpha = gJ.head<3>(), gbeta = gJ.tail<3>();
-        ga[c] = galpha + gbeta.cross(Y);
-        gY += pr.a[c].cross(gbeta);
+        gY -= gr * a;  // r = tgt - pi(Y)
+        ga[c] += c1 * yt - gr * dt;
+        P += c1 * a;
+        Q += gr * a;
       }
+      gY += P.cross(yw) - Q.cross(dw);
       gY += pr.rows_adjoint(ga, Y, cam);
       acc.r2i[n].R += gY * X.transpose();
       acc.r2i[n].t += gY;
@@ -463,6 +477,9 @@ void replay(const Problem<T>& p, const BdpnpOptions& o, const ItemSpace& items, 
           gHdd = (eMe + ye * gd) / (D * D) * (1 + o.lm);
         }
       }
+      // y.J = b.(y_v + y_w x X) for J = [b, X x b]; likewise for delta and ge
+      const Vec3 yh = yv + yw.cross(X), dh = dv + dw.cross(X);
+      const Vec3 eh = ge.head<3>() + ge.tail<3>().cross(X);
       for (int64_t n = 0; n < N; ++n) {
         const Mat3& RA = vt.i2r[n].R;
         const Vec3 Y = RA * X + vt.i2r[n].t;
@@ -474,19 +491,26 @@ void replay(const Problem<T>& p, const BdpnpOptions& o, const ItemSpace& items, 
         Vec3 gY = Vec3::Zero(), ga[3];
         Mat3 gRA = Mat3::Zero();
         for (int c = 0; c < 3; ++c) {
-          const I2RTerm t = i2r_term(pr.a[c], RA, X, d);
+          const Vec3& a = pr.a[c];
+          const Vec3 bv = -RA.transpose() * a;  // J = [b, X x b], Jd = b.X / d
           const double wc = double(w[c]), r = double(tg[c]) - pr.pi[c];
-          const double yJ = y.dot(t.J), geJ = ge.dot(t.J);
-          g.w_i2r.data[3 * idx + c] += static_cast<T>(adj.quad(t.J) + yJ * r + geJ * t.Jd + ggd * t.Jd * r +
-                                                      gHdd * t.Jd * t.Jd);
-          const double gr = wc * (yJ + ggd * t.Jd);
+          const double yJ = bv.dot(yh), dJ = bv.dot(dh), geJ = bv.dot(eh), Jd = bv.dot(X) / d;
+          double quad = -yJ * dJ;
+          Vec3 gb = Vec3::Zero();
+          if (has_lm) {
+            const Vec3 xb = X.cross(bv);
+            quad -= dlv.dot(bv.cwiseProduct(bv)) + dlw.dot(xb.cwiseProduct(xb));
+            gb = -2 * wc * (dlv.cwiseProduct(bv) + dlw.cwiseProduct(xb).cross(X));
+          }
+          g.w_i2r.data[3 * idx + c] +=
+              static_cast<T>(quad + yJ * r + geJ * Jd + ggd * Jd * r + gHdd * Jd * Jd);
+          const double gr = wc * (yJ + ggd * Jd);
           g.tgt_i2r.data[3 * idx + c] += static_cast<T>(gr);
-          gY -= gr * pr.a[c];
-          const Vec6 gJ = wc * (adj.sym(t.J) + y * r + ge * t.Jd);
-          const double gJd = wc * (geJ + ggd * r + 2 * gHdd * t.Jd);
-          const Vec3 gb = gJ.head<3>() + gJ.tail<3>().cross(X) + (gJd / d) * X;
+          gY -= gr * a;
+          const double gJd = wc * (geJ + ggd * r + 2 * gHdd * Jd);
+          gb += wc * ((r - dJ) * yh - yJ * dh + Jd * eh) + (gJd / d) * X;
           ga[c] = -(RA * gb);
-          gRA -= pr.a[c] * gb.transpose();
+          gRA -= a * gb.transpose();
         }
         gY += pr.rows_adjoint(ga, Y, cam);
         acc.i2r[n].R += gRA + gY * X.transpose();
