@@ -26,7 +26,7 @@ find_package(pybind11 CONFIG REQUIRED)
 find_package(Eigen3 3.4 CONFIG REQUIRED HINTS ${_cir_py_paths})
 message(STATUS "cir: Eigen ${Eigen3_VERSION} from ${Eigen3_DIR}")
 
-find_package(Threads REQUIRED)
+find_package(OpenMP REQUIRED COMPONENTS CXX)
 
 pybind11_add_module(_native MODULE
   cpp/module.cpp
@@ -35,9 +35,9 @@ pybind11_add_module(_native MODULE
   cpp/bdpnp.cpp
   cpp/simd.cpp)
 target_include_directories(_native PRIVATE cpp)
-target_link_libraries(_native PRIVATE Eigen3::Eigen Threads::Threads)
+target_link_libraries(_native PRIVATE Eigen3::Eigen OpenMP::OpenMP_CXX)
 # Portable optimisation: no -march=native, so a built wheel runs on any x86-64.
-target_compile_options(_native PRIVATE $<$<CXX_COMPILER_ID:GNU,Clang>:-O3 -fno-math-errno -fopenmp-simd>)
+target_compile_options(_native PRIVATE $<$<CXX_COMPILER_ID:GNU,Clang>:-O3 -fno-math-errno>)
 target_compile_definitions(_native PRIVATE EIGEN_NO_DEBUG)
 
 install(TARGETS _native LIBRARY DESTINATION cir)

@@ -33,7 +33,7 @@ using Mat4 = Eigen::Matrix4d;
 using Vec6 = Eigen::Matrix<double, 6, 1>;
 using Mat6 = Eigen::Matrix<double, 6, 6>;
 
-constexpr int64_t kChunk = 1024;
+constexpr int64_t kChunk = 256;
 
 template <typename T>
 struct Problem {
@@ -150,13 +150,26 @@ inline Vec6 join(const Vec3& a, const Vec3& b) {
 }
 
 // Normal equations of a chunk of pixels. Residual rows are buffered by
-// column and folded into H and g a block at a time by a vectorised kernel.
+// column in a per-thread block and folded into H and g a block at a time by
+// a vectorised kernel. (Per-thread, not per-chunk: large per-call buffers
+// cost page faults that two threads then take in turn.)
 struct Accumulator {
-  static constexpr int kBlock = 128;
   Mat6 H = Mat6::Zero();  // upper triangle; mirrored after the reduction
   Vec6 g = Vec6::Zero();
+};
+
+struct RowBlock {
+  static constexpr int kBlock = 128;
   double J[6 * kBlock], Jw[6 * kBlock], rw[kBlock];
   int n = 0;
+  Accumulator* target = nullptr;
+
+  static RowBlock& for_thread(Accumulator& acc) {
+    thread_local RowBlock block;
+    block.n = 0;
+    block.target = &acc;
+    return block;
+  }
   void add(const Vec6& row, double w, double r) {
     for (int i = 0; i < 6; ++i) {
       J[i * kBlock + n] = row[i];
@@ -168,14 +181,15 @@ struct Accumulator {
   void flush() {
     if (n == 0) return;
     double Hr[36], gr[6];
+    Accumulator& acc = *target;
     for (int i = 0; i < 6; ++i) {
-      gr[i] = g[i];
-      for (int j = 0; j < 6; ++j) Hr[6 * i + j] = H(i, j);
+      gr[i] = acc.g[i];
+      for (int j = 0; j < 6; ++j) Hr[6 * i + j] = acc.H(i, j);
     }
     accumulate_normal_equations(J, Jw, rw, n, kBlock, Hr, gr);
     for (int i = 0; i < 6; ++i) {
-      g[i] = gr[i];
-      for (int j = 0; j < 6; ++j) H(i, j) = Hr[6 * i + j];
+      acc.g[i] = gr[i];
+      for (int j = 0; j < 6; ++j) acc.H(i, j) = Hr[6 * i + j];
     }
     n = 0;
   }
@@ -229,6 +243,7 @@ inline I2RTerm i2r_term(const Vec3& a, const Mat3& RA, const Vec3& X, double d) 
 template <typename T>
 void assemble(const Problem<T>& p, const BdpnpOptions& o, const ItemSpace& items, int64_t b, int64_t begin,
               int64_t end, const ViewTransforms& vt, Accumulator& acc) {
+  RowBlock& rows = RowBlock::for_thread(acc);
   const Camera cam = camera(p, b);
   const int64_t HW = p.HW(), N = p.N;
   for (int64_t it = begin; it < end; ++it) {
@@ -244,7 +259,7 @@ void assemble(const Problem<T>& p, const BdpnpOptions& o, const ItemSpace& items
       const T* w = p.w_r2i.data + 3 * idx;
       for (int c = 0; c < 3; ++c) {
         if (w[c] == T(0)) continue;
-        acc.add(join(pr.a[c], Y.cross(pr.a[c])), double(w[c]), double(tg[c]) - pr.pi[c]);
+        rows.add(join(pr.a[c], Y.cross(pr.a[c])), double(w[c]), double(tg[c]) - pr.pi[c]);
       }
     } else {
       const int64_t pix = it - items.n_r2i;
@@ -264,7 +279,7 @@ void assemble(const Problem<T>& p, const BdpnpOptions& o, const ItemSpace& items
           if (w[c] == T(0)) continue;
           const I2RTerm t = i2r_term(pr.a[c], vt.i2r[n].R, X, d);
           const double wc = double(w[c]), r = double(tg[c]) - pr.pi[c];
-          acc.add(t.J, wc, r);
+          rows.add(t.J, wc, r);
           if (o.depth_as_variable) {
             e += wc * t.Jd * t.J;
             gd += wc * t.Jd * r;
@@ -282,7 +297,7 @@ void assemble(const Problem<T>& p, const BdpnpOptions& o, const ItemSpace& items
       }
     }
   }
-  acc.flush();
+  rows.flush();
 }
 
 // Damped system H + lm diag(H) + ep I.
@@ -324,9 +339,7 @@ void bdpnp_forward(py::list inputs, py::array G_a, py::array states_a, py::array
     parallel_for(B * items.chunks_per_b, 1, o.threads, [&](int64_t begin, int64_t end, int) {
       for (int64_t c = begin; c < end; ++c) {
         const int64_t b = c / items.chunks_per_b, j = c % items.chunks_per_b;
-        acc[c].H.setZero();
-        acc[c].g.setZero();
-        acc[c].n = 0;
+        acc[c] = Accumulator();
         assemble(p, o, items, b, j * kChunk, std::min(items.per_b, (j + 1) * kChunk), vt[b], acc[c]);
       }
     });
@@ -389,6 +402,10 @@ struct ViewGrad {
 struct BackwardAcc {
   std::vector<ViewGrad> r2i, i2r;
   explicit BackwardAcc(int64_t N = 0) : r2i(N), i2r(N) {}
+  void clear() {
+    std::fill(r2i.begin(), r2i.end(), ViewGrad());
+    std::fill(i2r.begin(), i2r.end(), ViewGrad());
+  }
 };
 
 template <typename T>
@@ -603,7 +620,7 @@ void bdpnp_backward(py::list inputs, py::array states_a, py::array systems_a, py
     parallel_for(B * items.chunks_per_b, 1, o.threads, [&](int64_t begin, int64_t end, int) {
       for (int64_t c = begin; c < end; ++c) {
         const int64_t b = c / items.chunks_per_b, j = c % items.chunks_per_b;
-        acc[c] = BackwardAcc(N);
+        acc[c].clear();
         if (!active[b]) continue;
         replay(p, o, items, b, j * kChunk, std::min(items.per_b, (j + 1) * kChunk), vt[b], adj[b], g, acc[c]);
       }
