@@ -10,4 +10,20 @@ __version__ = "0.1.0"
 
 from . import geometry, ops  # noqa: F401  (light imports; rendering and data load lazily)
 
-__all__ = ["geometry", "ops", "__version__"]
+# Heavier entry points load on first use, so `import cir` stays fast and needs no GL.
+_LAZY = {
+    "Refiner": ("cir.refine.refiner", "Refiner"),
+    "Objects": ("cir.data.objects", "Objects"),
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        module, attr = _LAZY[name]
+        return getattr(importlib.import_module(module), attr)
+    raise AttributeError(f"module 'cir' has no attribute {name!r}")
+
+
+__all__ = ["geometry", "ops", "Refiner", "Objects", "__version__"]

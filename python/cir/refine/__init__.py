@@ -1,0 +1,1 @@
+"""Refinement orchestration: crops, renders, the inner/outer loops and the public Refiner."""
