@@ -55,7 +55,9 @@ int64_t bilinear_forward(py::array image_a, py::array coords_a, py::array out_a,
   const int64_t Q = Ho * Wo;
   std::vector<int64_t> nonfinite(std::max(1, threads), 0);
   py::gil_scoped_release release;
-  parallel_for(B * Ho, 4, threads, [&](int64_t begin, int64_t end, int thread) {
+  // two chunks per thread: enough balance, few scratch allocations
+  const int64_t grain = std::max<int64_t>(1, (B * Ho + 2 * threads - 1) / (2 * std::max(1, threads)));
+  parallel_for(B * Ho, grain, threads, [&](int64_t begin, int64_t end, int thread) {
     RowTaps<T> taps(Wo);
     for (int64_t row = begin; row < end; ++row) {
       const int64_t b = row / Ho, q0 = (row % Ho) * Wo;
