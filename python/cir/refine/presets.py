@@ -1,0 +1,66 @@
+"""Refinement settings and the named presets that trade speed for accuracy."""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+
+@dataclass
+class RefineConfig:
+    """How the coupled iterative refiner runs.
+
+    Attributes:
+        outer_loops: re-crop and re-render rounds (the paper's test setting: 4).
+        inner_loops: revise -> BD-PnP iterations per outer loop (paper: 40).
+        solver_steps: Gauss-Newton steps of BD-PnP per inner iteration (inference: 10).
+        num_views: renders per object; None picks 7 for RGB-D and 13 for RGB.
+        crop_size: (width, height) of the object crops (the authors' 320 x 240).
+        stride: the correspondence grid is the crop subsampled by this factor (1/4).
+    """
+
+    outer_loops: int = 3
+    inner_loops: int = 3
+    solver_steps: int = 10
+    num_views: int | None = None
+    crop_size: tuple[int, int] = (320, 240)
+    stride: int = 4
+
+    def views_for(self, rgb_only: bool) -> int:
+        return self.num_views if self.num_views is not None else (13 if rgb_only else 7)
+
+    def validate(self) -> "RefineConfig":
+        for name in ("outer_loops", "inner_loops", "solver_steps"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"RefineConfig.{name} must be an int >= 1, got {value!r}")
+        if self.num_views is not None and not (isinstance(self.num_views, int) and 1 <= self.num_views <= 13):
+            raise ValueError(f"RefineConfig.num_views must be None or 1..13, got {self.num_views!r}")
+        w, h = self.crop_size
+        if w % self.stride or h % self.stride or w < 4 * self.stride or h < 4 * self.stride:
+            raise ValueError(f"RefineConfig.crop_size {self.crop_size} must be multiples of stride {self.stride}")
+        return self
+
+
+# DIS flow is fixed within an outer loop (inner iterations only re-weight), so it
+# needs fewer inner iterations than the learned update, which revises every time.
+_PRESETS = {
+    "dis": {
+        "fast": RefineConfig(outer_loops=2, inner_loops=2),
+        "default": RefineConfig(outer_loops=3, inner_loops=3),
+        "accurate": RefineConfig(outer_loops=5, inner_loops=4),
+    },
+    "learned": {
+        "fast": RefineConfig(outer_loops=2, inner_loops=10),
+        "default": RefineConfig(outer_loops=3, inner_loops=20),
+        "accurate": RefineConfig(outer_loops=4, inner_loops=40),  # the paper's test setting
+    },
+}
+
+PRESET_NAMES = ("fast", "default", "accurate")
+
+
+def preset(name: str = "default", *, learned: bool = False, **overrides) -> RefineConfig:
+    """The named preset (``fast``, ``default``, ``accurate``), with keyword overrides."""
+    table = _PRESETS["learned" if learned else "dis"]
+    if name not in table:
+        raise ValueError(f"unknown preset {name!r}; choose from {', '.join(PRESET_NAMES)}")
+    return replace(table[name], **overrides).validate()
