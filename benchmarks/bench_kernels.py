@@ -173,6 +173,7 @@ def bench_bilinear(repeats: int, limits: dict, shape=(14, 1, 60, 80)) -> list[di
     g = torch.Generator().manual_seed(2)
     image = torch.rand(B, C, H, W, generator=g).requires_grad_(True)
     coords = (torch.rand(B, H, W, 2, generator=g) * torch.tensor([W + 2.0, H + 2.0]) - 1).requires_grad_(True)
+    grad_out = torch.randn(B, C, H, W, generator=g)  # a dense upstream gradient, as inside a network
     times = {}
     for backend in ("native", "torch"):
         def fwd():
@@ -180,7 +181,7 @@ def bench_bilinear(repeats: int, limits: dict, shape=(14, 1, 60, 80)) -> list[di
                 return bilinear_sample(image, coords, backend=backend)
 
         def fwd_bwd():
-            bilinear_sample(image, coords, backend=backend).sum().backward()
+            torch.autograd.grad(bilinear_sample(image, coords, backend=backend), (image, coords), grad_out)
 
         times[backend] = (median_time(fwd, repeats * 20, warmup=5), median_time(fwd_bwd, repeats * 20, warmup=5))
     n = B * H * W
