@@ -1,0 +1,125 @@
+"""Loading and saving network weights, including the authors' released ``.pth`` files.
+
+The released files are bare state dicts saved from ``DistributedDataParallel``
+(every key starts with ``module.``). cir's own files (:func:`save`) wrap the
+state dict with the :class:`NetworkConfig` that built it, so
+:func:`load_network` can rebuild the network without being told its sizes.
+"""
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from typing import Any, Optional, Union
+
+import torch
+
+from .config import NetworkConfig
+from .network import CIRNetwork
+
+FORMAT = "cir-network/1"
+PREFIX = "module."
+PathOrDict = Union[str, "os.PathLike[str]", Mapping]
+
+
+def _read(path_or_dict: PathOrDict, map_location: Any = "cpu") -> Mapping:
+    if isinstance(path_or_dict, Mapping):
+        return path_or_dict
+    if not isinstance(path_or_dict, (str, os.PathLike)):
+        raise TypeError(
+            f"load_state_dict_compat: path_or_dict must be a path or a mapping, got {type(path_or_dict).__name__}"
+        )
+    if not os.path.isfile(path_or_dict):
+        raise FileNotFoundError(f"load_state_dict_compat: no checkpoint file at {os.fspath(path_or_dict)!r}")
+    # weights_only: a checkpoint is data, never code to run
+    return torch.load(path_or_dict, map_location=map_location, weights_only=True)
+
+
+def load_state_dict_compat(path_or_dict: PathOrDict, map_location: Any = "cpu") -> dict[str, torch.Tensor]:
+    """A plain ``{name: tensor}`` state dict from a file or mapping.
+
+    Accepts a bare state dict (the authors' files), a cir checkpoint from :func:`save`,
+    or a ``{"state_dict": ...}`` / ``{"model": ...}`` wrapper; strips a leading ``module.``.
+    """
+    obj = _read(path_or_dict, map_location)
+    for key in ("state_dict", "model"):
+        if key in obj and isinstance(obj[key], Mapping):
+            obj = obj[key]
+            break
+    out: dict[str, torch.Tensor] = {}
+    for name, value in obj.items():
+        if not isinstance(name, str) or not isinstance(value, torch.Tensor):
+            raise ValueError(
+                f"load_state_dict_compat: entry {name!r} is not a tensor ({type(value).__name__}); "
+                "this is not a state dict"
+            )
+        out[name[len(PREFIX):] if name.startswith(PREFIX) else name] = value
+    return out
+
+
+def saved_config(path_or_dict: PathOrDict, map_location: Any = "cpu") -> Optional[NetworkConfig]:
+    """The config stored by :func:`save`, or None for files without one (the authors')."""
+    obj = _read(path_or_dict, map_location)
+    cfg = obj.get("config") if isinstance(obj.get("config"), Mapping) else None
+    return NetworkConfig.from_dict(cfg) if cfg is not None else None
+
+
+def infer_config(state_dict: Mapping[str, torch.Tensor]) -> NetworkConfig:
+    """The ``paper`` config, RGB or RGB-D by the presence of the aggregation head's weights."""
+    return NetworkConfig.paper(rgb_only=any(k.startswith("agg.") for k in state_dict))
+
+
+def load_into(network: CIRNetwork, state_dict: Mapping[str, torch.Tensor]) -> None:
+    """``network.load_state_dict(state_dict, strict=True)`` with errors that name each bad entry."""
+    expected = network.state_dict()
+    missing = sorted(set(expected) - set(state_dict))
+    unexpected = sorted(set(state_dict) - set(expected))
+    wrong = [
+        f"{k}: checkpoint {tuple(state_dict[k].shape)}, network {tuple(v.shape)}"
+        for k, v in expected.items()
+        if k in state_dict and tuple(state_dict[k].shape) != tuple(v.shape)
+    ]
+    if missing or unexpected or wrong:
+        parts = []
+        if wrong:
+            parts.append("shape mismatch for " + "; ".join(wrong[:8]) + (" ..." if len(wrong) > 8 else ""))
+        if missing:
+            parts.append(f"missing keys {missing[:8]}" + (" ..." if len(missing) > 8 else ""))
+        if unexpected:
+            parts.append(f"unexpected keys {unexpected[:8]}" + (" ..." if len(unexpected) > 8 else ""))
+        raise ValueError(
+            "checkpoint does not fit the network (config "
+            f"rgb_only={network.config.rgb_only}, hidden_dim={network.config.hidden_dim}): " + " | ".join(parts)
+        )
+    network.load_state_dict(state_dict, strict=True)
+
+
+def load_network(
+    path_or_dict: PathOrDict, config: Optional[NetworkConfig] = None, map_location: Any = "cpu"
+) -> CIRNetwork:
+    """Build a :class:`CIRNetwork` and load weights strictly.
+
+    The config is, in order: ``config`` if given, the one saved by :func:`save`, or the
+    ``paper`` config inferred from the keys (authors' files).
+    """
+    obj = _read(path_or_dict, map_location)
+    state_dict = load_state_dict_compat(obj)
+    if config is None:
+        config = saved_config(obj) or infer_config(state_dict)
+    network = CIRNetwork(config)
+    load_into(network, state_dict)
+    return network
+
+
+def save(network: CIRNetwork, path: Union[str, "os.PathLike[str]"], **meta: Any) -> None:
+    """Write the network's weights and config (plus JSON-able ``meta``) to ``path``."""
+    if not isinstance(network, CIRNetwork):
+        raise TypeError(f"save: network must be a CIRNetwork, got {type(network).__name__}")
+    payload = {
+        "format": FORMAT,
+        "config": network.config.to_dict(),
+        "state_dict": {k: v.detach().cpu() for k, v in network.state_dict().items()},
+        "meta": dict(meta),
+    }
+    tmp = os.fspath(path) + ".tmp"
+    torch.save(payload, tmp)
+    os.replace(tmp, path)  # never leave a half-written checkpoint under the real name

@@ -1,0 +1,115 @@
+"""Sizes of the CIR network, as a plain dataclass with named presets.
+
+``paper`` reproduces the authors' released models (their ``base.gin``:
+hdim = cdim = fdim = 128, a 4-level correlation pyramid of radius 3, 240 x 320
+crops). The context encoder outputs ``hidden_dim + context_dim`` = 256
+channels, split into the GRU's initial hidden state and its context input.
+``small`` is sized for CPU inference and training; see ``benchmarks/bench_model.py``
+for the measured trade-off that picked it.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any, Mapping
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """Every width of the network; the defaults are the ``paper`` preset (RGB-D)."""
+
+    feature_dim: int = 128  # feature encoder output (correlation features)
+    hidden_dim: int = 128  # GRU hidden state
+    context_dim: int = 128  # GRU context input; context encoder outputs hidden_dim + context_dim
+    encoder_dim: int = 32  # base width of both encoders: stages of 1x, 2x, 4x this
+    corr_levels: int = 4
+    corr_radius: int = 3
+    corr_hidden: int = 128  # correlation encoder width
+    motion_hidden: int = 128  # first (7x7) conv of the residual and depth-residual encoders
+    motion_dim: int = 64  # output width of each of those two encoders
+    head_dim: int = 128  # hidden width of the revision and weight heads
+    agg_dim: int = 128  # width of the RGB-only aggregation head
+    crop_height: int = 240  # crop size the network was sized (and trained) for
+    crop_width: int = 320
+    rgb_only: bool = False  # RGB variant: adds the aggregation head and two depth planes to the correlation input
+    grad_clip: float = 0.01  # gradient limit of the clipping layers on the GRU inputs
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name == "rgb_only":
+                if not isinstance(value, bool):
+                    raise TypeError(f"NetworkConfig: rgb_only must be a bool, got {value!r}")
+            elif f.name == "grad_clip":
+                if not isinstance(value, (int, float)) or not value > 0:
+                    raise ValueError(f"NetworkConfig: grad_clip must be a positive number, got {value!r}")
+            elif f.name == "corr_radius":
+                if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                    raise ValueError(f"NetworkConfig: corr_radius must be an int >= 0, got {value!r}")
+            elif not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"NetworkConfig: {f.name} must be a positive int, got {value!r}")
+        if self.crop_height % 4 or self.crop_width % 4:
+            raise ValueError(
+                f"NetworkConfig: crop_height and crop_width must be multiples of 4 (the 1/4 grid), "
+                f"got {self.crop_height}x{self.crop_width}"
+            )
+
+    @property
+    def corr_planes(self) -> int:
+        """Channels entering the correlation encoder: L (2r+1)^2, plus 2 depth planes in RGB mode."""
+        return self.corr_levels * (2 * self.corr_radius + 1) ** 2 + (2 if self.rgb_only else 0)
+
+    @property
+    def grid_size(self) -> tuple[int, int]:
+        """(H4, W4): the correspondence grid of a crop."""
+        return self.crop_height // 4, self.crop_width // 4
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]) -> "NetworkConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"NetworkConfig.from_dict: unknown fields {unknown}")
+        return cls(**dict(values))
+
+    @classmethod
+    def paper(cls, rgb_only: bool = False) -> "NetworkConfig":
+        """The authors' sizes (checkpoint compatible)."""
+        return cls(rgb_only=rgb_only)
+
+    @classmethod
+    def small(cls, rgb_only: bool = False) -> "NetworkConfig":
+        """CPU-sized: half the encoder and GRU widths, 160 x 224 crops (40 x 56 grid).
+
+        Measured in benchmarks/bench_model.py (2 CPU threads, 7 renders, one
+        object): see the README of the benchmark results for the numbers.
+        """
+        return cls(
+            feature_dim=64,
+            hidden_dim=64,
+            context_dim=64,
+            encoder_dim=16,
+            corr_levels=4,
+            corr_radius=3,
+            corr_hidden=64,
+            motion_hidden=32,
+            motion_dim=32,
+            head_dim=64,
+            agg_dim=64,
+            crop_height=160,
+            crop_width=224,
+            rgb_only=rgb_only,
+        )
+
+
+PRESETS = ("paper", "small")
+
+
+def get_config(name: str, **overrides: Any) -> NetworkConfig:
+    """A preset by name (``"paper"`` or ``"small"``) with optional field overrides."""
+    if name not in PRESETS:
+        raise ValueError(f"get_config: name must be one of {PRESETS}, got {name!r}")
+    base = NetworkConfig.paper() if name == "paper" else NetworkConfig.small()
+    return replace(base, **overrides) if overrides else base

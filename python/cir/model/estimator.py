@@ -1,0 +1,263 @@
+"""The learned correspondence estimator: the CIR network behind the loop's seam.
+
+``begin`` runs once per outer iteration: features of the crop and of every
+render, one correlation pyramid over all (source, target) pairs of both
+directions, and the context encoder's hidden state and context. ``revise``
+runs once per inner iteration: correlation lookup at the induced
+correspondences, depth residuals, the previous solver residuals, a GRU step,
+and revised targets with masked confidence weights for BD-PnP.
+
+Pairs are ordered as in the authors' code: for each object, first the N
+render->image pairs (source render k, target crop), then the N image->render
+pairs (source crop, target render k).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Optional, Union
+
+import torch
+
+from ..ops import CorrPyramid, bilinear_sample
+from ..refine.estimator import PairBatch, Revision
+from .config import NetworkConfig
+from .network import CIRNetwork
+
+CORR_MODES = ("auto", "all_pairs", "on_the_fly")
+AUTO_VOLUME_BYTES = 2 << 30  # "auto" builds the all-pairs volume up to this size, else looks up on the fly
+MISSING_INVD = 1e3  # inverse depth read where a target has no depth: the released models saw 1 / 1e-3 there
+DZ_LIMIT = 1.0  # depth residuals are clamped to +-1 before the GRU
+
+
+@dataclass
+class NetworkState:
+    """Everything ``revise`` needs between inner iterations of one outer iteration."""
+
+    pairs: PairBatch
+    batch: int
+    renders: int
+    corr: CorrPyramid  # over B * 2N pairs
+    net: torch.Tensor  # (B * 2N, hidden, H4, W4), updated each step
+    inp: torch.Tensor  # (B * 2N, context, H4, W4), fixed
+    src_valid: torch.Tensor  # (B, 2N, H4, W4) source pixel has depth and lies on the object
+    tgt_invd: torch.Tensor  # (B * 2N, 1, H4, W4) target inverse depth, missing filled with MISSING_INVD
+    tgt_mask: torch.Tensor  # (B * 2N, 1, H4, W4) float target mask
+    depth_planes: Optional[torch.Tensor] = None  # RGB mode: (B * 2N, 2, H4, W4) source and target depth
+    prev_target: Optional[torch.Tensor] = None  # (B, 2N, H4, W4, 3) revised targets of the previous step
+    step: int = 0
+    extras: dict[str, Any] = field(default_factory=dict)
+
+
+def _check(name: str, t: Any, shape: tuple, what: str) -> None:
+    if not isinstance(t, torch.Tensor):
+        raise TypeError(f"NetworkEstimator: {name} must be a torch.Tensor, got {type(t).__name__}")
+    if t.dim() != len(shape) or any(s is not None and s != d for s, d in zip(shape, t.shape)):
+        raise ValueError(f"NetworkEstimator: {name} must be {what}, got {tuple(t.shape)}")
+
+
+def _both(render: torch.Tensor, crop: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(source, target) stacks over the 2N pairs from per-render (B, N, ...) and crop (B, ...) tensors."""
+    crop_n = crop[:, None].expand(crop.shape[0], n, *crop.shape[1:])
+    return torch.cat([render, crop_n], dim=1), torch.cat([crop_n, render], dim=1)
+
+
+class NetworkEstimator:
+    """A :class:`~cir.refine.estimator.CorrespondenceEstimator` driven by a :class:`CIRNetwork`.
+
+    Args:
+        network: the network; its parameters' dtype and device are used for all its inputs.
+        backend: ``"auto" | "native" | "torch"`` for the correlation lookup and bilinear sampling.
+        corr_mode: ``"all_pairs"`` (one volume per pair, fastest lookups), ``"on_the_fly"``
+            (no volume, flat memory) or ``"auto"`` (all pairs while the volume stays under 2 GiB).
+    """
+
+    def __init__(self, network: CIRNetwork, backend: str = "auto", corr_mode: str = "auto") -> None:
+        if not isinstance(network, CIRNetwork):
+            raise TypeError(f"NetworkEstimator: network must be a CIRNetwork, got {type(network).__name__}")
+        if backend not in ("auto", "native", "torch"):
+            raise ValueError(f"NetworkEstimator: backend must be 'auto', 'native' or 'torch', got {backend!r}")
+        if corr_mode not in CORR_MODES:
+            raise ValueError(f"NetworkEstimator: corr_mode must be one of {CORR_MODES}, got {corr_mode!r}")
+        self.network, self.backend, self.corr_mode = network, backend, corr_mode
+
+    @classmethod
+    def from_checkpoint(
+        cls,
+        path: Any,
+        config: Optional[NetworkConfig] = None,
+        backend: str = "auto",
+        corr_mode: str = "auto",
+        map_location: Union[str, torch.device] = "cpu",
+    ) -> "NetworkEstimator":
+        """Load a cir checkpoint or an authors' ``.pth`` (see :func:`cir.model.checkpoint.load_network`)."""
+        from .checkpoint import load_network
+
+        network = load_network(path, config=config, map_location=map_location).eval()
+        return cls(network, backend=backend, corr_mode=corr_mode)
+
+    @property
+    def config(self) -> NetworkConfig:
+        return self.network.config
+
+    # ------------------------------------------------------------------ begin
+
+    def _validate_pairs(self, pairs: PairBatch) -> tuple[int, int, int, int]:
+        if not isinstance(pairs, PairBatch):
+            raise TypeError(f"NetworkEstimator.begin: pairs must be a PairBatch, got {type(pairs).__name__}")
+        _check("pairs.crop_rgb", pairs.crop_rgb, (None, 3, None, None), "(B, 3, Hc, Wc)")
+        B, _, Hc, Wc = pairs.crop_rgb.shape
+        _check("pairs.render_rgb", pairs.render_rgb, (B, None, 3, Hc, Wc), f"(B={B}, N, 3, {Hc}, {Wc})")
+        N = pairs.render_rgb.shape[1]
+        if N < 1:
+            raise ValueError("NetworkEstimator.begin: pairs.render_rgb must hold at least one render (N >= 1)")
+        if Hc % 4 or Wc % 4:
+            raise ValueError(f"NetworkEstimator.begin: crop size must be a multiple of 4, got {Hc}x{Wc}")
+        H, W = Hc // 4, Wc // 4
+        _check("pairs.crop_invd", pairs.crop_invd, (B, H, W), f"(B={B}, H4={H}, W4={W})")
+        _check("pairs.crop_mask", pairs.crop_mask, (B, H, W), f"(B={B}, H4={H}, W4={W})")
+        _check("pairs.render_invd", pairs.render_invd, (B, N, H, W), f"(B={B}, N={N}, H4={H}, W4={W})")
+        _check("pairs.render_mask", pairs.render_mask, (B, N, H, W), f"(B={B}, N={N}, H4={H}, W4={W})")
+        _check("pairs.Gr", pairs.Gr, (B, N, 4, 4), f"(B={B}, N={N}, 4, 4)")
+        for name in ("crop_rgb", "render_rgb", "crop_invd", "render_invd"):
+            t = getattr(pairs, name)
+            if not t.is_floating_point():
+                raise TypeError(f"NetworkEstimator.begin: pairs.{name} must be floating point, got {t.dtype}")
+            if not torch.isfinite(t).all():
+                raise ValueError(f"NetworkEstimator.begin: pairs.{name} has NaN or infinite values")
+        if (pairs.crop_invd < 0).any() or (pairs.render_invd < 0).any():
+            raise ValueError("NetworkEstimator.begin: inverse depths must be >= 0 (0 = missing)")
+        if pairs.rgb_only != self.config.rgb_only:
+            raise ValueError(
+                f"NetworkEstimator.begin: pairs.rgb_only={pairs.rgb_only} but the network was built with "
+                f"config.rgb_only={self.config.rgb_only}; use the matching (RGB or RGB-D) model"
+            )
+        return B, N, H, W
+
+    def _corr_mode(self, P: int, H: int, W: int, dtype: torch.dtype) -> str:
+        if self.corr_mode != "auto":
+            return self.corr_mode
+        volume = P * (H * W) ** 2 * torch.finfo(dtype).bits // 8
+        return "all_pairs" if volume <= AUTO_VOLUME_BYTES else "on_the_fly"
+
+    def begin(self, pairs: PairBatch) -> NetworkState:
+        """Features, correlation pyramids (both directions) and context for one outer iteration."""
+        B, N, H, W = self._validate_pairs(pairs)
+        c, net_ = self.config, self.network
+        dtype, device = net_.dtype, net_.device
+        P = B * 2 * N
+
+        crop_rgb = pairs.crop_rgb.to(device, dtype)
+        render_rgb = pairs.render_rgb.to(device, dtype)
+        fmaps = net_.features(torch.cat([render_rgb, crop_rgb[:, None]], dim=1))  # (B, N+1, F, H, W)
+        if fmaps.shape[-2:] != (H, W):
+            raise ValueError(f"NetworkEstimator.begin: features are {tuple(fmaps.shape[-2:])}, expected {(H, W)}")
+        f_src, f_tgt = _both(fmaps[:, :N], fmaps[:, N], N)
+        mode = self._corr_mode(P, H, W, dtype)
+        corr = CorrPyramid(
+            f_src.reshape(P, -1, H, W), f_tgt.reshape(P, -1, H, W),
+            num_levels=c.corr_levels, radius=c.corr_radius, mode=mode, backend=self.backend,
+        )
+
+        img_src, img_tgt = _both(render_rgb, crop_rgb, N)
+        net, inp = net_.context(img_src, img_tgt)  # (B, 2N, C, H, W)
+
+        crop_invd = pairs.crop_invd.to(device, dtype)
+        render_invd = pairs.render_invd.to(device, dtype)
+        invd_src, invd_tgt = _both(render_invd, crop_invd, N)
+        mask_src, mask_tgt = _both(pairs.render_mask.to(device).bool(), pairs.crop_mask.to(device).bool(), N)
+        depth_planes = None
+        if c.rgb_only:
+            # the released RGB model also sees both depth maps (clamped at 1 mm) beside the correlation
+            depth = lambda d: torch.where(d > 0, 1 / d.clamp(min=1e-12), torch.full_like(d, 1e-3))  # noqa: E731
+            depth_planes = torch.stack([depth(invd_src), depth(invd_tgt)], dim=2).reshape(P, 2, H, W)
+        return NetworkState(
+            pairs=pairs,
+            batch=B,
+            renders=N,
+            corr=corr,
+            net=net.reshape(P, -1, H, W),
+            inp=inp.reshape(P, -1, H, W),
+            src_valid=mask_src & (invd_src > 0),
+            tgt_invd=torch.where(invd_tgt > 0, invd_tgt, torch.full_like(invd_tgt, MISSING_INVD)).reshape(P, 1, H, W),
+            tgt_mask=mask_tgt.to(dtype).reshape(P, 1, H, W),
+            depth_planes=depth_planes,
+            extras={"corr_mode": mode},
+        )
+
+    # ----------------------------------------------------------------- revise
+
+    def revise(
+        self, state: NetworkState, G: torch.Tensor, induced_r2i: torch.Tensor, induced_i2r: torch.Tensor
+    ) -> Revision:
+        """One GRU step: revised targets (induced + revision) and masked sigmoid weights, both directions.
+
+        ``Revision.extras`` holds ``confidence_r2i`` / ``confidence_i2r`` (B, N, H4, W4): the mean
+        masked (u, v) weight, for heat maps; in RGB mode also ``depth_damping`` (B, H4, W4) from
+        the aggregation head.
+        """
+        if not isinstance(state, NetworkState):
+            raise TypeError(f"NetworkEstimator.revise: state must come from begin(), got {type(state).__name__}")
+        B, N = state.batch, state.renders
+        H, W = state.tgt_mask.shape[-2:]
+        _check("G", G, (B, 4, 4), f"(B={B}, 4, 4)")
+        _check("induced_r2i", induced_r2i, (B, N, H, W, 3), f"(B={B}, N={N}, H4={H}, W4={W}, 3)")
+        _check("induced_i2r", induced_i2r, (B, N, H, W, 3), f"(B={B}, N={N}, H4={H}, W4={W}, 3)")
+        if induced_r2i.dtype != induced_i2r.dtype:
+            raise TypeError(
+                f"NetworkEstimator.revise: induced_r2i and induced_i2r dtypes differ "
+                f"({induced_r2i.dtype} vs {induced_i2r.dtype})"
+            )
+        out_dtype = induced_r2i.dtype
+        dtype, device = self.network.dtype, self.network.device
+        P = B * 2 * N
+
+        # the solver's linearisation point is not learned through (as in the released code)
+        coords = torch.cat([induced_r2i, induced_i2r], dim=1).detach().to(device, dtype)  # (B, 2N, H, W, 3)
+        finite = torch.isfinite(coords).all(dim=-1)
+        coords = torch.where(finite[..., None], coords, torch.zeros_like(coords))
+        xy = coords[..., :2].reshape(P, H, W, 2)
+
+        corr = state.corr(xy)
+        if state.depth_planes is not None:
+            corr = torch.cat([corr, state.depth_planes], dim=1)
+        zinv = bilinear_sample(state.tgt_invd, xy, backend=self.backend)  # (P, 1, H, W)
+        dz = (zinv[:, 0] - coords[..., 2].reshape(P, H, W)).clamp(-DZ_LIMIT, DZ_LIMIT)[:, None]
+        if state.prev_target is None:
+            resid = torch.zeros_like(coords)
+        else:
+            resid = state.prev_target - coords
+        resid = resid.reshape(P, H, W, 3).permute(0, 3, 1, 2)
+
+        net, delta, logits = self.network.update(state.net, state.inp, corr, resid, dz)
+        delta = delta.permute(0, 2, 3, 1).reshape(B, 2 * N, H, W, 3)
+        logits = logits.permute(0, 2, 3, 1).reshape(B, 2 * N, H, W, 3)
+
+        target = coords + delta
+        # weights vanish where the source has no valid depth / object, and where the target
+        # lands off the image or off the target's object mask
+        tx, ty = target[..., 0], target[..., 1]
+        inside = (tx > 0) & (ty > 0) & (tx < W - 1) & (ty < H - 1)
+        on_mask = bilinear_sample(state.tgt_mask, target[..., :2].reshape(P, H, W, 2), backend=self.backend)
+        keep = (state.src_valid & finite & inside).to(dtype) * on_mask.view(B, 2 * N, H, W)
+        weight = torch.sigmoid(logits) * keep[..., None]
+        if self.config.rgb_only:
+            # the released RGB solver fits (u, v) only; the crop depth is a variable there
+            weight = weight * weight.new_tensor([1.0, 1.0, 0.0])
+
+        state.net = net
+        state.prev_target = target.detach()
+        state.step += 1
+
+        confidence = weight[..., :2].mean(dim=-1).detach()
+        extras: dict[str, Any] = {
+            "confidence_r2i": confidence[:, :N].to(out_dtype),
+            "confidence_i2r": confidence[:, N:].to(out_dtype),
+            "step": state.step,
+        }
+        if self.config.rgb_only:
+            net5 = net.view(B, 2 * N, -1, H, W)
+            extras["depth_damping"] = self.network.aggregate(net5[:, N:]).to(out_dtype)
+        target, weight = target.to(out_dtype), weight.to(out_dtype)
+        return Revision(
+            tgt_r2i=target[:, :N], w_r2i=weight[:, :N], tgt_i2r=target[:, N:], w_i2r=weight[:, N:], extras=extras
+        )
