@@ -240,6 +240,70 @@ inline I2RTerm i2r_term(const Vec3& a, const Mat3& RA, const Vec3& X, double d) 
   return t;
 }
 
+// A residual source pixel lifted to 3D: X in its own camera from inverse depth d.
+struct Lifted {
+  Vec3 X;
+  double d;
+};
+
+// Render pixel `it` (< n_r2i) of batch element b. False where the render is empty.
+template <typename T>
+inline bool lift_render_pixel(const Problem<T>& p, const Camera& cam, int64_t b, int64_t it, int64_t& n,
+                              int64_t& idx, Lifted& px) {
+  const int64_t HW = p.HW();
+  n = it / HW;
+  const int64_t pix = it % HW;
+  idx = (b * p.N + n) * HW + pix;
+  px.d = p.invd_r.data[idx];
+  if (!(px.d > 0)) return false;
+  px.X = cam.unproject(pix, p.W, px.d);
+  return true;
+}
+
+// Crop pixel `pix` of batch element b. False where the crop has no depth.
+template <typename T>
+inline bool lift_crop_pixel(const Problem<T>& p, const Camera& cam, int64_t b, int64_t pix, Lifted& px) {
+  px.d = p.invd_i.data[b * p.HW() + pix];
+  if (!(px.d > 0)) return false;
+  px.X = cam.unproject(pix, p.W, px.d);
+  return true;
+}
+
+// Y = A X; false when Y is closer to the camera than min_depth.
+inline bool transform_valid(const Affine& A, const Vec3& X, double min_depth, Vec3& Y) {
+  Y = A.R * X + A.t;
+  return Y.z() > min_depth;
+}
+
+// The crop pixel's sums over its image->render residuals that the Schur
+// complement of its inverse depth needs: e = sum w Jd J, gd = sum w Jd r, Hdd = sum w Jd^2.
+struct SchurSums {
+  Vec6 e = Vec6::Zero();
+  double gd = 0, Hdd = 0;
+};
+
+template <typename T>
+SchurSums schur_sums(const Problem<T>& p, const BdpnpOptions& o, const Camera& cam, const ViewTransforms& vt,
+                     int64_t b, int64_t pix, const Lifted& px) {
+  SchurSums s;
+  for (int64_t n = 0; n < p.N; ++n) {
+    Vec3 Y;
+    if (!transform_valid(vt.i2r[n], px.X, o.min_depth, Y)) continue;
+    const Projection pr(Y, cam);
+    const int64_t idx = (b * p.N + n) * p.HW() + pix;
+    for (int c = 0; c < 3; ++c) {
+      const double wc = double(p.w_i2r.data[3 * idx + c]);
+      if (wc == 0) continue;
+      const I2RTerm t = i2r_term(pr.a[c], vt.i2r[n].R, px.X, px.d);
+      const double r = double(p.tgt_i2r.data[3 * idx + c]) - pr.pi[c];
+      s.e += wc * t.Jd * t.J;
+      s.gd += wc * t.Jd * r;
+      s.Hdd += wc * t.Jd * t.Jd;
+    }
+  }
+  return s;
+}
+
 template <typename T>
 void assemble(const Problem<T>& p, const BdpnpOptions& o, const ItemSpace& items, int64_t b, int64_t begin,
               int64_t end, const ViewTransforms& vt, Accumulator& acc) {
@@ -247,13 +311,12 @@ void assemble(const Problem<T>& p, const BdpnpOptions& o, const ItemSpace& items
   const Camera cam = camera(p, b);
   const int64_t HW = p.HW(), N = p.N;
   for (int64_t it = begin; it < end; ++it) {
+    Lifted px;
+    Vec3 Y;
     if (it < items.n_r2i) {
-      const int64_t n = it / HW, pix = it % HW, idx = (b * N + n) * HW + pix;
-      const double d = p.invd_r.data[idx];
-      if (!(d > 0)) continue;
-      const Vec3 X = cam.unproject(pix, p.W, d);
-      const Vec3 Y = vt.r2i[n].R * X + vt.r2i[n].t;
-      if (!(Y.z() > o.min_depth)) continue;
+      int64_t n, idx;
+      if (!lift_render_pixel(p, cam, b, it, n, idx, px) || !transform_valid(vt.r2i[n], px.X, o.min_depth, Y))
+        continue;
       const Projection pr(Y, cam);
       const T* tg = p.tgt_r2i.data + 3 * idx;
       const T* w = p.w_r2i.data + 3 * idx;
@@ -263,36 +326,25 @@ void assemble(const Problem<T>& p, const BdpnpOptions& o, const ItemSpace& items
       }
     } else {
       const int64_t pix = it - items.n_r2i;
-      const double d = p.invd_i.data[b * HW + pix];
-      if (!(d > 0)) continue;
-      const Vec3 X = cam.unproject(pix, p.W, d);
-      double Hdd = 0, gd = 0;
-      Vec6 e = Vec6::Zero();
+      if (!lift_crop_pixel(p, cam, b, pix, px)) continue;
       for (int64_t n = 0; n < N; ++n) {
-        const Vec3 Y = vt.i2r[n].R * X + vt.i2r[n].t;
-        if (!(Y.z() > o.min_depth)) continue;
+        if (!transform_valid(vt.i2r[n], px.X, o.min_depth, Y)) continue;
         const Projection pr(Y, cam);
         const int64_t idx = (b * N + n) * HW + pix;
         const T* tg = p.tgt_i2r.data + 3 * idx;
         const T* w = p.w_i2r.data + 3 * idx;
         for (int c = 0; c < 3; ++c) {
           if (w[c] == T(0)) continue;
-          const I2RTerm t = i2r_term(pr.a[c], vt.i2r[n].R, X, d);
-          const double wc = double(w[c]), r = double(tg[c]) - pr.pi[c];
-          rows.add(t.J, wc, r);
-          if (o.depth_as_variable) {
-            e += wc * t.Jd * t.J;
-            gd += wc * t.Jd * r;
-            Hdd += wc * t.Jd * t.Jd;
-          }
+          rows.add(i2r_term(pr.a[c], vt.i2r[n].R, px.X, px.d).J, double(w[c]), double(tg[c]) - pr.pi[c]);
         }
       }
-      if (o.depth_as_variable) {
-        const double D = Hdd * (1 + o.lm) + o.ep;
+      if (o.depth_as_variable) {  // eliminate the pixel's inverse depth: H -= e e^T / D, g -= e gd / D
+        const SchurSums sc = schur_sums(p, o, cam, vt, b, pix, px);
+        const double D = sc.Hdd * (1 + o.lm) + o.ep;
         if (D > 0) {
           for (int i = 0; i < 6; ++i)
-            for (int j = i; j < 6; ++j) acc.H(i, j) -= e[i] * e[j] / D;
-          acc.g -= e * (gd / D);
+            for (int j = i; j < 6; ++j) acc.H(i, j) -= sc.e[i] * sc.e[j] / D;
+          acc.g -= sc.e * (sc.gd / D);
         }
       }
     }
@@ -423,13 +475,13 @@ void replay(const Problem<T>& p, const BdpnpOptions& o, const ItemSpace& items, 
   const Vec3 dlv = adj.dl.head<3>(), dlw = adj.dl.tail<3>();
   const bool has_lm = o.lm != 0;
   for (int64_t it = begin; it < end; ++it) {
+    Lifted px;
+    Vec3 Y;
     if (it < items.n_r2i) {
-      const int64_t n = it / HW, pix = it % HW, idx = (b * N + n) * HW + pix;
-      const double d = p.invd_r.data[idx];
-      if (!(d > 0)) continue;
-      const Vec3 X = cam.unproject(pix, p.W, d);
-      const Vec3 Y = vt.r2i[n].R * X + vt.r2i[n].t;
-      if (!(Y.z() > o.min_depth)) continue;
+      int64_t n, idx;
+      if (!lift_render_pixel(p, cam, b, it, n, idx, px) || !transform_valid(vt.r2i[n], px.X, o.min_depth, Y))
+        continue;
+      const Vec3& X = px.X;
       const Projection pr(Y, cam);
       const T* tg = p.tgt_r2i.data + 3 * idx;
       const T* w = p.w_r2i.data + 3 * idx;
@@ -462,36 +514,20 @@ void replay(const Problem<T>& p, const BdpnpOptions& o, const ItemSpace& items, 
       acc.r2i[n].t += gY;
     } else {
       const int64_t pix = it - items.n_r2i;
-      const double d = p.invd_i.data[b * HW + pix];
-      if (!(d > 0)) continue;
-      const Vec3 X = cam.unproject(pix, p.W, d);
-      // Schur coefficients need the pixel's forward sums first.
+      if (!lift_crop_pixel(p, cam, b, pix, px)) continue;
+      const Vec3& X = px.X;
+      const double d = px.d;
+      // adjoint coefficients of the Schur elimination, from the pixel's forward sums
       double ggd = 0, gHdd = 0;
       Vec6 ge = Vec6::Zero();
       if (o.depth_as_variable) {
-        double Hdd = 0, gd = 0;
-        Vec6 e = Vec6::Zero();
-        for (int64_t n = 0; n < N; ++n) {
-          const Vec3 Y = vt.i2r[n].R * X + vt.i2r[n].t;
-          if (!(Y.z() > o.min_depth)) continue;
-          const Projection pr(Y, cam);
-          const int64_t idx = (b * N + n) * HW + pix;
-          for (int c = 0; c < 3; ++c) {
-            const double wc = double(p.w_i2r.data[3 * idx + c]);
-            if (wc == 0) continue;
-            const I2RTerm t = i2r_term(pr.a[c], vt.i2r[n].R, X, d);
-            const double r = double(p.tgt_i2r.data[3 * idx + c]) - pr.pi[c];
-            e += wc * t.Jd * t.J;
-            gd += wc * t.Jd * r;
-            Hdd += wc * t.Jd * t.Jd;
-          }
-        }
-        const double D = Hdd * (1 + o.lm) + o.ep;
+        const SchurSums sc = schur_sums(p, o, cam, vt, b, pix, px);
+        const double D = sc.Hdd * (1 + o.lm) + o.ep;
         if (D > 0) {
-          const double eMe = adj.quad(e), ye = y.dot(e);
-          ge = -(adj.sym(e) + y * gd) / D;
+          const double eMe = adj.quad(sc.e), ye = y.dot(sc.e);
+          ge = -(adj.sym(sc.e) + y * sc.gd) / D;
           ggd = -ye / D;
-          gHdd = (eMe + ye * gd) / (D * D) * (1 + o.lm);
+          gHdd = (eMe + ye * sc.gd) / (D * D) * (1 + o.lm);
         }
       }
       // y.J = b.(y_v + y_w x X) for J = [b, X x b]; likewise for delta and ge
@@ -499,8 +535,7 @@ void replay(const Problem<T>& p, const BdpnpOptions& o, const ItemSpace& items, 
       const Vec3 eh = ge.head<3>() + ge.tail<3>().cross(X);
       for (int64_t n = 0; n < N; ++n) {
         const Mat3& RA = vt.i2r[n].R;
-        const Vec3 Y = RA * X + vt.i2r[n].t;
-        if (!(Y.z() > o.min_depth)) continue;
+        if (!transform_valid(vt.i2r[n], X, o.min_depth, Y)) continue;
         const Projection pr(Y, cam);
         const int64_t idx = (b * N + n) * HW + pix;
         const T* tg = p.tgt_i2r.data + 3 * idx;

@@ -7,6 +7,8 @@
 // level l is l (2r+1)^2 + (ox + r)(2r+1) + (oy + r): the x offset is outer.
 #include "kernels.h"
 
+#include <algorithm>
+
 #include "bilinear.h"
 #include "buffer.h"
 #include "parallel.h"
@@ -56,10 +58,6 @@ inline void patch_grad_from_taps(const T* g, int64_t stride, int K, const Biline
     }
 }
 
-struct Level {
-  int64_t H, W;
-};
-
 template <typename T>
 std::vector<View<T>> level_views(const py::list& levels, const char* name, int ndim, bool writable = false) {
   std::vector<View<T>> out;
@@ -69,6 +67,44 @@ std::vector<View<T>> level_views(const py::list& levels, const char* name, int n
   }
   if (out.empty()) throw std::invalid_argument(std::string(name) + ": need at least one level");
   return out;
+}
+
+
+// One window: the source pixel's level-l anchor. `far` when no tap touches the level.
+struct Window {
+  int64_t b, p;  // batch element and source pixel; i = b * P + p
+  Bilinear s;
+  int64_t H, W;  // level size
+};
+
+// Calls fn(i, l, window) for source pixels i in [begin, end) and every level.
+template <typename T, typename LevelSize, typename Fn>
+inline void for_each_window(const T* coords, int64_t begin, int64_t end, int64_t P, int L, int radius,
+                            LevelSize&& level_size, Fn&& fn) {
+  for (int64_t i = begin; i < end; ++i) {
+    const double x = coords[2 * i], y = coords[2 * i + 1];
+    for (int l = 0; l < L; ++l) {
+      int64_t H, W;
+      level_size(l, H, W);
+      const double inv = 1.0 / double(int64_t(1) << l);
+      fn(i, l, Window{i / P, i % P, Bilinear::at(x * inv, y * inv, W, H, radius), H, W});
+    }
+  }
+}
+
+// Calls fn(cell, offset) for the patch cells inside the level: cell indexes the
+// (K+1)x(K+1) patch (rows = y), offset = y * W + x in the level.
+template <typename Fn>
+inline void for_each_patch_cell(const Window& w, int radius, Fn&& fn) {
+  const int PS = 2 * radius + 2;
+  for (int jy = 0; jy < PS; ++jy) {
+    const int64_t yy = w.s.y0 - radius + jy;
+    if (yy < 0 || yy >= w.H) continue;
+    for (int jx = 0; jx < PS; ++jx) {
+      const int64_t xx = w.s.x0 - radius + jx;
+      if (xx >= 0 && xx < w.W) fn(jy * PS + jx, yy * w.W + xx);
+    }
+  }
 }
 
 }  // namespace
@@ -88,33 +124,22 @@ void corr_lookup_forward(py::list levels_l, py::array coords_a, py::array out_a,
   }
   auto out = view<T>(out_a, "out", 4, true);
   expect_shape(out, "out", {B, int64_t(L) * K * K, H1, W1});
+  auto size = [&](int l, int64_t& H, int64_t& W) { H = levels[l].dim(1), W = levels[l].dim(2); };
   py::gil_scoped_release release;
   parallel_for(B * P, 256, threads, [&](int64_t begin, int64_t end, int) {
     double patch[kMaxPatch];
-    const int PS = K + 1;
-    for (int64_t i = begin; i < end; ++i) {
-      const int64_t b = i / P, p = i % P;
-      const double x = coords.data[2 * i], y = coords.data[2 * i + 1];
-      for (int l = 0; l < L; ++l) {
-        const int64_t Hl = levels[l].dim(1), Wl = levels[l].dim(2);
-        const double inv = 1.0 / double(int64_t(1) << l);
-        const Bilinear s = Bilinear::at(x * inv, y * inv, Wl, Hl, radius);
-        T* o = out.data + (b * L * K * K + int64_t(l) * K * K) * P + p;
-        if (s.far_outside) {
-          for (int c = 0; c < K * K; ++c) o[c * P] = T(0);
-          continue;
-        }
-        const T* m = levels[l].data + i * Hl * Wl;
-        for (int jy = 0; jy < PS; ++jy) {
-          const int64_t yy = s.y0 - radius + jy;
-          for (int jx = 0; jx < PS; ++jx) {
-            const int64_t xx = s.x0 - radius + jx;
-            patch[jy * PS + jx] = (yy >= 0 && yy < Hl && xx >= 0 && xx < Wl) ? double(m[yy * Wl + xx]) : 0.0;
-          }
-        }
-        taps_from_patch(patch, K, s, o, P);
+    const int PP = (K + 1) * (K + 1);
+    for_each_window(coords.data, begin, end, P, L, radius, size, [&](int64_t i, int l, const Window& w) {
+      T* o = out.data + (w.b * L * K * K + int64_t(l) * K * K) * P + w.p;
+      if (w.s.far_outside) {
+        for (int c = 0; c < K * K; ++c) o[c * P] = T(0);
+        return;
       }
-    }
+      const T* m = levels[l].data + i * w.H * w.W;
+      std::fill(patch, patch + PP, 0.0);
+      for_each_patch_cell(w, radius, [&](int cell, int64_t off) { patch[cell] = double(m[off]); });
+      taps_from_patch(patch, K, w.s, o, P);
+    });
   });
 }
 
@@ -133,32 +158,17 @@ void corr_lookup_backward(py::list grad_levels_l, py::array coords_a, py::array 
     const std::string n = "grad_levels[" + std::to_string(l) + "]";
     expect_shape(glevels[l], n.c_str(), {B * P, glevels[l].dim(1), glevels[l].dim(2)});
   }
+  auto size = [&](int l, int64_t& H, int64_t& W) { H = glevels[l].dim(1), W = glevels[l].dim(2); };
   py::gil_scoped_release release;
   parallel_for(B * P, 256, threads, [&](int64_t begin, int64_t end, int) {
     double gpatch[kMaxPatch];
-    const int PS = K + 1;
-    for (int64_t i = begin; i < end; ++i) {
-      const int64_t b = i / P, p = i % P;
-      const double x = coords.data[2 * i], y = coords.data[2 * i + 1];
-      for (int l = 0; l < L; ++l) {
-        const int64_t Hl = glevels[l].dim(1), Wl = glevels[l].dim(2);
-        T* gm = glevels[l].data + i * Hl * Wl;
-        std::fill(gm, gm + Hl * Wl, T(0));
-        const double inv = 1.0 / double(int64_t(1) << l);
-        const Bilinear s = Bilinear::at(x * inv, y * inv, Wl, Hl, radius);
-        if (s.far_outside) continue;
-        const T* g = gout.data + (b * L * K * K + int64_t(l) * K * K) * P + p;
-        patch_grad_from_taps(g, P, K, s, gpatch);
-        for (int jy = 0; jy < PS; ++jy) {
-          const int64_t yy = s.y0 - radius + jy;
-          if (yy < 0 || yy >= Hl) continue;
-          for (int jx = 0; jx < PS; ++jx) {
-            const int64_t xx = s.x0 - radius + jx;
-            if (xx >= 0 && xx < Wl) gm[yy * Wl + xx] += static_cast<T>(gpatch[jy * PS + jx]);
-          }
-        }
-      }
-    }
+    for_each_window(coords.data, begin, end, P, L, radius, size, [&](int64_t i, int l, const Window& w) {
+      T* gm = glevels[l].data + i * w.H * w.W;
+      std::fill(gm, gm + w.H * w.W, T(0));
+      if (w.s.far_outside) return;
+      patch_grad_from_taps(gout.data + (w.b * L * K * K + int64_t(l) * K * K) * P + w.p, P, K, w.s, gpatch);
+      for_each_patch_cell(w, radius, [&](int cell, int64_t off) { gm[off] += static_cast<T>(gpatch[cell]); });
+    });
   });
 }
 
@@ -179,42 +189,29 @@ void corr_otf_forward(py::array f1_a, py::list f2_l, py::array coords_a, py::arr
   }
   auto out = view<T>(out_a, "out", 4, true);
   expect_shape(out, "out", {B, int64_t(L) * K * K, H1, W1});
+  auto size = [&](int l, int64_t& H, int64_t& W) { H = f2[l].dim(1), W = f2[l].dim(2); };
   py::gil_scoped_release release;
   parallel_for(B * P, 64, threads, [&](int64_t begin, int64_t end, int) {
     double patch[kMaxPatch], dots[kMaxPatch];
     int64_t offsets[kMaxPatch];
     int cells[kMaxPatch];
-    const int PS = K + 1;
-    for (int64_t i = begin; i < end; ++i) {
-      const int64_t b = i / P, p = i % P;
-      const double x = coords.data[2 * i], y = coords.data[2 * i + 1];
-      for (int l = 0; l < L; ++l) {
-        const int64_t Hl = f2[l].dim(1), Wl = f2[l].dim(2);
-        const double inv = 1.0 / double(int64_t(1) << l);
-        const Bilinear s = Bilinear::at(x * inv, y * inv, Wl, Hl, radius);
-        T* o = out.data + (b * L * K * K + int64_t(l) * K * K) * P + p;
-        if (s.far_outside) {
-          for (int c = 0; c < K * K; ++c) o[c * P] = T(0);
-          continue;
-        }
-        const T* m = f2[l].data + b * Hl * Wl * C;
-        int count = 0;
-        for (int jy = 0; jy < PS; ++jy) {
-          const int64_t yy = s.y0 - radius + jy;
-          for (int jx = 0; jx < PS; ++jx) {
-            const int64_t xx = s.x0 - radius + jx;
-            patch[jy * PS + jx] = 0;
-            if (yy >= 0 && yy < Hl && xx >= 0 && xx < Wl) {
-              cells[count] = jy * PS + jx;
-              offsets[count++] = (yy * Wl + xx) * C;
-            }
-          }
-        }
-        patch_dots(f1.data + i * C, m, offsets, count, C, scale, dots);
-        for (int k = 0; k < count; ++k) patch[cells[k]] = dots[k];
-        taps_from_patch(patch, K, s, o, P);
+    const int PP = (K + 1) * (K + 1);
+    for_each_window(coords.data, begin, end, P, L, radius, size, [&](int64_t i, int l, const Window& w) {
+      T* o = out.data + (w.b * L * K * K + int64_t(l) * K * K) * P + w.p;
+      if (w.s.far_outside) {
+        for (int c = 0; c < K * K; ++c) o[c * P] = T(0);
+        return;
       }
-    }
+      int count = 0;
+      for_each_patch_cell(w, radius, [&](int cell, int64_t off) {
+        cells[count] = cell;
+        offsets[count++] = off * C;
+      });
+      patch_dots(f1.data + i * C, f2[l].data + w.b * w.H * w.W * C, offsets, count, C, scale, dots);
+      std::fill(patch, patch + PP, 0.0);
+      for (int k = 0; k < count; ++k) patch[cells[k]] = dots[k];
+      taps_from_patch(patch, K, w.s, o, P);
+    });
   });
 }
 
@@ -240,39 +237,26 @@ void corr_otf_backward(py::array f1_a, py::list f2_l, py::array coords_a, py::ar
     expect_shape(f2[l], "fmap2_levels", {B, f2[l].dim(1), f2[l].dim(2), C});
     expect_shape(gf2[l], "grad_fmap2_levels", {B, f2[l].dim(1), f2[l].dim(2), C});
   }
+  auto size = [&](int l, int64_t& H, int64_t& W) { H = f2[l].dim(1), W = f2[l].dim(2); };
   py::gil_scoped_release release;
   parallel_for(B, 1, threads, [&](int64_t begin, int64_t end, int) {
     double gpatch[kMaxPatch];
     T gvals[kMaxPatch];
     int64_t offsets[kMaxPatch];
-    const int PS = K + 1;
-    for (int64_t b = begin; b < end; ++b)
-      for (int64_t p = 0; p < P; ++p) {
-        const int64_t i = b * P + p;
-        const double x = coords.data[2 * i], y = coords.data[2 * i + 1];
-        for (int l = 0; l < L; ++l) {
-          const int64_t Hl = f2[l].dim(1), Wl = f2[l].dim(2);
-          const double inv = 1.0 / double(int64_t(1) << l);
-          const Bilinear s = Bilinear::at(x * inv, y * inv, Wl, Hl, radius);
-          if (s.far_outside) continue;
-          const T* g = gout.data + (b * L * K * K + int64_t(l) * K * K) * P + p;
-          patch_grad_from_taps(g, P, K, s, gpatch);
-          int count = 0;
-          for (int jy = 0; jy < PS; ++jy) {
-            const int64_t yy = s.y0 - radius + jy;
-            if (yy < 0 || yy >= Hl) continue;
-            for (int jx = 0; jx < PS; ++jx) {
-              const int64_t xx = s.x0 - radius + jx;
-              const double gv = scale * gpatch[jy * PS + jx];
-              if (xx < 0 || xx >= Wl || gv == 0) continue;
-              gvals[count] = static_cast<T>(gv);
-              offsets[count++] = (yy * Wl + xx) * C;
-            }
-          }
-          patch_dots_adjoint(f1.data + i * C, gf1.data + i * C, f2[l].data + b * Hl * Wl * C,
-                             gf2[l].data + b * Hl * Wl * C, offsets, gvals, count, C);
-        }
-      }
+    for_each_window(coords.data, begin * P, end * P, P, L, radius, size, [&](int64_t i, int l, const Window& w) {
+      if (w.s.far_outside) return;
+      patch_grad_from_taps(gout.data + (w.b * L * K * K + int64_t(l) * K * K) * P + w.p, P, K, w.s, gpatch);
+      int count = 0;
+      for_each_patch_cell(w, radius, [&](int cell, int64_t off) {
+        const double gv = scale * gpatch[cell];
+        if (gv == 0) return;
+        gvals[count] = static_cast<T>(gv);
+        offsets[count++] = off * C;
+      });
+      const int64_t level_base = w.b * w.H * w.W * C;
+      patch_dots_adjoint(f1.data + i * C, gf1.data + i * C, f2[l].data + level_base, gf2[l].data + level_base,
+                         offsets, gvals, count, C);
+    });
   });
 }
 

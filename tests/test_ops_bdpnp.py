@@ -13,15 +13,19 @@ BACKENDS = ["torch", pytest.param("native", marks=requires_native)]
 MODES = ["both", "r2i", "i2r", "depth_as_variable"]
 
 
-def call(p, mode, backend, **kw):
-    a = list(p.args())
+def for_mode(args, mode):
+    """The bdpnp arguments and keywords of one test mode (a direction left out, or RGB)."""
+    a = list(args)
     if mode == "r2i":
         a[6] = a[7] = a[8] = None
     if mode == "i2r":
         a[3] = a[4] = a[5] = None
-    if mode == "depth_as_variable":
-        kw["depth_as_variable"] = True
-    return bdpnp(*a, backend=backend, **kw)
+    return a, {"depth_as_variable": mode == "depth_as_variable"}
+
+
+def call(p, mode, backend, **kw):
+    a, mode_kw = for_mode(p.args(), mode)
+    return bdpnp(*a, backend=backend, **mode_kw, **kw)
 
 
 def pose_error(G, G_true):
@@ -90,13 +94,7 @@ def _with_grads(p, mode, backend, iters, seed=3):
     leaves = [0, 4, 5, 7, 8]
     for i in leaves:
         a[i].requires_grad_(True)
-    kw = {}
-    if mode == "r2i":
-        a[6] = a[7] = a[8] = None
-    if mode == "i2r":
-        a[3] = a[4] = a[5] = None
-    if mode == "depth_as_variable":
-        kw["depth_as_variable"] = True
+    a, kw = for_mode(a, mode)
     G = bdpnp(*a, iters=iters, backend=backend, **kw)
     w = torch.randn(G.shape, generator=torch.Generator().manual_seed(4), dtype=G.dtype)
     (G * w).sum().backward()
@@ -125,12 +123,7 @@ def test_native_matches_torch_values_and_gradients(mode, shape):
 @pytest.mark.parametrize("mode", MODES)
 def test_gradcheck_native(mode):
     p = bdpnp_problem(B=1, N=2, H=4, W=5, noise=0.5, seed=6)
-    a = list(p.args())
-    kw = {"depth_as_variable": True} if mode == "depth_as_variable" else {}
-    if mode == "r2i":
-        a[6] = a[7] = a[8] = None
-    if mode == "i2r":
-        a[3] = a[4] = a[5] = None
+    a, kw = for_mode(p.args(), mode)
     idx = [i for i in (0, 4, 5, 7, 8) if a[i] is not None]
     for i in (5, 8):  # weights away from 0 so finite differences stay >= 0
         if a[i] is not None:

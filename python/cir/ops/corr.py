@@ -45,35 +45,30 @@ def _lookup_torch(levels: list[torch.Tensor], coords: torch.Tensor, radius: int)
     return torch.cat(out, dim=1)
 
 
-def _otf_native_backward(ctx, grad_out):
-    """Gradients to channels-last f1 and pooled f2 levels from the looked-up windows only."""
-    coords, f1_cl, *f2_cl = ctx.saved_tensors
-    g1 = torch.zeros_like(f1_cl)
-    g2 = [torch.zeros_like(f) for f in f2_cl]
-    native_module().corr_otf_backward(
-        as_numpy(f1_cl), [as_numpy(f) for f in f2_cl], as_numpy(coords), as_numpy(grad_out), g1.numpy(),
-        [g.numpy() for g in g2], ctx.radius, ctx.scale, num_threads(),
-    )
-    return (None, None, None, None, g1, *g2)
+class _WindowsNative(torch.autograd.Function):
+    """Native window lookup, from the all-pairs volume levels when given, else on the fly.
 
-
-class _LookupNative(torch.autograd.Function):
-    """All-pairs lookup: forward reads the precomputed volume levels.
-
-    The backward never forms the dense (H1 W1) x (H2 W2) gradient of the
-    volume: since level l of the volume is scale * <f1(p), pool^l(f2)(q)>, the
-    gradient w.r.t. f1 and the pooled f2 follows from the looked-up windows
-    alone (the same computation as the on-the-fly backward).
+    Either way the backward never forms the dense (H1 W1) x (H2 W2) gradient
+    of a volume: level l of the volume is scale * <f1(p), pool^l(f2)(q)>, so
+    the gradients w.r.t. f1 and the pooled f2 follow from the looked-up
+    windows alone.
     """
 
     @staticmethod
     def forward(ctx, coords, radius, scale, volume_levels, f1_cl, *f2_cl):
+        # f1_cl: (B, P, C); f2_cl[l]: (B, H_l, W_l, C) channels-last for contiguous dot products
         B, H1, W1, _ = coords.shape
         K = 2 * radius + 1
         coords = coords.detach().contiguous()
-        out = coords.new_empty(B, len(volume_levels) * K * K, H1, W1)
-        arrays = [as_numpy(v.view(v.shape[0], v.shape[-2], v.shape[-1])) for v in volume_levels]
-        native_module().corr_lookup_forward(arrays, as_numpy(coords), out.numpy(), radius, num_threads())
+        out = coords.new_empty(B, len(f2_cl) * K * K, H1, W1)
+        if volume_levels:
+            arrays = [as_numpy(v.view(v.shape[0], v.shape[-2], v.shape[-1])) for v in volume_levels]
+            native_module().corr_lookup_forward(arrays, as_numpy(coords), out.numpy(), radius, num_threads())
+        else:
+            native_module().corr_otf_forward(
+                as_numpy(f1_cl), [as_numpy(f) for f in f2_cl], as_numpy(coords), out.numpy(), radius, scale,
+                num_threads(),
+            )
         ctx.save_for_backward(coords, f1_cl, *f2_cl)
         ctx.radius, ctx.scale = radius, scale
         return out
@@ -81,7 +76,14 @@ class _LookupNative(torch.autograd.Function):
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_out):
-        return _otf_native_backward(ctx, grad_out)
+        coords, f1_cl, *f2_cl = ctx.saved_tensors
+        g1 = torch.zeros_like(f1_cl)
+        g2 = [torch.zeros_like(f) for f in f2_cl]
+        native_module().corr_otf_backward(
+            as_numpy(f1_cl), [as_numpy(f) for f in f2_cl], as_numpy(coords), as_numpy(grad_out), g1.numpy(),
+            [g.numpy() for g in g2], ctx.radius, ctx.scale, num_threads(),
+        )
+        return (None, None, None, None, g1, *g2)
 
 
 def _pooled_levels(x: torch.Tensor, num_levels: int) -> list[torch.Tensor]:
@@ -134,27 +136,6 @@ class _OnTheFlyTorch(torch.autograd.Function):
                 g1 += a
                 g2[l] += b
         return (None, None, None, g1, *g2)
-
-
-class _OnTheFlyNative(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, coords, radius, scale, unused, f1_cl, *f2_cl):
-        # f1_cl: (B, P, C); f2_cl[l]: (B, H_l, W_l, C) channels-last for contiguous dot products
-        B, H1, W1, _ = coords.shape
-        K = 2 * radius + 1
-        coords = coords.detach().contiguous()
-        out = coords.new_empty(B, len(f2_cl) * K * K, H1, W1)
-        native_module().corr_otf_forward(
-            as_numpy(f1_cl), [as_numpy(f) for f in f2_cl], as_numpy(coords), out.numpy(), radius, scale, num_threads()
-        )
-        ctx.save_for_backward(coords, f1_cl, *f2_cl)
-        ctx.radius, ctx.scale = radius, scale
-        return out
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx, grad_out):
-        return _otf_native_backward(ctx, grad_out)
 
 
 class CorrPyramid:
@@ -229,5 +210,4 @@ class CorrPyramid:
             if self.mode == "all_pairs":
                 return _lookup_torch(self.volume_levels, coords, self.radius)
             return _OnTheFlyTorch.apply(coords, self.radius, self.scale, self._f1, *self._f2_levels)
-        fn = _LookupNative if self.mode == "all_pairs" else _OnTheFlyNative
-        return fn.apply(coords, self.radius, self.scale, self.volume_levels, self._f1, *self._f2_levels)
+        return _WindowsNative.apply(coords, self.radius, self.scale, self.volume_levels, self._f1, *self._f2_levels)
