@@ -1,0 +1,191 @@
+"""State-dict compatibility with the authors' released checkpoints (paper config).
+
+The table below is the parameter name -> shape list of the authors' ``RaftSe3``
+(pose_models/raftse3.py, configs/base.gin: hdim = cdim = fdim = 128,
+solver_method "BD-PnP"), written down by instantiating their module tree. The
+RGB models ("Modified BD-PnP") add the ``agg`` head and two correlation planes.
+"""
+import pytest
+import torch
+
+from cir.model import CIRNetwork, NetworkConfig, NetworkEstimator, load_network, load_state_dict_compat, save
+from cir.model.checkpoint import load_into
+
+AUTHORS_RGBD = {
+    "fnet.conv1.weight": (32, 3, 7, 7),
+    "fnet.conv1.bias": (32,),
+    "fnet.layer1.0.conv1.weight": (32, 32, 3, 3),
+    "fnet.layer1.0.conv1.bias": (32,),
+    "fnet.layer1.0.conv2.weight": (32, 32, 3, 3),
+    "fnet.layer1.0.conv2.bias": (32,),
+    "fnet.layer1.1.conv1.weight": (32, 32, 3, 3),
+    "fnet.layer1.1.conv1.bias": (32,),
+    "fnet.layer1.1.conv2.weight": (32, 32, 3, 3),
+    "fnet.layer1.1.conv2.bias": (32,),
+    "fnet.layer2.0.conv1.weight": (64, 32, 3, 3),
+    "fnet.layer2.0.conv1.bias": (64,),
+    "fnet.layer2.0.conv2.weight": (64, 64, 3, 3),
+    "fnet.layer2.0.conv2.bias": (64,),
+    "fnet.layer2.0.downsample.0.weight": (64, 32, 1, 1),
+    "fnet.layer2.0.downsample.0.bias": (64,),
+    "fnet.layer2.1.conv1.weight": (64, 64, 3, 3),
+    "fnet.layer2.1.conv1.bias": (64,),
+    "fnet.layer2.1.conv2.weight": (64, 64, 3, 3),
+    "fnet.layer2.1.conv2.bias": (64,),
+    "fnet.layer3.0.conv1.weight": (128, 64, 3, 3),
+    "fnet.layer3.0.conv1.bias": (128,),
+    "fnet.layer3.0.conv2.weight": (128, 128, 3, 3),
+    "fnet.layer3.0.conv2.bias": (128,),
+    "fnet.layer3.0.downsample.0.weight": (128, 64, 1, 1),
+    "fnet.layer3.0.downsample.0.bias": (128,),
+    "fnet.layer3.1.conv1.weight": (128, 128, 3, 3),
+    "fnet.layer3.1.conv1.bias": (128,),
+    "fnet.layer3.1.conv2.weight": (128, 128, 3, 3),
+    "fnet.layer3.1.conv2.bias": (128,),
+    "fnet.conv2.weight": (128, 128, 1, 1),
+    "fnet.conv2.bias": (128,),
+    "cnet.conv1.weight": (32, 6, 7, 7),
+    "cnet.conv1.bias": (32,),
+    "cnet.layer1.0.conv1.weight": (32, 32, 3, 3),
+    "cnet.layer1.0.conv1.bias": (32,),
+    "cnet.layer1.0.conv2.weight": (32, 32, 3, 3),
+    "cnet.layer1.0.conv2.bias": (32,),
+    "cnet.layer1.1.conv1.weight": (32, 32, 3, 3),
+    "cnet.layer1.1.conv1.bias": (32,),
+    "cnet.layer1.1.conv2.weight": (32, 32, 3, 3),
+    "cnet.layer1.1.conv2.bias": (32,),
+    "cnet.layer2.0.conv1.weight": (64, 32, 3, 3),
+    "cnet.layer2.0.conv1.bias": (64,),
+    "cnet.layer2.0.conv2.weight": (64, 64, 3, 3),
+    "cnet.layer2.0.conv2.bias": (64,),
+    "cnet.layer2.0.downsample.0.weight": (64, 32, 1, 1),
+    "cnet.layer2.0.downsample.0.bias": (64,),
+    "cnet.layer2.1.conv1.weight": (64, 64, 3, 3),
+    "cnet.layer2.1.conv1.bias": (64,),
+    "cnet.layer2.1.conv2.weight": (64, 64, 3, 3),
+    "cnet.layer2.1.conv2.bias": (64,),
+    "cnet.layer3.0.conv1.weight": (128, 64, 3, 3),
+    "cnet.layer3.0.conv1.bias": (128,),
+    "cnet.layer3.0.conv2.weight": (128, 128, 3, 3),
+    "cnet.layer3.0.conv2.bias": (128,),
+    "cnet.layer3.0.downsample.0.weight": (128, 64, 1, 1),
+    "cnet.layer3.0.downsample.0.bias": (128,),
+    "cnet.layer3.1.conv1.weight": (128, 128, 3, 3),
+    "cnet.layer3.1.conv1.bias": (128,),
+    "cnet.layer3.1.conv2.weight": (128, 128, 3, 3),
+    "cnet.layer3.1.conv2.bias": (128,),
+    "cnet.conv2.weight": (256, 128, 1, 1),
+    "cnet.conv2.bias": (256,),
+    "update.corr_encoder.0.weight": (128, 196, 1, 1),
+    "update.corr_encoder.0.bias": (128,),
+    "update.corr_encoder.2.weight": (128, 128, 3, 3),
+    "update.corr_encoder.2.bias": (128,),
+    "update.flow_encoder.0.weight": (128, 3, 7, 7),
+    "update.flow_encoder.0.bias": (128,),
+    "update.flow_encoder.2.weight": (64, 128, 3, 3),
+    "update.flow_encoder.2.bias": (64,),
+    "update.dz_encoder.0.weight": (128, 1, 7, 7),
+    "update.dz_encoder.0.bias": (128,),
+    "update.dz_encoder.2.weight": (64, 128, 3, 3),
+    "update.dz_encoder.2.bias": (64,),
+    "update.weight.0.weight": (128, 128, 3, 3),
+    "update.weight.0.bias": (128,),
+    "update.weight.2.weight": (3, 128, 3, 3),
+    "update.weight.2.bias": (3,),
+    "update.delta.0.weight": (128, 128, 3, 3),
+    "update.delta.0.bias": (128,),
+    "update.delta.2.weight": (3, 128, 3, 3),
+    "update.delta.2.bias": (3,),
+    "update.gru.convz.weight": (128, 512, 3, 3),
+    "update.gru.convz.bias": (128,),
+    "update.gru.convr.weight": (128, 512, 3, 3),
+    "update.gru.convr.bias": (128,),
+    "update.gru.convq.weight": (128, 512, 3, 3),
+    "update.gru.convq.bias": (128,),
+}
+
+AUTHORS_RGB_CHANGES = {
+    "update.corr_encoder.0.weight": (128, 198, 1, 1),
+    "agg.conv1.weight": (128, 128, 3, 3),
+    "agg.conv1.bias": (128,),
+    "agg.conv2.weight": (128, 128, 3, 3),
+    "agg.conv2.bias": (128,),
+    "agg.eta.0.weight": (1, 128, 3, 3),
+    "agg.eta.0.bias": (1,),
+}
+AUTHORS_RGB = {**AUTHORS_RGBD, **AUTHORS_RGB_CHANGES}
+
+
+def _released(table, prefix="module."):
+    """A state dict as the authors' DDP training saved it: random values, their names and shapes."""
+    g = torch.Generator().manual_seed(1)
+    return {prefix + k: torch.randn(s, generator=g) for k, s in table.items()}
+
+
+def test_table_sizes():
+    # the authors' parameter counts: 3,868,006 (RGB-D) and 4,164,583 (RGB)
+    count = lambda t: sum(torch.Size(s).numel() for s in t.values())  # noqa: E731
+    assert (len(AUTHORS_RGBD), count(AUTHORS_RGBD)) == (90, 3868006)
+    assert (len(AUTHORS_RGB), count(AUTHORS_RGB)) == (96, 4164583)
+
+
+@pytest.mark.parametrize("rgb_only,table", [(False, AUTHORS_RGBD), (True, AUTHORS_RGB)])
+def test_paper_names_and_shapes(rgb_only, table):
+    net = CIRNetwork(NetworkConfig.paper(rgb_only=rgb_only))
+    assert {k: tuple(v.shape) for k, v in net.state_dict().items()} == table
+
+
+@pytest.mark.parametrize("rgb_only,table", [(False, AUTHORS_RGBD), (True, AUTHORS_RGB)])
+def test_released_state_dict_loads_strict(rgb_only, table, tmp_path):
+    sd = _released(table)
+    path = tmp_path / "released.pth"
+    torch.save(sd, path)
+    stripped = load_state_dict_compat(path)
+    assert set(stripped) == set(table)
+    net = CIRNetwork(NetworkConfig.paper(rgb_only=rgb_only))
+    net.load_state_dict(stripped, strict=True)
+    for k, v in net.state_dict().items():
+        assert torch.equal(v, sd["module." + k])
+    # from a path with no config: paper, RGB inferred from the agg keys
+    loaded = load_network(path)
+    assert loaded.config == NetworkConfig.paper(rgb_only=rgb_only)
+    assert torch.equal(loaded.update.gru.convq.weight, sd["module.update.gru.convq.weight"])
+    est = NetworkEstimator.from_checkpoint(path)
+    assert not est.network.training and est.config.rgb_only == rgb_only
+
+
+def test_wrong_shape_is_named():
+    sd = load_state_dict_compat(_released(AUTHORS_RGBD))
+    sd["update.gru.convz.weight"] = torch.zeros(128, 384, 3, 3)
+    with pytest.raises(ValueError, match=r"update\.gru\.convz\.weight: checkpoint \(128, 384, 3, 3\), network \(128, 512, 3, 3\)"):
+        load_into(CIRNetwork(NetworkConfig.paper()), sd)
+
+
+def test_missing_and_unexpected_keys_are_named():
+    sd = load_state_dict_compat(_released(AUTHORS_RGB))
+    with pytest.raises(ValueError, match=r"unexpected keys \['agg\.conv1\.bias'"):
+        load_network(sd, config=NetworkConfig.paper(rgb_only=False))
+    del sd["fnet.conv2.bias"]
+    with pytest.raises(ValueError, match=r"missing keys \['fnet\.conv2\.bias'\]"):
+        load_network(sd)
+
+
+def test_not_a_state_dict(tmp_path):
+    with pytest.raises(ValueError, match="not a tensor"):
+        load_state_dict_compat({"fnet.conv1.weight": [1, 2, 3]})
+    with pytest.raises(FileNotFoundError, match="no checkpoint file"):
+        load_state_dict_compat(tmp_path / "nope.pth")
+    with pytest.raises(TypeError, match="path_or_dict"):
+        load_state_dict_compat(42)
+
+
+def test_save_round_trip_keeps_config(tmp_path):
+    cfg = NetworkConfig.small(rgb_only=True)
+    net = CIRNetwork(cfg)
+    path = tmp_path / "small.pt"
+    save(net, path, step=7)
+    back = load_network(path)
+    assert back.config == cfg
+    for (k, a), (k2, b) in zip(net.state_dict().items(), back.state_dict().items()):
+        assert k == k2 and torch.equal(a, b)
+    assert torch.load(path, weights_only=True)["meta"] == {"step": 7}
