@@ -219,3 +219,57 @@ def load_objects(
             raise KeyError(f"obj_id {obj_id} is not in {os.path.join(os.fspath(models_dir), 'models_info.json')} (has {sorted(info)})")
         out[obj_id] = load_object(model_path(models_dir, obj_id), obj_id, scale=scale, info=info[obj_id], n_points=n_points, seed=seed)
     return out
+
+
+class Objects(Mapping):
+    """The object models a refiner renders, keyed by obj_id (a read-only mapping to :class:`ObjectModel`).
+
+    Build it with :meth:`from_bop_models` (a BOP ``models`` folder, millimetres),
+    :meth:`from_meshes` (trimesh meshes, metres) or :meth:`from_files` (mesh files).
+    """
+
+    def __init__(self, models: Mapping[int, ObjectModel]):
+        self._models = {int(k): v for k, v in models.items()}
+        for k, v in self._models.items():
+            if not isinstance(v, ObjectModel):
+                raise TypeError(f"Objects: entry {k} is a {type(v).__name__}, expected ObjectModel (use Objects.from_meshes)")
+
+    @classmethod
+    def from_bop_models(cls, models_dir: str | os.PathLike, *, obj_ids: list[int] | None = None, n_points: int = 2000) -> "Objects":
+        """Load ``obj_XXXXXX.ply`` + ``models_info.json`` (millimetres) from a BOP models folder."""
+        return cls(load_objects(models_dir, obj_ids=obj_ids, n_points=n_points))
+
+    @classmethod
+    def from_meshes(cls, meshes: Mapping[int, trimesh.Trimesh], *, scale: float = 1.0, n_points: int = 2000) -> "Objects":
+        """Meshes keyed by obj_id; ``scale`` converts their units to metres (1.0: already metres)."""
+        out = {}
+        for obj_id, mesh in meshes.items():
+            if isinstance(mesh, trimesh.Scene):
+                mesh = mesh.to_geometry() if hasattr(mesh, "to_geometry") else mesh.dump(concatenate=True)
+            if not isinstance(mesh, trimesh.Trimesh):
+                raise TypeError(f"Objects.from_meshes: object {obj_id} is a {type(mesh).__name__}, expected trimesh.Trimesh")
+            if scale != 1.0:
+                mesh = mesh.copy()
+                mesh.apply_scale(scale)
+            out[int(obj_id)] = make_object(mesh, int(obj_id), n_points=n_points)
+        return cls(out)
+
+    @classmethod
+    def from_files(cls, paths: Mapping[int, str | os.PathLike], *, scale: float = 1.0, n_points: int = 2000) -> "Objects":
+        """Mesh files (PLY, OBJ, GLB, ...) keyed by obj_id; ``scale`` converts file units to metres (BOP: 0.001)."""
+        return cls({int(k): load_object(p, int(k), scale=scale, n_points=n_points) for k, p in paths.items()})
+
+    def __getitem__(self, obj_id: int) -> ObjectModel:
+        try:
+            return self._models[int(obj_id)]
+        except KeyError:
+            raise KeyError(f"unknown obj_id {obj_id}; these objects are {sorted(self._models)}") from None
+
+    def __iter__(self):
+        return iter(self._models)
+
+    def __len__(self) -> int:
+        return len(self._models)
+
+    def __repr__(self) -> str:
+        return f"Objects({sorted(self._models)})"

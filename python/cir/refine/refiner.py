@@ -1,0 +1,136 @@
+"""The public entry point: ``cir.Refiner``.
+
+Example::
+
+    import cir
+    ref = cir.Refiner(flow="dis")                        # or cir.Refiner.from_pretrained(path)
+    objects = cir.Objects.from_bop_models("models/")
+    out = ref.refine(rgb, depth, K, obj_ids, init_poses, objects=objects)  # depth None -> RGB mode
+    out.poses, out.scores, out.timings
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from .loop import refine_objects
+from .presets import RefineConfig, preset
+from .validate import check_depth, check_K, check_rgb, pose_problem
+
+
+@dataclass
+class RefineOutput:
+    """Result of :meth:`Refiner.refine` for the M objects of one image."""
+
+    poses: np.ndarray  # (M, 4, 4) refined object-to-camera poses, metres
+    scores: np.ndarray  # (M,) confidence in [0, 1]: mean weight the last iteration gave the object's pixels
+    timings: dict[str, float]  # seconds per stage (crop, render, flow, solve) and total, for the image
+    history: list[np.ndarray] = field(default_factory=list)  # (M, 4, 4) poses after each outer loop
+    extras: dict[str, Any] | None = None  # the estimator's last extras (e.g. confidence maps)
+
+
+class Refiner:
+    """Coupled iterative refinement of 6D object poses.
+
+    Args:
+        flow: ``"dis"`` (training-free OpenCV DIS flow); for a learned model use
+            :meth:`from_pretrained`.
+        objects: default :class:`cir.Objects` (or ``{obj_id: ObjectModel}``) for :meth:`refine`.
+        preset: ``"fast"``, ``"default"`` or ``"accurate"``.
+        config: a full :class:`RefineConfig` (overrides ``preset``).
+        estimator: any ``CorrespondenceEstimator`` (overrides ``flow``).
+        threads: torch CPU threads (None: leave as is).
+    """
+
+    def __init__(self, flow: str = "dis", *, objects: Any = None, preset: str = "default",
+                 config: RefineConfig | None = None, estimator: Any = None, threads: int | None = None):
+        learned = estimator is not None and flow != "dis"
+        if estimator is None:
+            if flow != "dis":
+                raise ValueError(f"Refiner: unknown flow {flow!r}; use flow='dis' or Refiner.from_pretrained(path)")
+            from .dis import DisEstimator
+
+            estimator = DisEstimator()
+        self.estimator = estimator
+        self.flow = flow
+        self.config = (config or _preset(preset, learned)).validate()
+        self.objects = objects
+        self._renderers: dict[int, tuple[Any, Any]] = {}
+        if threads is not None:
+            torch.set_num_threads(int(threads))
+
+    @classmethod
+    def from_pretrained(cls, path: str | os.PathLike, *, preset: str = "default", **kwargs: Any) -> "Refiner":
+        """A refiner with the learned correspondence network of checkpoint ``path``."""
+        try:
+            from ..model import NetworkEstimator  # provided by cir.model
+        except ImportError as err:
+            raise RuntimeError(f"Refiner.from_pretrained: the learned model (cir.model.NetworkEstimator) is not "
+                               f"available in this installation ({err}); use Refiner(flow='dis')") from None
+        if not os.path.exists(os.fspath(path)):
+            raise FileNotFoundError(f"Refiner.from_pretrained: checkpoint not found: {path}")
+        est = NetworkEstimator.from_checkpoint(path)
+        return cls(flow="learned", estimator=est, preset=preset, **kwargs)
+
+    def _renderer(self, objects: Any):
+        key = id(objects)
+        if key not in self._renderers:
+            from ..render import Renderer
+
+            w, h = self.config.crop_size
+            self._renderers[key] = (objects, Renderer(dict(objects), w, h))  # keep objects alive with its key
+        return self._renderers[key][1]
+
+    def refine(self, rgb: Any, depth: Any, K: Any, obj_ids: Sequence[int], init_poses: Any, *,
+               objects: Any = None) -> RefineOutput:
+        """Refine the poses of M objects seen in one image.
+
+        Args:
+            rgb: (H, W, 3) uint8 or float in [0, 1].
+            depth: (H, W) metres (0 = missing), or None to refine from RGB only.
+            K: (3, 3) intrinsics, OpenCV convention (pixel centres at integers).
+            obj_ids: M object ids, keys of ``objects``.
+            init_poses: (M, 4, 4) initial object-to-camera poses, metres.
+            objects: the models (default: the refiner's ``objects``).
+
+        Raises ``ValueError`` naming the first bad input (and the object index for poses).
+        """
+        objects = objects if objects is not None else self.objects
+        if objects is None:
+            raise ValueError("Refiner.refine: no objects; pass objects=cir.Objects.from_bop_models(...) here or to Refiner(...)")
+        img = check_rgb(rgb)
+        size = img.shape[:2]
+        Kn = check_K(K, size)
+        d = None if depth is None else check_depth(depth, size)
+        obj_ids = [int(o) for o in obj_ids]
+        poses = np.asarray(init_poses.detach().cpu().numpy() if hasattr(init_poses, "detach") else init_poses, dtype=np.float64)
+        if poses.shape == (4, 4) and len(obj_ids) == 1:
+            poses = poses[None]
+        if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) != len(obj_ids):
+            raise ValueError(f"init_poses: expected ({len(obj_ids)}, 4, 4) for {len(obj_ids)} obj_ids, got {poses.shape}")
+        if not obj_ids:
+            return RefineOutput(np.zeros((0, 4, 4)), np.zeros(0), {"total": 0.0})
+        for i, o in enumerate(obj_ids):
+            if o not in objects:
+                raise ValueError(f"obj_ids[{i}] = {o} is not among the objects {sorted(objects)}")
+            problem = pose_problem(poses[i], Kn, size, np.asarray(objects[o].points, np.float64))
+            if problem:
+                raise ValueError(f"init_poses[{i}] (obj_id {o}): {problem}")
+        renderer = self._renderer(objects)
+        n_pts = min(len(objects[o].points) for o in obj_ids)
+        points = torch.stack([torch.as_tensor(np.asarray(objects[o].points[:n_pts], np.float64)) for o in obj_ids])
+        res = refine_objects(
+            torch.from_numpy(img).permute(2, 0, 1).contiguous(),
+            None if d is None else torch.from_numpy(d),
+            torch.from_numpy(Kn), obj_ids, points, torch.from_numpy(poses), renderer, self.estimator, self.config,
+        )
+        return RefineOutput(res.poses.numpy(), res.scores.numpy().astype(np.float64), res.timings,
+                            [h.numpy() for h in res.history], res.extras)
+
+
+def _preset(name: str, learned: bool) -> RefineConfig:
+    return preset(name, learned=learned)

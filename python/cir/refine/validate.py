@@ -1,0 +1,93 @@
+"""Input checks of the refiner, each with a message that says what is wrong and how to fix it."""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+MAX_TRANSLATION_M = 20.0  # farther than this is almost surely a translation given in millimetres
+
+
+def _array(x: Any, name: str) -> np.ndarray:
+    if hasattr(x, "detach"):
+        x = x.detach().cpu().numpy()
+    try:
+        return np.asarray(x)
+    except Exception as err:
+        raise TypeError(f"{name}: expected an array, got {type(x).__name__} ({err})") from None
+
+
+def check_rgb(rgb: Any) -> np.ndarray:
+    """(H, W, 3) uint8, or float in [0, 1] -> float32 (H, W, 3) in [0, 1]."""
+    a = _array(rgb, "rgb")
+    if a.ndim != 3 or a.shape[2] != 3:
+        raise ValueError(f"rgb: expected an (H, W, 3) image, got shape {a.shape}")
+    if a.dtype == np.uint8:
+        return a.astype(np.float32) / 255.0
+    if not np.issubdtype(a.dtype, np.floating):
+        raise TypeError(f"rgb: expected uint8 or float in [0, 1], got dtype {a.dtype}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError("rgb: contains NaN or inf")
+    if a.max() > 1.0 + 1e-6 or a.min() < -1e-6:
+        raise ValueError(f"rgb: float images must lie in [0, 1], got [{a.min():.3g}, {a.max():.3g}] (pass uint8 for 0..255)")
+    return a.astype(np.float32)
+
+
+def check_depth(depth: Any, size: tuple[int, int]) -> np.ndarray:
+    """(H, W) metres, 0 = missing -> float64; rejects empty maps and millimetres."""
+    a = _array(depth, "depth")
+    H, W = size
+    if a.shape != (H, W):
+        raise ValueError(f"depth: expected ({H}, {W}) like the image, got {a.shape}")
+    if not np.issubdtype(a.dtype, np.floating) and not np.issubdtype(a.dtype, np.integer):
+        raise TypeError(f"depth: expected a numeric array in metres, got dtype {a.dtype}")
+    a = np.where(np.isfinite(a), a, 0).astype(np.float64)
+    valid = a > 0
+    if not valid.any():
+        raise ValueError("depth: the depth map is empty (no pixel > 0); pass depth=None to refine from RGB only")
+    if np.median(a[valid]) > 50:
+        raise ValueError(f"depth: median {np.median(a[valid]):.4g}; depth must be in metres (divide millimetres by 1000)")
+    return a
+
+
+def check_K(K: Any, size: tuple[int, int]) -> np.ndarray:
+    a = _array(K, "K").astype(np.float64)
+    H, W = size
+    if a.shape != (3, 3):
+        raise ValueError(f"K: expected a (3, 3) intrinsic matrix, got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError("K: contains NaN or inf")
+    if a[0, 0] <= 0 or a[1, 1] <= 0:
+        raise ValueError(f"K: focal lengths must be positive, got fx={a[0, 0]:.4g}, fy={a[1, 1]:.4g}")
+    if not np.allclose(a[2], [0, 0, 1]) or a[1, 0] != 0:
+        raise ValueError(f"K: expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {a.tolist()}")
+    if not (0 <= a[0, 2] <= W and 0 <= a[1, 2] <= H):
+        raise ValueError(f"K: principal point ({a[0, 2]:.4g}, {a[1, 2]:.4g}) lies outside the {W}x{H} image")
+    return a
+
+
+def pose_problem(pose: Any, K: np.ndarray, size: tuple[int, int], points: np.ndarray) -> str | None:
+    """What is wrong with one initial pose (4, 4), or None if it can be refined."""
+    P = _array(pose, "pose").astype(np.float64)
+    if P.shape != (4, 4):
+        return f"expected a 4x4 pose, got shape {P.shape}"
+    if not np.all(np.isfinite(P)):
+        return "pose contains NaN or inf"
+    R, t = P[:3, :3], P[:3, 3]
+    if np.abs(R @ R.T - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0:
+        return "rotation is not orthonormal with det +1"
+    if np.linalg.norm(t) > MAX_TRANSLATION_M:
+        return (f"translation {np.round(t, 3).tolist()} is {np.linalg.norm(t):.4g} m from the camera; "
+                "poses must be in metres (was t given in millimetres?)")
+    if t[2] <= 0:
+        return f"object centre is behind the camera (t_z = {t[2]:.4g} m)"
+    X = points @ R.T + t
+    front = X[:, 2] > 1e-3
+    if not front.any():
+        return "object is entirely behind the camera"
+    uv = X[front, :2] / X[front, 2:] * np.array([K[0, 0], K[1, 1]]) + K[:2, 2]
+    H, W = size
+    inside = (uv[:, 0] >= -0.5) & (uv[:, 0] <= W - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= H - 0.5)
+    if not inside.any():
+        return "object projects entirely outside the image"
+    return None
