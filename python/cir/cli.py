@@ -14,6 +14,9 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("cir.eval.cli", "BOP19 scores (VSD, MSSD, MSPD recall and their average) of a results CSV"),
     "synth": ("cir.data.synth", "write a synthetic BOP-format dataset (procedural or given objects)"),
+    "refine": ("cir.refine.cli_refine", "refine the poses of a BOP results CSV (DIS flow or a learned model)"),
+    "viz": ("cir.refine.viz", "overlay PNGs: model contours at the initial and refined poses"),
+    "demo": ("cir.refine.demo", "synthesise a scene, perturb, refine, score: the before/after table"),
 }
 
 

@@ -29,3 +29,24 @@ def perturb_poses(poses: np.ndarray, rng: np.random.Generator, *, euler_std_deg:
     out[:, :3, :3] = R @ poses[:, :3, :3]
     out[:, :3, 3] = poses[:, :3, 3] + rng.normal(0.0, 1.0, size=(n, 3)) * np.asarray(translation_std_m)
     return out
+
+
+def perturbed_ground_truth(dataset, seed: int = 0, *, targets_only: bool = True, min_visib_fract: float = 0.0,
+                           euler_std_deg: float = EULER_STD_DEG, translation_std_m=TRANSLATION_STD_M) -> list:
+    """Initial estimates for a BOP dataset: its ground-truth poses perturbed (``PoseEstimate`` list, score 1).
+
+    With ``targets_only`` (and a test_targets_bop19.json) only the target images are used.
+    """
+    from ..data.results import PoseEstimate
+
+    rng = np.random.default_rng(seed)
+    out = []
+    use_targets = targets_only and dataset.targets is not None
+    for image in dataset.images(targets_only=use_targets):
+        insts = [i for i in image.instances if (i.visib_fract is None or i.visib_fract >= min_visib_fract)]
+        if not insts:
+            continue
+        poses = perturb_poses(np.stack([i.pose for i in insts]), rng, euler_std_deg=euler_std_deg,
+                              translation_std_m=translation_std_m)
+        out += [PoseEstimate(image.scene_id, image.im_id, i.obj_id, p) for i, p in zip(insts, poses)]
+    return out
