@@ -1,0 +1,57 @@
+"""DIS flow: the training-free mode must improve MSSD on a tiny synthetic scene (fixed seeds)."""
+import numpy as np
+import pytest
+
+import cir
+from cir.data.bop import BopDataset
+from cir.eval import mssd
+from cir.geometry.symmetry import symmetries
+from cir.refine.noise import perturbed_ground_truth
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    from cir.data.synth import generate
+
+    root = tmp_path_factory.mktemp("dis_synth")
+    generate(root, scenes=1, images=1, seed=5, objects_per_image=(4, 4), num_procedural=4, progress=False)
+    return BopDataset(root)
+
+
+def _mssd_rel(obj, P, gt):
+    e = mssd(P[:3, :3], P[:3, 3:] * 1000, gt[:3, :3], gt[:3, 3:] * 1000, obj.points * 1000, symmetries(obj.info))
+    return e / (obj.diameter * 1000)
+
+
+@pytest.mark.parametrize("mode", ["rgbd", "rgb"])
+def test_dis_improves_mssd(dataset, mode):
+    objects = cir.Objects.from_bop_models(dataset.models_dir)
+    init = perturbed_ground_truth(dataset, seed=0, min_visib_fract=0.5)
+    image = dataset.image(init[0].scene_id, init[0].im_id)
+    gt = {i.obj_id: i.pose for i in image.instances}
+    assert len(init) >= 3
+    ref = cir.Refiner(flow="dis", objects=objects, preset="fast" if mode == "rgbd" else "default")
+    out = ref.refine(image.rgb(), image.depth() if mode == "rgbd" else None, image.K,
+                     [e.obj_id for e in init], np.stack([e.pose for e in init]))
+    before = np.array([_mssd_rel(objects[e.obj_id], e.pose, gt[e.obj_id]) for e in init])
+    after = np.array([_mssd_rel(objects[e.obj_id], p, gt[e.obj_id]) for e, p in zip(init, out.poses)])
+    # RGB-D must halve the median error and land close (MSSD under 5% of the diameter) on most objects;
+    # RGB (scale from flow alone) must cut the median error by a third
+    assert np.median(after) < (0.5 if mode == "rgbd" else 0.67) * np.median(before), (before, after)
+    if mode == "rgbd":
+        assert (after < 0.05).mean() >= 0.5, after
+    assert out.scores.shape == (len(init),) and np.all((out.scores >= 0) & (out.scores <= 1))
+    assert {"crop", "render", "flow", "solve", "total"} <= set(out.timings)
+
+
+def test_dis_scores_rank_failures_low(dataset):
+    """A pose far from the object (here: shifted 8 cm sideways) gets a lower confidence than a good one."""
+    objects = cir.Objects.from_bop_models(dataset.models_dir)
+    image = next(dataset.images())
+    inst = max(image.instances, key=lambda i: i.visib_fract)
+    good = inst.pose.copy()
+    far = inst.pose.copy()
+    far[0, 3] += 0.08
+    ref = cir.Refiner(flow="dis", objects=objects, preset="fast")
+    out = ref.refine(image.rgb(), image.depth(), image.K, [inst.obj_id, inst.obj_id], np.stack([good, far]))
+    assert out.scores[0] > out.scores[1]
