@@ -13,7 +13,8 @@ import argparse
 import os
 import sys
 import time
-from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Any, Callable
 
 import numpy as np
 
@@ -36,105 +37,129 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def _report(msg: str) -> None:
+def _stderr(msg: str) -> None:
     print(f"cir refine: {msg}", file=sys.stderr)
 
 
-def run(args: argparse.Namespace) -> int:
+@dataclass
+class DatasetRun:
+    """What :func:`refine_estimates` did."""
+
+    estimates: list  # refined PoseEstimate, in dataset order
+    skipped: int = 0  # rows that could not be refined (each reported)
+    images: int = 0  # images refined
+    timings: dict[str, float] = field(default_factory=dict)  # summed seconds per stage
+    objects: int = 0
+
+
+def refine_estimates(dataset: Any, estimates: list, refiner: Any, *, mode: str = "rgbd", targets_only: bool = False,
+                     report: Callable[[str], None] = _stderr, progress: bool = True, source: str = "init") -> DatasetRun:
+    """Refine ``estimates`` (``PoseEstimate``, metres) on a ``BopDataset``, image by image.
+
+    ``refiner.objects`` must hold every object named; rows that cannot be refined are passed to
+    ``report`` and skipped. ``source`` names the estimates' file in the messages.
+    """
     from tqdm import tqdm
 
-    from ..data.bop import BopDataset
-    from ..data.objects import Objects
-    from ..data.results import PoseEstimate, read_results, write_results
-    from .refiner import Refiner
+    from ..data.results import PoseEstimate
     from .validate import check_depth, pose_problem
 
-    try:
-        ds = BopDataset(args.dataset, args.split, models=args.models)
-        estimates = read_results(args.init)
-        known_objs = set(ds.obj_ids)
-    except (OSError, ValueError, KeyError) as err:
-        _report(f"error: {err}")
-        return 2
-    all_images = set(ds.image_keys)
+    objects = refiner.objects
+    all_images = set(dataset.image_keys)
     image_set = set(all_images)
-    if args.targets_only:
-        if ds.targets is None:
-            _report(f"error: --targets-only needs {os.path.join(ds.root, 'test_targets_bop19.json')}")
-            return 2
-        image_set &= {(int(t["scene_id"]), int(t["im_id"])) for t in ds.targets}
-
-    bad = 0
+    if targets_only:
+        if dataset.targets is None:
+            raise FileNotFoundError(f"targets_only needs {os.path.join(dataset.root, 'test_targets_bop19.json')}")
+        image_set &= {(int(t["scene_id"]), int(t["im_id"])) for t in dataset.targets}
+    run = DatasetRun([])
     by_image: dict[tuple[int, int], list] = {}
-    for e in estimates:
-        where = f"{args.init}:{e.line}"
+    for i, e in enumerate(estimates):
+        where = f"{source}:{e.line}" if getattr(e, "line", None) else f"{source} entry {i}"
         key = (e.scene_id, e.im_id)
         if key not in all_images:
-            _report(f"{where}: scene {e.scene_id} image {e.im_id} is not in {ds.split_path}; row skipped")
-            bad += 1
-        elif e.obj_id not in known_objs:
-            _report(f"{where}: obj_id {e.obj_id} is not in {ds.models_dir}/models_info.json (has {sorted(known_objs)}); row skipped")
-            bad += 1
+            report(f"{where}: scene {e.scene_id} image {e.im_id} is not in {dataset.split_path}; row skipped")
+            run.skipped += 1
+        elif e.obj_id not in objects:
+            report(f"{where}: obj_id {e.obj_id} is not in {dataset.models_dir}/models_info.json "
+                   f"(has {dataset.obj_ids}); row skipped")
+            run.skipped += 1
         elif key in image_set:
-            by_image.setdefault(key, []).append(e)
-    order = [k for k in ds.image_keys if k in by_image]  # dataset order
-    used = sorted({e.obj_id for k in order for e in by_image[k]})
-    if not order:
-        _report("nothing to refine")
-        write_results(args.out, [])
-        return 1
-    objects = Objects(ds.load_objects(used))
-    try:
-        if args.weights:
-            ref = Refiner.from_pretrained(args.weights, preset=args.preset, objects=objects, threads=args.threads)
-        else:
-            ref = Refiner(flow=args.flow or "dis", preset=args.preset, objects=objects, threads=args.threads)
-    except (OSError, RuntimeError, ValueError) as err:
-        _report(f"error: {err}")
-        return 2
-
-    out: list = []
-    n_done = 0
-    bar = tqdm(order, desc="cir refine", unit="img", disable=args.quiet, file=sys.stderr)
+            by_image.setdefault(key, []).append((where, e))
+    order = [k for k in dataset.image_keys if k in by_image]  # dataset order
+    bar = tqdm(order, desc="cir refine", unit="img", disable=not progress, file=sys.stderr)
     for scene_id, im_id in bar:
         start = time.perf_counter()
         rows = by_image[(scene_id, im_id)]
-        image = ds.image(scene_id, im_id)
+        image = dataset.image(scene_id, im_id)
         where_im = f"scene {scene_id} image {im_id}"
         try:
             rgb = image.rgb()
             depth = None
-            if args.mode == "rgbd":
+            if mode == "rgbd":
                 if not image.has_depth:
                     raise ValueError("no depth image (use --mode rgb)")
                 depth = check_depth(image.depth(), rgb.shape[:2])
         except (OSError, ValueError) as err:
-            _report(f"{where_im}: {err}; its {len(rows)} row(s) skipped")
-            bad += len(rows)
+            report(f"{where_im}: {err}; its {len(rows)} row(s) skipped")
+            run.skipped += len(rows)
             continue
         K = np.asarray(image.K, dtype=np.float64)
         good = []
-        for e in rows:
+        for where, e in rows:
             problem = pose_problem(e.pose, K, rgb.shape[:2], np.asarray(objects[e.obj_id].points, np.float64))
             if problem:
-                _report(f"{args.init}:{e.line}: {where_im}, obj_id {e.obj_id}: {problem}; row skipped")
-                bad += 1
+                report(f"{where}: {where_im}, obj_id {e.obj_id}: {problem}; row skipped")
+                run.skipped += 1
             else:
                 good.append(e)
         if not good:
             continue
         try:
-            res = ref.refine(rgb, depth, K, [e.obj_id for e in good], np.stack([e.pose for e in good]))
+            res = refiner.refine(rgb, depth, K, [e.obj_id for e in good], np.stack([e.pose for e in good]))
         except ValueError as err:
-            _report(f"{where_im}: {err}; its {len(good)} row(s) skipped")
-            bad += len(good)
+            report(f"{where_im}: {err}; its {len(good)} row(s) skipped")
+            run.skipped += len(good)
             continue
         elapsed = time.perf_counter() - start
-        init_time = good[0].time if all(e.time >= 0 for e in good) and len({e.time for e in good}) == 1 else 0.0
+        times = {e.time for e in good}
+        init_time = good[0].time if len(times) == 1 and good[0].time >= 0 else 0.0
         for e, pose, score in zip(good, res.poses, res.scores):
-            out.append(PoseEstimate(scene_id, im_id, e.obj_id, pose, float(score), float(init_time + elapsed)))
-        n_done += len(good)
+            run.estimates.append(PoseEstimate(scene_id, im_id, e.obj_id, pose, float(score), float(init_time + elapsed)))
+        for k, v in res.timings.items():
+            run.timings[k] = run.timings.get(k, 0.0) + v
+        run.images += 1
+        run.objects += len(good)
         bar.set_postfix(objects=len(good), s_per_img=f"{elapsed:.2f}")
-    write_results(args.out, out)
-    print(f"cir refine: refined {n_done} pose(s) in {len(order)} image(s), {bad} row(s) skipped; wrote {args.out}")
-    return 0 if n_done else 1
+    return run
+
+
+def make_refiner(objects: Any, *, weights: str | None = None, flow: str | None = None, preset: str = "default",
+                 threads: int | None = None):
+    from .refiner import Refiner
+
+    if weights:
+        return Refiner.from_pretrained(weights, preset=preset, objects=objects, threads=threads)
+    return Refiner(flow=flow or "dis", preset=preset, objects=objects, threads=threads)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..data.bop import BopDataset
+    from ..data.objects import Objects
+    from ..data.results import read_results, write_results
+
+    try:
+        ds = BopDataset(args.dataset, args.split, models=args.models)
+        estimates = read_results(args.init)
+        known = set(ds.obj_ids)
+        used = sorted({e.obj_id for e in estimates if e.obj_id in known})
+        objects = Objects(ds.load_objects(used))
+        refiner = make_refiner(objects, weights=args.weights, flow=args.flow, preset=args.preset, threads=args.threads)
+        result = refine_estimates(ds, estimates, refiner, mode=args.mode, targets_only=args.targets_only,
+                                  progress=not args.quiet, source=args.init)
+    except (OSError, RuntimeError, ValueError, KeyError) as err:
+        _stderr(f"error: {err}")
+        return 2
+    write_results(args.out, result.estimates)
+    print(f"cir refine: refined {result.objects} pose(s) in {result.images} image(s), "
+          f"{result.skipped} row(s) skipped; wrote {args.out}")
+    return 0 if result.objects else 1
