@@ -1,0 +1,101 @@
+"""``cir demo``: synthesise a small scene, perturb the ground truth as the paper does, refine, score.
+
+Writes under ``--out``: the synthetic dataset, ``init.csv`` and ``refined.csv``
+(BOP results format), ``scores.json`` and one overlay PNG per image (red:
+initial contours, green: refined). Prints the before/after table of ``cir eval``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+from .presets import PRESET_NAMES
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", default="cir_demo", help="output folder (default: ./cir_demo)")
+    parser.add_argument("--mode", choices=("rgbd", "rgb"), default="rgbd")
+    parser.add_argument("--preset", choices=PRESET_NAMES, default="default")
+    parser.add_argument("--weights", default=None, help="a learned model's checkpoint instead of DIS flow")
+    parser.add_argument("--images", type=int, default=2, help="synthetic images (default 2)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=None)
+
+
+def score_table(before, after, time_before: float | None = None, time_after: float | None = None) -> str:
+    """A text table of BOP19 recalls before and after refinement (``cir.eval.Scores``)."""
+    rows = [("metric", "initial", "refined")]
+    for m in before.tables:
+        rows.append((f"AR_{m.upper()}", f"{before.average_recall_of(m):.3f}", f"{after.average_recall_of(m):.3f}"))
+    rows.append(("AR (mean)", f"{before.average_recall:.3f}", f"{after.average_recall:.3f}"))
+    if time_after is not None:
+        rows.append(("s / object", "-" if time_before is None else f"{time_before:.3f}", f"{time_after:.3f}"))
+    w = [max(len(r[i]) for r in rows) for i in range(3)]
+    lines = [f"{r[0]:<{w[0]}}  {r[1]:>{w[1]}}  {r[2]:>{w[2]}}" for r in rows]
+    lines.insert(1, "-" * len(lines[0]))
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from ..data.bop import BopDataset
+    from ..data.objects import Objects
+    from ..data.results import write_results
+    from ..data.synth import generate
+    from ..eval import score_estimates
+    from ..render import Renderer
+    from .cli_refine import make_refiner, refine_estimates
+    from .noise import perturbed_ground_truth
+    from .viz import overlay, write_png
+
+    start = time.perf_counter()
+    out = os.path.abspath(args.out)
+    data = os.path.join(out, "dataset")
+    print(f"cir demo: synthesising {args.images} image(s) into {data}")
+    generate(data, scenes=1, images=args.images, seed=args.seed, num_procedural=6, objects_per_image=(3, 5), progress=False)
+    ds = BopDataset(data)
+    init = perturbed_ground_truth(ds, seed=args.seed)
+    write_results(os.path.join(out, "init.csv"), init)
+    print(f"cir demo: {len(init)} ground-truth poses perturbed (Euler std 15 deg, translation std 1, 1, 5 cm)")
+
+    objects = Objects(ds.load_objects())
+    try:
+        refiner = make_refiner(objects, weights=args.weights, preset=args.preset, threads=args.threads)
+    except (OSError, RuntimeError, ValueError) as err:
+        print(f"cir demo: error: {err}")
+        return 2
+    what = "learned model" if args.weights else "DIS flow"
+    print(f"cir demo: refining with {what}, {args.mode.upper()}, preset {args.preset!r}")
+    result = refine_estimates(ds, init, refiner, mode=args.mode, progress=False)
+    write_results(os.path.join(out, "refined.csv"), result.estimates)
+
+    print("cir demo: scoring with cir eval (VSD, MSSD, MSPD)")
+    before = score_estimates(ds, init)
+    after = score_estimates(ds, result.estimates)
+    per_obj = result.timings.get("total", 0.0) / max(result.objects, 1)
+    print()
+    print(score_table(before, after, None, per_obj))
+    stages = ", ".join(f"{k} {v / max(result.objects, 1):.3f}" for k, v in result.timings.items() if k != "total")
+    print(f"\nseconds per object by stage: {stages}")
+    with open(os.path.join(out, "scores.json"), "w") as f:
+        json.dump({"initial": before.to_json(), "refined": after.to_json(), "mode": args.mode, "preset": args.preset,
+                   "seconds_per_object": per_obj, "timings": result.timings}, f, indent=1)
+
+    renderer = Renderer(dict(objects), 640, 480)
+    init_by = {(e.scene_id, e.im_id, e.obj_id): e.pose for e in init}
+    pngs = []
+    for scene_id, im_id in sorted({(e.scene_id, e.im_id) for e in result.estimates}):
+        es = [e for e in result.estimates if (e.scene_id, e.im_id) == (scene_id, im_id)]
+        image = ds.image(scene_id, im_id)
+        ids = [e.obj_id for e in es]
+        img = overlay(image.rgb(), renderer, image.K, ids, np.stack([e.pose for e in es]),
+                      initial=np.stack([init_by[(scene_id, im_id, o)] for o in ids]))
+        path = os.path.join(out, f"overlay_{scene_id:06d}_{im_id:06d}.png")
+        write_png(path, img)
+        pngs.append(path)
+    print(f"\ncir demo: overlays (red: initial, green: refined): {', '.join(pngs)}")
+    print(f"cir demo: done in {time.perf_counter() - start:.1f} s; results in {out}")
+    return 0
