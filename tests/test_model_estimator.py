@@ -207,3 +207,15 @@ def test_non_finite_induced_gets_zero_weight():
     r2i[1, 0, 4, 5] = float("nan")
     rev = est.revise(est.begin(pairs), G, r2i, i2r)
     assert rev.w_r2i[1, 0, 4, 5].abs().max() == 0 and torch.isfinite(rev.w_r2i).all()
+
+
+def test_auto_corr_mode_follows_volume_size(monkeypatch):
+    import cir.model.estimator as mod
+
+    pairs, G, r2i, i2r = scene()
+    est = _estimator()
+    assert est.begin(pairs).extras["corr_mode"] == "all_pairs"
+    monkeypatch.setattr(mod, "AUTO_VOLUME_BYTES", 1000)  # smaller than this tiny volume
+    state = est.begin(pairs)
+    assert state.extras["corr_mode"] == "on_the_fly" and not state.corr.volume_levels
+    assert torch.isfinite(est.revise(state, G, r2i, i2r).tgt_r2i).all()

@@ -68,7 +68,8 @@ class NetworkEstimator:
         network: the network; its parameters' dtype and device are used for all its inputs.
         backend: ``"auto" | "native" | "torch"`` for the correlation lookup and bilinear sampling.
         corr_mode: ``"all_pairs"`` (one volume per pair, fastest lookups), ``"on_the_fly"``
-            (no volume, flat memory) or ``"auto"`` (all pairs while the volume stays under 2 GiB).
+            (no volume, flat memory) or ``"auto"`` (all pairs while the volume and its pooled levels
+            stay under 2 GiB: one object of the paper config with 7 renders takes 1.7 GB in float32).
     """
 
     def __init__(self, network: CIRNetwork, backend: str = "auto", corr_mode: str = "auto") -> None:
@@ -136,7 +137,8 @@ class NetworkEstimator:
     def _corr_mode(self, P: int, H: int, W: int, dtype: torch.dtype) -> str:
         if self.corr_mode != "auto":
             return self.corr_mode
-        volume = P * (H * W) ** 2 * torch.finfo(dtype).bits // 8
+        levels = sum(4.0**-l for l in range(self.config.corr_levels))  # the pooled levels add up to ~1/3 more
+        volume = P * (H * W) ** 2 * levels * torch.finfo(dtype).bits / 8
         return "all_pairs" if volume <= AUTO_VOLUME_BYTES else "on_the_fly"
 
     def begin(self, pairs: PairBatch) -> NetworkState:

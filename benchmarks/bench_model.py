@@ -1,0 +1,170 @@
+"""Forward time of the CIR network as a correspondence estimator, native vs torch backend.
+
+    python benchmarks/bench_model.py [--inner 8] [--repeats 3] [--renders 7] [--candidates]
+                                     [--out benchmarks/results/bench_model.json]
+
+One object (B=1) with N renders (7: the pose and +-22.5 deg about x, y, z), on
+synthetic inputs at each config's crop size. Per config and backend:
+
+* ``begin``: features of crop + renders, the correlation pyramid of all 2N
+  pairs (both directions), context encoder;
+* ``revise``: one inner iteration (lookup, depth residual, GRU, heads, masks);
+* ``outer``: one outer loop, begin + ``--inner`` revises, timed end to end;
+* ``refine (4x40)``: the paper's test schedule, 4 x (begin + 40 revises),
+  extrapolated from the medians above (not timed).
+
+Times are medians (and minima: the machine is shared, the least disturbed
+run is the better estimate of the cost) of ``--repeats`` runs after a warm-up,
+the two backends' runs interleaved, under ``torch.no_grad``
+in eval mode, float32, with torch's thread count (2 here). The native and
+torch backends differ only in the correlation lookup and bilinear sampling;
+the convolutions are torch's in both. ``--candidates`` also times the
+alternatives that were weighed for the ``small`` preset.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+from cir.model import CIRNetwork, NetworkConfig, NetworkEstimator
+from cir.ops import backends
+from cir.refine.estimator import PairBatch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from _model_scene import induced  # noqa: E402  (the loop's induced correspondences, as in the tests)
+
+
+def inputs(cfg: NetworkConfig, renders: int, seed: int = 0):
+    """A PairBatch, pose and induced correspondences: a textured plane at 1 m filling half the crop."""
+    from cir.geometry import se3_exp
+
+    g = torch.Generator().manual_seed(seed)
+    Hc, Wc = cfg.crop_height, cfg.crop_width
+    H, W = cfg.grid_size
+    K = torch.tensor([[0.8 * W, 0, (W - 1) / 2], [0, 0.8 * W, (H - 1) / 2], [0, 0, 1.0]])[None]
+    G = torch.eye(4)[None].clone()
+    G[:, 2, 3] = 1.0
+    xi = torch.zeros(1, renders, 6)
+    xi[..., 3:] = 0.2 * torch.randn(1, renders, 3, generator=g)
+    Gr = G[:, None] @ se3_exp(xi)
+    mask = torch.zeros(1, H, W, dtype=torch.bool)
+    mask[:, H // 4: 3 * H // 4, W // 4: 3 * W // 4] = True
+    invd = mask.float()
+    pairs = PairBatch(
+        crop_rgb=torch.rand(1, 3, Hc, Wc, generator=g), crop_invd=invd, crop_mask=mask,
+        render_rgb=torch.rand(1, renders, 3, Hc, Wc, generator=g),
+        render_invd=invd[:, None].repeat(1, renders, 1, 1), render_mask=mask[:, None].repeat(1, renders, 1, 1),
+        K=K, Gr=Gr, rgb_only=cfg.rgb_only,
+    )
+    r2i, i2r = induced(G, Gr, K, pairs.render_invd, pairs.crop_invd)
+    return pairs, G, r2i, i2r
+
+
+def median(xs):
+    xs = sorted(xs)
+    return xs[len(xs) // 2]
+
+
+def _time_outer(est, pairs, G, r2i, i2r, inner):
+    t0 = time.perf_counter()
+    state = est.begin(pairs)
+    t1 = time.perf_counter()
+    steps = []
+    for _ in range(inner):
+        s = time.perf_counter()
+        est.revise(state, G, r2i, i2r)
+        steps.append(time.perf_counter() - s)
+    return t1 - t0, steps, time.perf_counter() - t0, state.extras["corr_mode"]
+
+
+def bench(name: str, cfg: NetworkConfig, backends_: list[str], inner: int, repeats: int, renders: int) -> list[dict]:
+    """Both backends on the same network and inputs, repeats interleaved so both see the same machine load."""
+    torch.manual_seed(0)
+    network = CIRNetwork(cfg).eval()
+    ests = {b: NetworkEstimator(network, backend=b) for b in backends_}
+    pairs, G, r2i, i2r = inputs(cfg, renders)
+    runs = {b: [] for b in backends_}
+    with torch.no_grad():
+        for b in backends_:  # warm-up
+            _time_outer(ests[b], pairs, G, r2i, i2r, 1)
+        for _ in range(repeats):
+            for b in backends_:
+                runs[b].append(_time_outer(ests[b], pairs, G, r2i, i2r, inner))
+    rows = []
+    for b in backends_:
+        begins = [r[0] for r in runs[b]]
+        steps = [s for r in runs[b] for s in r[1]]
+        outers = [r[2] for r in runs[b]]
+        bm, rm = median(begins), median(steps)
+        rows.append({
+            "config": name, "backend": b, "corr_mode": runs[b][0][3],
+            "crop": [cfg.crop_height, cfg.crop_width], "grid": list(cfg.grid_size), "renders": renders,
+            "parameters": network.num_parameters(), "inner": inner, "repeats": repeats,
+            "begin_s": bm, "begin_min_s": min(begins), "revise_s": rm, "revise_min_s": min(steps),
+            "outer_s": median(outers), "outer_min_s": min(outers),
+            "refine_4x40_s_extrapolated": 4 * (bm + 40 * rm),
+        })
+    return rows
+
+
+def table(rows: list[dict]) -> str:
+    head = (f"{'config':<20} {'backend':<7} {'crop':>8} {'params':>9} {'begin s':>8} {'(min)':>7} "
+            f"{'revise s':>9} {'(min)':>7} {'outer s':>8} {'4x40 s':>7}")
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        crop = f"{r['crop'][0]}x{r['crop'][1]}"
+        lines.append(
+            f"{r['config']:<20} {r['backend']:<7} {crop:>8} {r['parameters']:>9,} {r['begin_s']:>8.3f} "
+            f"{r['begin_min_s']:>7.3f} {r['revise_s']:>9.4f} {r['revise_min_s']:>7.4f} {r['outer_s']:>8.3f} "
+            f"{r['refine_4x40_s_extrapolated']:>7.1f}"
+        )
+    return "\n".join(lines)
+
+
+def candidates() -> dict[str, NetworkConfig]:
+    """Alternatives weighed for ``small``: widths halved at the paper's crop, and the smaller crop alone."""
+    small = NetworkConfig.small()
+    return {
+        "cand:half@240x320": replace(small, crop_height=240, crop_width=320),
+        "cand:paper@160x224": replace(NetworkConfig.paper(), crop_height=160, crop_width=224),
+    }
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--inner", type=int, default=8, help="revises per timed outer loop")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--renders", type=int, default=7)
+    p.add_argument("--candidates", action="store_true", help="also time the alternatives weighed for 'small'")
+    p.add_argument("--configs", default="paper,small", help="comma-separated presets")
+    p.add_argument("--out", default="benchmarks/results/bench_model.json")
+    a = p.parse_args(argv)
+    configs = {n: getattr(NetworkConfig, n)() for n in a.configs.split(",")}
+    if a.candidates:
+        configs.update(candidates())
+    names = ["native", "torch"] if backends()["native"] else ["torch"]
+    rows = []
+    for name, cfg in configs.items():
+        new = bench(name, cfg, names, a.inner, a.repeats, a.renders)
+        rows += new
+        print("\n".join(table(new).splitlines()[2:]), flush=True)
+    print()
+    print(table(rows))
+    out = {
+        "machine": {"platform": platform.platform(), "torch": torch.__version__, "threads": torch.get_num_threads()},
+        "args": vars(a), "rows": rows,
+    }
+    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.out).write_text(json.dumps(out, indent=2) + "\n")
+    print(f"\nwrote {a.out}")
+
+
+if __name__ == "__main__":
+    main()
