@@ -123,11 +123,12 @@ class Refiner:
         renderer = self._renderer(objects)
         n_pts = min(len(objects[o].points) for o in obj_ids)
         points = torch.stack([torch.as_tensor(np.asarray(objects[o].points[:n_pts], np.float64)) for o in obj_ids])
-        res = refine_objects(
-            torch.from_numpy(img).permute(2, 0, 1).contiguous(),
-            None if d is None else torch.from_numpy(d),
-            torch.from_numpy(Kn), obj_ids, points, torch.from_numpy(poses), renderer, self.estimator, self.config,
-        )
+        with torch.no_grad():  # inference: no graph through the renders and solver steps
+            res = refine_objects(
+                torch.from_numpy(img).permute(2, 0, 1).contiguous(),
+                None if d is None else torch.from_numpy(d),
+                torch.from_numpy(Kn), obj_ids, points, torch.from_numpy(poses), renderer, self.estimator, self.config,
+            )
         return RefineOutput(res.poses.numpy(), res.scores.numpy().astype(np.float64), res.timings,
                             [h.numpy() for h in res.history], res.extras)
 

@@ -1,0 +1,115 @@
+"""Training-free refinement (``flow="dis"``): accuracy and speed on a ``cir synth`` test set.
+
+Targets (issue 5, on the 2-core development machine):
+  * RGB-D, default preset: BOP19 average recall (mean of VSD, MSSD, MSPD recall)
+    from the initial ~0.3 to >= 0.6, with the paper's noise on the ground truth
+    (Euler angles std 15 deg, translation std 1, 1, 5 cm); RGB reported beside it;
+  * time per object below 1 s at the default preset, with per-stage timings
+    (crop, render, flow, solve).
+
+Times are wall-clock seconds per object (all objects of an image refine as one
+batch), from ``cir.Refiner``'s stage timers. The machine's CPUs are shared with
+other work; the load average at the start and end of each run is recorded.
+
+    python benchmarks/bench_refine.py [--scenes 2] [--images 5] [--modes rgbd,rgb] [--presets default]
+
+Prints a table and writes benchmarks/results/bench_refine.json and .md.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import tempfile
+import time
+
+import torch
+
+import cir
+from cir.data.bop import BopDataset
+from cir.data.synth import generate
+from cir.eval import score_estimates
+from cir.refine.cli_refine import make_refiner, refine_estimates
+from cir.refine.noise import perturbed_ground_truth
+
+STAGES = ("crop", "render", "flow", "solve")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenes", type=int, default=2)
+    ap.add_argument("--images", type=int, default=5, help="images per scene")
+    ap.add_argument("--seed", type=int, default=7, help="synthetic data seed")
+    ap.add_argument("--noise-seed", type=int, default=0)
+    ap.add_argument("--modes", default="rgbd,rgb")
+    ap.add_argument("--presets", default="default")
+    ap.add_argument("--data", default=None, help="reuse/keep the synthetic dataset here")
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
+    args = ap.parse_args()
+
+    root = args.data or os.path.join(tempfile.gettempdir(), f"cir_bench_refine_{args.scenes}x{args.images}_s{args.seed}")
+    if not os.path.isfile(os.path.join(root, "test_targets_bop19.json")):
+        generate(root, scenes=args.scenes, images=args.images, seed=args.seed, progress=False)
+    ds = BopDataset(root)
+    init = perturbed_ground_truth(ds, seed=args.noise_seed)
+    objects = cir.Objects(ds.load_objects())
+    t0 = time.perf_counter()
+    before = score_estimates(ds, init)
+    score_s = time.perf_counter() - t0
+    rows = []
+    for preset in args.presets.split(","):
+        for mode in args.modes.split(","):
+            refiner = make_refiner(objects, preset=preset)
+            load0 = os.getloadavg()[0]
+            start = time.perf_counter()
+            run = refine_estimates(ds, init, refiner, mode=mode, progress=False, report=lambda m: None)
+            wall = time.perf_counter() - start
+            load1 = os.getloadavg()[0]
+            after = score_estimates(ds, run.estimates)
+            n = max(run.objects, 1)
+            row = {
+                "mode": mode, "preset": preset, "objects": run.objects, "images": run.images, "skipped": run.skipped,
+                "config": {k: getattr(refiner.config, k) for k in ("outer_loops", "inner_loops", "solver_steps")}
+                | {"views": refiner.config.views_for(mode == "rgb")},
+                "ar_before": before.average_recall, "ar_after": after.average_recall,
+                **{f"ar_{m}_before": before.average_recall_of(m) for m in before.tables},
+                **{f"ar_{m}_after": after.average_recall_of(m) for m in after.tables},
+                "s_per_object": run.timings.get("total", 0.0) / n,
+                "wall_s_per_object": wall / n,
+                **{f"s_{k}_per_object": run.timings.get(k, 0.0) / n for k in STAGES},
+                "loadavg_start": load0, "loadavg_end": load1,
+            }
+            rows.append(row)
+            print(f"{mode:5s} {preset:8s} AR {row['ar_before']:.3f} -> {row['ar_after']:.3f}  "
+                  f"{row['s_per_object']:.3f} s/object  (load {load0:.1f}-{load1:.1f})", flush=True)
+
+    header = ("| mode | preset | objects | AR before | AR after | VSD | MSSD | MSPD | s/object | crop | render | flow | solve |\n"
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    lines = [header]
+    for r in rows:
+        lines.append(
+            f"| {r['mode']} | {r['preset']} | {r['objects']} | {r['ar_before']:.3f} | **{r['ar_after']:.3f}** | "
+            f"{r['ar_vsd_before']:.2f}→{r['ar_vsd_after']:.2f} | {r['ar_mssd_before']:.2f}→{r['ar_mssd_after']:.2f} | "
+            f"{r['ar_mspd_before']:.2f}→{r['ar_mspd_after']:.2f} | {r['s_per_object']:.3f} | {r['s_crop_per_object']:.3f} | "
+            f"{r['s_render_per_object']:.3f} | {r['s_flow_per_object']:.3f} | {r['s_solve_per_object']:.3f} |")
+    table = "\n".join(lines)
+    print(table)
+    result = {
+        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+                    "torch": torch.__version__, "cir": cir.__version__},
+        "dataset": {"root": root, "scenes": args.scenes, "images_per_scene": args.images, "seed": args.seed,
+                    "noise_seed": args.noise_seed, "targets": before.targets_count, "estimates": len(init)},
+        "noise": {"euler_std_deg": 15.0, "translation_std_m": [0.01, 0.01, 0.05]},
+        "scoring_s": score_s,
+        "rows": rows,
+    }
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, "bench_refine.json"), "w") as f:
+        json.dump(result, f, indent=1)
+    with open(os.path.join(args.out, "bench_refine.md"), "w") as f:
+        f.write("# DIS refinement on a cir synth test set\n\n" + table + "\n")
+
+
+if __name__ == "__main__":
+    main()
