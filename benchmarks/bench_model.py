@@ -1,7 +1,7 @@
 """Forward time of the CIR network as a correspondence estimator, native vs torch backend.
 
     python benchmarks/bench_model.py [--inner 8] [--repeats 3] [--renders 7] [--candidates]
-                                     [--out benchmarks/results/bench_model.json]
+                                     [--out benchmarks/results/bench_model.json]   (+ .txt table)
 
 One object (B=1) with N renders (7: the pose and +-22.5 deg about x, y, z), on
 synthetic inputs at each config's crop size. Per config and backend:
@@ -11,7 +11,8 @@ synthetic inputs at each config's crop size. Per config and backend:
 * ``revise``: one inner iteration (lookup, depth residual, GRU, heads, masks);
 * ``outer``: one outer loop, begin + ``--inner`` revises, timed end to end;
 * ``refine (4x40)``: the paper's test schedule, 4 x (begin + 40 revises),
-  extrapolated from the medians above (not timed).
+  extrapolated from the medians (and from the minima) above, not timed;
+* ``corr MB``: the float32 all-pairs volume with its pooled levels.
 
 Times are medians (and minima: the machine is shared, the least disturbed
 run is the better estimate of the cost) of ``--repeats`` runs after a warm-up,
@@ -67,6 +68,12 @@ def inputs(cfg: NetworkConfig, renders: int, seed: int = 0):
     return pairs, G, r2i, i2r
 
 
+def corr_volume_bytes(cfg: NetworkConfig, renders: int) -> float:
+    """float32 all-pairs volume and pooled levels of one object's 2N pairs."""
+    H, W = cfg.grid_size
+    return 2 * renders * (H * W) ** 2 * sum(4.0**-l for l in range(cfg.corr_levels)) * 4
+
+
 def median(xs):
     xs = sorted(xs)
     return xs[len(xs) // 2]
@@ -107,23 +114,26 @@ def bench(name: str, cfg: NetworkConfig, backends_: list[str], inner: int, repea
             "config": name, "backend": b, "corr_mode": runs[b][0][3],
             "crop": [cfg.crop_height, cfg.crop_width], "grid": list(cfg.grid_size), "renders": renders,
             "parameters": network.num_parameters(), "inner": inner, "repeats": repeats,
+            "corr_volume_MB": corr_volume_bytes(cfg, renders) / 1e6,
             "begin_s": bm, "begin_min_s": min(begins), "revise_s": rm, "revise_min_s": min(steps),
             "outer_s": median(outers), "outer_min_s": min(outers),
             "refine_4x40_s_extrapolated": 4 * (bm + 40 * rm),
+            "refine_4x40_min_s_extrapolated": 4 * (min(begins) + 40 * min(steps)),
         })
     return rows
 
 
 def table(rows: list[dict]) -> str:
     head = (f"{'config':<20} {'backend':<7} {'crop':>8} {'params':>9} {'begin s':>8} {'(min)':>7} "
-            f"{'revise s':>9} {'(min)':>7} {'outer s':>8} {'4x40 s':>7}")
+            f"{'revise s':>9} {'(min)':>7} {'outer s':>8} {'4x40 s':>7} {'(min)':>7} {'corr MB':>8}")
     lines = [head, "-" * len(head)]
     for r in rows:
         crop = f"{r['crop'][0]}x{r['crop'][1]}"
         lines.append(
             f"{r['config']:<20} {r['backend']:<7} {crop:>8} {r['parameters']:>9,} {r['begin_s']:>8.3f} "
             f"{r['begin_min_s']:>7.3f} {r['revise_s']:>9.4f} {r['revise_min_s']:>7.4f} {r['outer_s']:>8.3f} "
-            f"{r['refine_4x40_s_extrapolated']:>7.1f}"
+            f"{r['refine_4x40_s_extrapolated']:>7.1f} {r['refine_4x40_min_s_extrapolated']:>7.1f} "
+            f"{r['corr_volume_MB']:>8.0f}"
         )
     return "\n".join(lines)
 
@@ -163,7 +173,8 @@ def main(argv=None) -> None:
     }
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(out, indent=2) + "\n")
-    print(f"\nwrote {a.out}")
+    Path(a.out).with_suffix(".txt").write_text(table(rows) + "\n")
+    print(f"\nwrote {a.out} and its .txt table")
 
 
 if __name__ == "__main__":

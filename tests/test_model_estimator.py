@@ -219,3 +219,12 @@ def test_auto_corr_mode_follows_volume_size(monkeypatch):
     state = est.begin(pairs)
     assert state.extras["corr_mode"] == "on_the_fly" and not state.corr.volume_levels
     assert torch.isfinite(est.revise(state, G, r2i, i2r).tgt_r2i).all()
+
+
+def test_eval_mode_records_no_graph():
+    est = _estimator()
+    pairs, G, r2i, i2r = scene()
+    assert est.revise(est.begin(pairs), G, r2i, i2r).tgt_r2i.requires_grad  # training mode
+    est.network.eval()
+    rev = est.revise(est.begin(pairs), G, r2i, i2r)
+    assert not rev.tgt_r2i.requires_grad and not rev.w_i2r.requires_grad

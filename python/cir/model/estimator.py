@@ -141,8 +141,20 @@ class NetworkEstimator:
         volume = P * (H * W) ** 2 * levels * torch.finfo(dtype).bits / 8
         return "all_pairs" if volume <= AUTO_VOLUME_BYTES else "on_the_fly"
 
+    def _grad(self) -> torch.autograd.grad_mode.set_grad_enabled:
+        # an eval-mode network never records graphs: 40 inner steps of hidden-state history
+        # would otherwise pile up when the loop forgets torch.no_grad()
+        return torch.set_grad_enabled(torch.is_grad_enabled() and self.network.training)
+
     def begin(self, pairs: PairBatch) -> NetworkState:
-        """Features, correlation pyramids (both directions) and context for one outer iteration."""
+        """Features, correlation pyramids (both directions) and context for one outer iteration.
+
+        Gradients are recorded only when the network is in training mode (and grad is enabled).
+        """
+        with self._grad():
+            return self._begin(pairs)
+
+    def _begin(self, pairs: PairBatch) -> NetworkState:
         B, N, H, W = self._validate_pairs(pairs)
         c, net_ = self.config, self.network
         dtype, device = net_.dtype, net_.device
@@ -197,6 +209,12 @@ class NetworkEstimator:
         masked (u, v) weight, for heat maps; in RGB mode also ``depth_damping`` (B, H4, W4) from
         the aggregation head.
         """
+        with self._grad():
+            return self._revise(state, G, induced_r2i, induced_i2r)
+
+    def _revise(
+        self, state: NetworkState, G: torch.Tensor, induced_r2i: torch.Tensor, induced_i2r: torch.Tensor
+    ) -> Revision:
         if not isinstance(state, NetworkState):
             raise TypeError(f"NetworkEstimator.revise: state must come from begin(), got {type(state).__name__}")
         B, N = state.batch, state.renders
