@@ -9,7 +9,9 @@ Targets (issue 5, on the 2-core development machine):
 
 Times are wall-clock seconds per object (all objects of an image refine as one
 batch), from ``cir.Refiner``'s stage timers. The machine's CPUs are shared with
-other work; the load average at the start and end of each run is recorded.
+other work; the load average at the start and end of each run is recorded. On a
+loaded machine one torch thread was 4-5x faster than two in BD-PnP (spinning
+OpenMP threads), hence ``--threads 1`` by default.
 
     python benchmarks/bench_refine.py [--scenes 2] [--images 5] [--modes rgbd,rgb] [--presets default]
 
@@ -45,8 +47,10 @@ def main() -> None:
     ap.add_argument("--modes", default="rgbd,rgb")
     ap.add_argument("--presets", default="default")
     ap.add_argument("--data", default=None, help="reuse/keep the synthetic dataset here")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (1: the CPUs are shared, see below)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
     args = ap.parse_args()
+    torch.set_num_threads(args.threads)
 
     root = args.data or os.path.join(tempfile.gettempdir(), f"cir_bench_refine_{args.scenes}x{args.images}_s{args.seed}")
     if not os.path.isfile(os.path.join(root, "test_targets_bop19.json")):

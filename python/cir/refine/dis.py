@@ -75,10 +75,12 @@ class DisEstimator:
         robust: re-weight by the current pose's residuals in ``revise`` (IRLS).
         composite: draw each render over the crop before the flow, so that the
             renders' empty background does not pull the flow.
+        finest_scale: DIS's finest pyramid level (the preset's by default; 0 = full
+            resolution, about twice slower for a small gain).
     """
 
-    def __init__(self, preset: str = "medium", fb_threshold: float = 2.0, depth_weight: float = 1.0,
-                 robust: bool = True, composite: bool = True):
+    def __init__(self, preset: str = "medium", fb_threshold: float = 1.0, depth_weight: float = 1.0,
+                 robust: bool = True, composite: bool = True, finest_scale: int | None = None):
         if preset not in _PRESETS:
             raise ValueError(f"DisEstimator: preset must be one of {sorted(_PRESETS)}, got {preset!r}")
         self.preset = preset
@@ -86,11 +88,14 @@ class DisEstimator:
         self.depth_weight = float(depth_weight)
         self.robust = robust
         self.composite = composite
+        self.finest_scale = finest_scale
         self._dis = None
 
     def _flow(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         if self._dis is None:  # created lazily: OpenCV objects do not pickle
             self._dis = cv2.DISOpticalFlow_create(_PRESETS[self.preset])
+            if self.finest_scale is not None:
+                self._dis.setFinestScale(int(self.finest_scale))
         return self._dis.calc(a, b, None)
 
     def begin(self, pairs: PairBatch) -> _State:
