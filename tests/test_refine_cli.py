@@ -11,6 +11,17 @@ from cir.data.results import HEADER, read_results, write_results
 from cir.refine.noise import perturbed_ground_truth
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    # the CPUs are shared: one torch thread avoids OpenMP spin-waiting against other work
+    import torch as _torch
+
+    before = _torch.get_num_threads()
+    _torch.set_num_threads(1)
+    yield
+    _torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     from cir.data.synth import generate

@@ -9,6 +9,17 @@ from cir.geometry.symmetry import symmetries
 from cir.refine.noise import perturbed_ground_truth
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    # the CPUs are shared: one torch thread avoids OpenMP spin-waiting against other work
+    import torch as _torch
+
+    before = _torch.get_num_threads()
+    _torch.set_num_threads(1)
+    yield
+    _torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     from cir.data.synth import generate

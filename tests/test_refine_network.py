@@ -10,6 +10,17 @@ from cir.refine.presets import RefineConfig
 model = pytest.importorskip("cir.model")
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    # the CPUs are shared: one torch thread avoids OpenMP spin-waiting against other work
+    import torch as _torch
+
+    before = _torch.get_num_threads()
+    _torch.set_num_threads(1)
+    yield
+    _torch.set_num_threads(before)
+
+
 def test_from_pretrained_runs_the_loop(tmp_path):
     torch.manual_seed(0)
     net = model.CIRNetwork(model.get_config("small"))
