@@ -95,3 +95,23 @@ def test_refine_cli_errors(dataset, tmp_path, capsys):
     assert "missing.pth" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["refine", "--dataset", dataset.root, "--init", str(init_csv), "--out", "x.csv", "--weights", "w", "--flow", "dis"])
+
+
+def test_viz_writes_overlays(dataset, tmp_path):
+    init = perturbed_ground_truth(dataset, seed=1)
+    init_csv, out_dir = tmp_path / "init.csv", tmp_path / "viz"
+    write_results(init_csv, init)
+    refined = [type(e)(e.scene_id, e.im_id, e.obj_id, i.pose) for e in init for im in [dataset.image(e.scene_id, e.im_id)]
+               for i in im.instances if i.obj_id == e.obj_id][: len(init)]
+    res_csv = tmp_path / "refined.csv"
+    write_results(res_csv, refined)
+    assert main(["viz", "--dataset", dataset.root, "--results", str(res_csv), "--init", str(init_csv),
+                 "--out", str(out_dir)]) == 0
+    pngs = sorted(os.listdir(out_dir))
+    assert len(pngs) == len({(e.scene_id, e.im_id) for e in refined})
+    key = (refined[0].scene_id, refined[0].im_id)
+    img = cv2.imread(str(out_dir / f"{key[0]:06d}_{key[1]:06d}.png"))[..., ::-1]
+    raw = dataset.image(*key).rgb()
+    changed = np.any(img != raw, axis=-1)
+    green = (img[..., 1] > 200) & (img[..., 0] < 120) & (img[..., 2] < 120) & changed
+    assert green.sum() > 50  # refined contours drawn
