@@ -12,7 +12,7 @@ from typing import Any, Sequence
 import cv2
 import numpy as np
 
-INIT_COLOUR = (255, 60, 60)  # RGB
+INIT_COLOUR = (255, 40, 40)  # RGB
 REFINED_COLOUR = (60, 255, 60)
 GT_COLOUR = (80, 160, 255)
 
@@ -27,6 +27,8 @@ def draw_contours(rgb: np.ndarray, renderer: Any, K: np.ndarray, obj_ids: Sequen
             continue
         mask = renderer.render(obj_id, pose, K, rgb=False, width=W, height=H).mask[0]
         contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        # a dark rim under the colour keeps the line visible on any background
+        cv2.drawContours(out, contours, -1, (0, 0, 0), thickness + 2, lineType=cv2.LINE_AA)
         cv2.drawContours(out, contours, -1, colour, thickness, lineType=cv2.LINE_AA)
     return out
 
