@@ -32,6 +32,7 @@ from cir.ops.problems import bdpnp_problem
 TARGETS = {  # native speed-up over torch required by the issue
     "corr_all_pairs_fwd_bwd": 4.0,
     "bilinear_fwd_bwd": 2.0,
+    "bilinear_fwd_bwd_coords": 2.0,
     "bdpnp_fwd": 10.0,
     "bdpnp_fwd_bwd": 8.0,
 }
@@ -183,13 +184,18 @@ def bench_bilinear(repeats: int, limits: dict, shape=(14, 1, 60, 80)) -> list[di
         def fwd_bwd():
             torch.autograd.grad(bilinear_sample(image, coords, backend=backend), (image, coords), grad_out)
 
-        times[backend] = (median_time(fwd, repeats * 20, warmup=5), median_time(fwd_bwd, repeats * 20, warmup=5))
+        def fwd_bwd_coords():  # the refiner's use: depth maps need no gradient, coordinates do
+            torch.autograd.grad(bilinear_sample(image.detach(), coords, backend=backend), (coords,), grad_out)
+
+        times[backend] = (median_time(fwd, repeats * 20, warmup=5), median_time(fwd_bwd, repeats * 20, warmup=5),
+                          median_time(fwd_bwd_coords, repeats * 20, warmup=5))
     n = B * H * W
     fwd_bytes = n * (8 + 4 * C) + B * C * H * W * 4
     bwd_bytes = fwd_bytes + n * (8 + 4 * C) + 2 * B * C * H * W * 4
     return [
         _row("bilinear_fwd", times["native"][0], times["torch"][0], bound(fwd_bytes, 0, limits)),
         _row("bilinear_fwd_bwd", times["native"][1], times["torch"][1], bound(fwd_bytes + bwd_bytes, 0, limits)),
+        _row("bilinear_fwd_bwd_coords", times["native"][2], times["torch"][2], bound(2 * fwd_bytes, 0, limits)),
     ]
 
 
