@@ -115,7 +115,9 @@ def test_presets():
     assert fast.outer_loops * fast.inner_loops < default.outer_loops * default.inner_loops
     assert default.outer_loops * default.inner_loops < accurate.outer_loops * accurate.inner_loops
     assert preset("accurate", learned=True).inner_loops == 40 and preset("accurate", learned=True).outer_loops == 4
-    assert preset("default").views_for(False) == 7 and preset("default").views_for(True) == 13
+    learned = preset("default", learned=True)
+    assert learned.views_for(False) == 7 and learned.views_for(True) == 13
+    assert preset("default").views_for(True) == 7  # DIS: the +-45 deg views do not help flow
     assert preset("fast", inner_loops=5).inner_loops == 5
     with pytest.raises(ValueError, match="unknown preset"):
         preset("slow")

@@ -42,11 +42,13 @@ class RefineConfig:
 
 # DIS flow is fixed within an outer loop (inner iterations only re-weight), so it
 # needs fewer inner iterations than the learned update, which revises every time.
+# DIS also uses 7 views in RGB mode: flow to the +-45 deg renders rarely matches, and
+# on the synthetic benchmark 7 views gave a higher RGB recall than 13 in less time.
 _PRESETS = {
     "dis": {
-        "fast": RefineConfig(outer_loops=2, inner_loops=2),
-        "default": RefineConfig(outer_loops=3, inner_loops=3),
-        "accurate": RefineConfig(outer_loops=5, inner_loops=4),
+        "fast": RefineConfig(outer_loops=2, inner_loops=2, num_views=7),
+        "default": RefineConfig(outer_loops=3, inner_loops=3, num_views=7),
+        "accurate": RefineConfig(outer_loops=5, inner_loops=4, num_views=7),
     },
     "learned": {
         "fast": RefineConfig(outer_loops=2, inner_loops=10),
