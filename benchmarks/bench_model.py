@@ -12,6 +12,8 @@ synthetic inputs at each config's crop size. Per config and backend:
 * ``outer``: one outer loop, begin + ``--inner`` revises, timed end to end;
 * ``refine (4x40)``: the paper's test schedule, 4 x (begin + 40 revises),
   extrapolated from the medians (and from the minima) above, not timed;
+* ``cpu s``: median process CPU time of one revise (all threads), steadier than
+  wall time when other jobs share the cores;
 * ``corr MB``: the float32 all-pairs volume with its pooled levels.
 
 Times are medians (and minima: the machine is shared, the least disturbed
@@ -20,7 +22,8 @@ the two backends' runs interleaved, under ``torch.no_grad``
 in eval mode, float32, with torch's thread count (2 here). The native and
 torch backends differ only in the correlation lookup and bilinear sampling;
 the convolutions are torch's in both. ``--candidates`` also times the
-alternatives that were weighed for the ``small`` preset.
+alternatives that were weighed for the ``small`` preset; ``--train`` one
+training step (forward and backward through BD-PnP) per preset and backend.
 """
 from __future__ import annotations
 
@@ -83,12 +86,13 @@ def _time_outer(est, pairs, G, r2i, i2r, inner):
     t0 = time.perf_counter()
     state = est.begin(pairs)
     t1 = time.perf_counter()
-    steps = []
+    steps, cpu = [], []
     for _ in range(inner):
-        s = time.perf_counter()
+        s, c = time.perf_counter(), time.process_time()
         est.revise(state, G, r2i, i2r)
         steps.append(time.perf_counter() - s)
-    return t1 - t0, steps, time.perf_counter() - t0, state.extras["corr_mode"]
+        cpu.append(time.process_time() - c)
+    return t1 - t0, steps, time.perf_counter() - t0, state.extras["corr_mode"], cpu
 
 
 def bench(name: str, cfg: NetworkConfig, backends_: list[str], inner: int, repeats: int, renders: int) -> list[dict]:
@@ -116,6 +120,7 @@ def bench(name: str, cfg: NetworkConfig, backends_: list[str], inner: int, repea
             "parameters": network.num_parameters(), "inner": inner, "repeats": repeats,
             "corr_volume_MB": corr_volume_bytes(cfg, renders) / 1e6,
             "begin_s": bm, "begin_min_s": min(begins), "revise_s": rm, "revise_min_s": min(steps),
+            "revise_cpu_s": median([c for r in runs[b] for c in r[4]]),
             "outer_s": median(outers), "outer_min_s": min(outers),
             "refine_4x40_s_extrapolated": 4 * (bm + 40 * rm),
             "refine_4x40_min_s_extrapolated": 4 * (min(begins) + 40 * min(steps)),
@@ -123,15 +128,47 @@ def bench(name: str, cfg: NetworkConfig, backends_: list[str], inner: int, repea
     return rows
 
 
+def bench_train_step(name: str, cfg: NetworkConfig, backend: str, inner: int, renders: int) -> dict:
+    """One training step as the authors train (begin + ``inner`` revises, 3 BD-PnP steps after each,
+    a pose loss summed over steps), forward and backward: the faster of two runs."""
+    from cir.ops import bdpnp
+
+    torch.manual_seed(0)
+    network = CIRNetwork(cfg).train()
+    est = NetworkEstimator(network, backend=backend)
+    pairs, G, r2i, i2r = inputs(cfg, renders)
+    goal = G.clone()
+    goal[:, 0, 3] += 0.01
+
+    def step() -> tuple[float, float]:
+        network.zero_grad(set_to_none=True)
+        t0 = time.perf_counter()
+        state, loss = est.begin(pairs), 0.0
+        for _ in range(inner):
+            rev = est.revise(state, G, r2i, i2r)
+            Gn = bdpnp(G, pairs.Gr, pairs.K, pairs.render_invd, rev.tgt_r2i, rev.w_r2i, pairs.crop_invd,
+                       rev.tgt_i2r, rev.w_i2r, iters=3, backend=backend)
+            loss = loss + (Gn[:, :3, 3] - goal[:, :3, 3]).square().sum()
+        t1 = time.perf_counter()
+        loss.backward()
+        return t1 - t0, time.perf_counter() - t1
+
+    runs = [step() for _ in range(2)]  # the first one also pays for allocations; keep the faster
+    fwd, bwd = min(runs, key=sum)
+    return {"config": name, "backend": backend, "inner": inner, "forward_s": fwd, "backward_s": bwd,
+            "step_s": fwd + bwd, "runs": runs}
+
+
 def table(rows: list[dict]) -> str:
     head = (f"{'config':<20} {'backend':<7} {'crop':>8} {'params':>9} {'begin s':>8} {'(min)':>7} "
-            f"{'revise s':>9} {'(min)':>7} {'outer s':>8} {'4x40 s':>7} {'(min)':>7} {'corr MB':>8}")
+            f"{'revise s':>9} {'(min)':>7} {'cpu s':>7} {'outer s':>8} {'4x40 s':>7} {'(min)':>7} {'corr MB':>8}")
     lines = [head, "-" * len(head)]
     for r in rows:
         crop = f"{r['crop'][0]}x{r['crop'][1]}"
         lines.append(
             f"{r['config']:<20} {r['backend']:<7} {crop:>8} {r['parameters']:>9,} {r['begin_s']:>8.3f} "
-            f"{r['begin_min_s']:>7.3f} {r['revise_s']:>9.4f} {r['revise_min_s']:>7.4f} {r['outer_s']:>8.3f} "
+            f"{r['begin_min_s']:>7.3f} {r['revise_s']:>9.4f} {r['revise_min_s']:>7.4f} {r['revise_cpu_s']:>7.3f} "
+            f"{r['outer_s']:>8.3f} "
             f"{r['refine_4x40_s_extrapolated']:>7.1f} {r['refine_4x40_min_s_extrapolated']:>7.1f} "
             f"{r['corr_volume_MB']:>8.0f}"
         )
@@ -154,6 +191,8 @@ def main(argv=None) -> None:
     p.add_argument("--renders", type=int, default=7)
     p.add_argument("--candidates", action="store_true", help="also time the alternatives weighed for 'small'")
     p.add_argument("--configs", default="paper,small", help="comma-separated presets")
+    p.add_argument("--train", action="store_true", help="also time one training step (forward + backward)")
+    p.add_argument("--train-inner", type=int, default=3, help="revises in the timed training step")
     p.add_argument("--out", default="benchmarks/results/bench_model.json")
     a = p.parse_args(argv)
     configs = {n: getattr(NetworkConfig, n)() for n in a.configs.split(",")}
@@ -165,15 +204,27 @@ def main(argv=None) -> None:
         new = bench(name, cfg, names, a.inner, a.repeats, a.renders)
         rows += new
         print("\n".join(table(new).splitlines()[2:]), flush=True)
+    train_rows = []
+    if a.train:
+        for name in a.configs.split(","):
+            for backend in names:
+                r = bench_train_step(name, configs[name], backend, a.train_inner, a.renders)
+                train_rows.append(r)
+                print(f"train step {name:<8} {backend:<7} forward {r['forward_s']:.2f} s  backward "
+                      f"{r['backward_s']:.2f} s  ({r['inner']} revises + 3 BD-PnP steps each)", flush=True)
     print()
     print(table(rows))
     out = {
         "machine": {"platform": platform.platform(), "torch": torch.__version__, "threads": torch.get_num_threads()},
-        "args": vars(a), "rows": rows,
+        "args": vars(a), "rows": rows, "train_step": train_rows,
     }
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(out, indent=2) + "\n")
-    Path(a.out).with_suffix(".txt").write_text(table(rows) + "\n")
+    text = table(rows) + "\n"
+    for r in train_rows:
+        text += (f"train step {r['config']:<8} {r['backend']:<7} forward {r['forward_s']:.2f} s  "
+                 f"backward {r['backward_s']:.2f} s  ({r['inner']} revises + 3 BD-PnP steps each)\n")
+    Path(a.out).with_suffix(".txt").write_text(text)
     print(f"\nwrote {a.out} and its .txt table")
 
 
