@@ -113,7 +113,7 @@ def test_render_poses_rotate_about_object_axes():
 def test_presets():
     fast, default, accurate = (preset(n) for n in ("fast", "default", "accurate"))
     assert fast.outer_loops * fast.inner_loops < default.outer_loops * default.inner_loops
-    assert default.outer_loops * default.inner_loops < accurate.outer_loops * accurate.inner_loops
+    assert default.outer_loops * default.inner_loops <= accurate.outer_loops * accurate.inner_loops
     assert preset("accurate", learned=True).inner_loops == 40 and preset("accurate", learned=True).outer_loops == 4
     learned = preset("default", learned=True)
     assert learned.views_for(False) == 7 and learned.views_for(True) == 13

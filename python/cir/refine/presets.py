@@ -48,7 +48,9 @@ _PRESETS = {
     "dis": {
         "fast": RefineConfig(outer_loops=2, inner_loops=2, num_views=7),
         "default": RefineConfig(outer_loops=3, inner_loops=3, num_views=7),
-        "accurate": RefineConfig(outer_loops=5, inner_loops=4, num_views=7),
+        # more loops did not help DIS on the synthetic benchmark (5x4: AR 0.579 vs 0.625 for 3x3);
+        # full-resolution flow did (0.644), see DIS_OPTIONS
+        "accurate": RefineConfig(outer_loops=3, inner_loops=3, num_views=7),
     },
     "learned": {
         "fast": RefineConfig(outer_loops=2, inner_loops=10),
@@ -58,6 +60,9 @@ _PRESETS = {
 }
 
 PRESET_NAMES = ("fast", "default", "accurate")
+
+# DisEstimator keyword arguments per preset (``Refiner(flow="dis", preset=...)``)
+DIS_OPTIONS: dict[str, dict] = {"fast": {}, "default": {}, "accurate": {"finest_scale": 0}}
 
 
 def preset(name: str = "default", *, learned: bool = False, **overrides) -> RefineConfig:

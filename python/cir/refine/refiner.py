@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from .loop import refine_objects
-from .presets import RefineConfig, preset
+from .presets import RefineConfig, preset as _named_preset
 from .validate import check_depth, check_K, check_rgb, pose_problem
 
 
@@ -53,8 +53,9 @@ class Refiner:
             if flow != "dis":
                 raise ValueError(f"Refiner: unknown flow {flow!r}; use flow='dis' or Refiner.from_pretrained(path)")
             from .dis import DisEstimator
+            from .presets import DIS_OPTIONS
 
-            estimator = DisEstimator()
+            estimator = DisEstimator(**DIS_OPTIONS.get(preset, {}))
         self.estimator = estimator
         self.flow = flow
         self.config = (config or _preset(preset, learned)).validate()
@@ -134,4 +135,4 @@ class Refiner:
 
 
 def _preset(name: str, learned: bool) -> RefineConfig:
-    return preset(name, learned=learned)
+    return _named_preset(name, learned=learned)
