@@ -64,10 +64,9 @@ def _mask_weights(rev: Revision, render_mask: torch.Tensor, crop_ok: torch.Tenso
     return w_r2i.clamp(min=0), w_i2r.clamp(min=0)
 
 
-def _score(w_r2i: torch.Tensor, render_mask: torch.Tensor, scale: torch.Tensor | None) -> torch.Tensor:
-    w = w_r2i[:, 0, ..., 0]  # identity view, u component
-    if scale is not None:
-        w = w / scale[:, None, None]
+def _score(w_r2i: torch.Tensor, render_mask: torch.Tensor) -> torch.Tensor:
+    # confidence = mean (u) weight on the object in the view at the final crop's pose
+    w = w_r2i[:, 0, ..., 0]
     m = render_mask[:, 0].to(w.dtype)
     return ((w * m).sum((1, 2)) / m.sum((1, 2)).clamp(min=1)).clamp(0, 1)
 
@@ -147,10 +146,7 @@ def refine_objects(
                     crop_invd = inverse_depth(render_depth_on_grid(renderer, obj_ids, G, K4, grid_size))
                     crop_mask = crop_invd > 0
         history.append(G.clone())
-    scale = None
-    if rev is not None and rev.extras is not None and "weight_scale" in rev.extras:
-        scale = rev.extras["weight_scale"]
-    scores = _score(w_r2i, render_mask, scale) if w_r2i is not None else torch.zeros(len(G))
+    scores = _score(w_r2i, render_mask) if w_r2i is not None else torch.zeros(len(G))
     timings = dict(clock.t)
     timings["total"] = time.perf_counter() - start
     return LoopResult(poses=G, scores=scores, timings=timings, history=history,
