@@ -33,7 +33,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", choices=PRESET_NAMES, default="default", help="speed / accuracy trade-off")
     parser.add_argument("--targets-only", action="store_true", help="only images listed in test_targets_bop19.json")
     parser.add_argument("--models", default="models", help="models folder inside the dataset (default: models)")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch CPU threads (default 1: on the shared 2-core machine two threads made "
+                             "BD-PnP ~20x slower through OpenMP spin-waiting; 0 = leave torch's setting)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -153,7 +155,7 @@ def run(args: argparse.Namespace) -> int:
         known = set(ds.obj_ids)
         used = sorted({e.obj_id for e in estimates if e.obj_id in known})
         objects = Objects(ds.load_objects(used))
-        refiner = make_refiner(objects, weights=args.weights, flow=args.flow, preset=args.preset, threads=args.threads)
+        refiner = make_refiner(objects, weights=args.weights, flow=args.flow, preset=args.preset, threads=args.threads or None)
         result = refine_estimates(ds, estimates, refiner, mode=args.mode, targets_only=args.targets_only,
                                   progress=not args.quiet, source=args.init)
     except (OSError, RuntimeError, ValueError, KeyError) as err:

@@ -21,7 +21,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weights", default=None, help="a learned model's checkpoint instead of DIS flow")
     parser.add_argument("--images", type=int, default=2, help="synthetic images (default 2)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch CPU threads (default 1: on the shared 2-core machine two threads made "
+                             "BD-PnP ~20x slower through OpenMP spin-waiting; 0 = leave torch's setting)")
 
 
 def score_table(before, after, time_before: float | None = None, time_after: float | None = None) -> str:
@@ -63,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
 
     objects = Objects(ds.load_objects())
     try:
-        refiner = make_refiner(objects, weights=args.weights, preset=args.preset, threads=args.threads)
+        refiner = make_refiner(objects, weights=args.weights, preset=args.preset, threads=args.threads or None)
     except (OSError, RuntimeError, ValueError) as err:
         print(f"cir demo: error: {err}")
         return 2

@@ -43,7 +43,9 @@ class Refiner:
         preset: ``"fast"``, ``"default"`` or ``"accurate"``.
         config: a full :class:`RefineConfig` (overrides ``preset``).
         estimator: any ``CorrespondenceEstimator`` (overrides ``flow``).
-        threads: torch CPU threads (None: leave as is).
+        threads: torch CPU threads, set process-wide (None: leave as is). On a machine whose
+            cores are busy with other work, 1 can be far faster (measured ~10x per object on the
+            shared 2-core development machine: OpenMP threads spin-wait between the small ops).
     """
 
     def __init__(self, flow: str = "dis", *, objects: Any = None, preset: str = "default",
