@@ -1,6 +1,7 @@
 """Forward time of the CIR network as a correspondence estimator, native vs torch backend.
 
-    python benchmarks/bench_model.py [--inner 8] [--repeats 3] [--renders 7] [--candidates]
+    python benchmarks/bench_model.py [--inner 8] [--repeats 3] [--renders 7] [--threads T]
+                                     [--candidates] [--train]
                                      [--out benchmarks/results/bench_model.json]   (+ .txt table)
 
 One object (B=1) with N renders (7: the pose and +-22.5 deg about x, y, z), on
@@ -17,9 +18,12 @@ synthetic inputs at each config's crop size. Per config and backend:
 * ``corr MB``: the float32 all-pairs volume with its pooled levels.
 
 Times are medians (and minima: the machine is shared, the least disturbed
-run is the better estimate of the cost) of ``--repeats`` runs after a warm-up,
-the two backends' runs interleaved, under ``torch.no_grad``
-in eval mode, float32, with torch's thread count (2 here). The native and
+run is the better estimate of the cost) of ``--repeats`` rounds after a warm-up,
+each round running every config and backend once, so all see the same load, under ``torch.no_grad``
+in eval mode, float32, with torch's thread count (2 here) or ``--threads``.
+With 2 threads and another job on one of the 2 cores, every parallel region
+waits for a descheduled thread and a revise can take 8x longer than alone;
+``--threads 1`` gives steady per-core figures on a shared machine. The native and
 torch backends differ only in the correlation lookup and bilinear sampling;
 the convolutions are torch's in both. ``--candidates`` also times the
 alternatives that were weighed for the ``small`` preset; ``--train`` one
@@ -95,32 +99,36 @@ def _time_outer(est, pairs, G, r2i, i2r, inner):
     return t1 - t0, steps, time.perf_counter() - t0, state.extras["corr_mode"], cpu
 
 
-def bench(name: str, cfg: NetworkConfig, backends_: list[str], inner: int, repeats: int, renders: int) -> list[dict]:
-    """Both backends on the same network and inputs, repeats interleaved so both see the same machine load."""
-    torch.manual_seed(0)
-    network = CIRNetwork(cfg).eval()
-    ests = {b: NetworkEstimator(network, backend=b) for b in backends_}
-    pairs, G, r2i, i2r = inputs(cfg, renders)
-    runs = {b: [] for b in backends_}
+def bench(configs: dict[str, NetworkConfig], backends_: list[str], inner: int, repeats: int, renders: int) -> list[dict]:
+    """Every (config, backend) once per round, ``repeats`` rounds: on a shared machine all of them
+    see the same spread of load, and the minima compare fairly."""
+    cases = {}
+    for name, cfg in configs.items():
+        torch.manual_seed(0)
+        network = CIRNetwork(cfg).eval()
+        for b in backends_:
+            cases[name, b] = (cfg, network, NetworkEstimator(network, backend=b), inputs(cfg, renders))
+    runs = {key: [] for key in cases}
     with torch.no_grad():
-        for b in backends_:  # warm-up
-            _time_outer(ests[b], pairs, G, r2i, i2r, 1)
+        for _, _, est, (pairs, G, r2i, i2r) in cases.values():  # warm-up
+            _time_outer(est, pairs, G, r2i, i2r, 1)
         for _ in range(repeats):
-            for b in backends_:
-                runs[b].append(_time_outer(ests[b], pairs, G, r2i, i2r, inner))
+            for key, (_, _, est, (pairs, G, r2i, i2r)) in cases.items():
+                runs[key].append(_time_outer(est, pairs, G, r2i, i2r, inner))
     rows = []
-    for b in backends_:
-        begins = [r[0] for r in runs[b]]
-        steps = [s for r in runs[b] for s in r[1]]
-        outers = [r[2] for r in runs[b]]
+    for (name, b), (cfg, network, _, _) in cases.items():
+        rs = runs[name, b]
+        begins = [r[0] for r in rs]
+        steps = [s for r in rs for s in r[1]]
+        outers = [r[2] for r in rs]
         bm, rm = median(begins), median(steps)
         rows.append({
-            "config": name, "backend": b, "corr_mode": runs[b][0][3],
+            "config": name, "backend": b, "corr_mode": rs[0][3],
             "crop": [cfg.crop_height, cfg.crop_width], "grid": list(cfg.grid_size), "renders": renders,
             "parameters": network.num_parameters(), "inner": inner, "repeats": repeats,
             "corr_volume_MB": corr_volume_bytes(cfg, renders) / 1e6,
             "begin_s": bm, "begin_min_s": min(begins), "revise_s": rm, "revise_min_s": min(steps),
-            "revise_cpu_s": median([c for r in runs[b] for c in r[4]]),
+            "revise_cpu_s": median([c for r in rs for c in r[4]]),
             "outer_s": median(outers), "outer_min_s": min(outers),
             "refine_4x40_s_extrapolated": 4 * (bm + 40 * rm),
             "refine_4x40_min_s_extrapolated": 4 * (min(begins) + 40 * min(steps)),
@@ -194,16 +202,18 @@ def main(argv=None) -> None:
     p.add_argument("--train", action="store_true", help="also time one training step (forward + backward)")
     p.add_argument("--train-inner", type=int, default=3, help="revises in the timed training step")
     p.add_argument("--out", default="benchmarks/results/bench_model.json")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch (and native kernel) threads; 1 is steadiest when other jobs share the cores")
     a = p.parse_args(argv)
+    if a.threads is not None:
+        if a.threads < 1:
+            p.error("--threads must be >= 1")
+        torch.set_num_threads(a.threads)
     configs = {n: getattr(NetworkConfig, n)() for n in a.configs.split(",")}
     if a.candidates:
         configs.update(candidates())
     names = ["native", "torch"] if backends()["native"] else ["torch"]
-    rows = []
-    for name, cfg in configs.items():
-        new = bench(name, cfg, names, a.inner, a.repeats, a.renders)
-        rows += new
-        print("\n".join(table(new).splitlines()[2:]), flush=True)
+    rows = bench(configs, names, a.inner, a.repeats, a.renders)
     train_rows = []
     if a.train:
         for name in a.configs.split(","):

@@ -83,14 +83,16 @@ class NetworkConfig:
     def small(cls, rgb_only: bool = False) -> "NetworkConfig":
         """CPU-sized: half the paper's widths at 160 x 224 crops (a 40 x 56 grid), 0.96 M parameters.
 
-        Why (benchmarks/bench_model.py, 2 shared CPU cores, 7 renders, one object,
-        least-disturbed runs): one inner iteration takes ~0.11 s against ~1.0 s for
-        ``paper``, one begin ~0.37 s against ~2.9 s, so the paper's 4 x 40 schedule
-        is ~20 s per object instead of ~175 s; the all-pairs volume is 373 MB
-        instead of 1714 MB, so several objects still batch under the 2 GiB
-        ``auto`` budget. Halving the widths alone (at 240 x 320) or shrinking the
-        crop alone each left ~0.3-0.4 s per iteration; it takes both. The pyramid
-        keeps the paper's 4 levels of radius 3 (the coarsest level is 5 x 7).
+        Why (benchmarks/bench_model.py --threads 1, this machine, 7 renders, one
+        object, native backend): one inner iteration takes 0.22 s against 1.88 s
+        for ``paper`` (8.6x), one begin 0.67 s against 5.1 s, so the paper's
+        4 x 40 schedule is ~38 s per object instead of ~320 s, and a training
+        step (3 revises with BD-PnP, forward + backward) 3.3 s instead of 28 s.
+        The all-pairs volume is 373 MB instead of 1714 MB, so several objects
+        still batch under the 2 GiB ``auto`` budget. Halving the widths alone (at
+        240 x 320: 0.53 s) or shrinking the crop alone (0.77 s) is not enough; it
+        takes both. The pyramid keeps the paper's 4 levels of radius 3 (the
+        coarsest level of the 40 x 56 grid is 5 x 7).
         """
         return cls(
             feature_dim=64,
