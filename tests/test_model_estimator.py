@@ -228,3 +228,16 @@ def test_eval_mode_records_no_graph():
     est.network.eval()
     rev = est.revise(est.begin(pairs), G, r2i, i2r)
     assert not rev.tgt_r2i.requires_grad and not rev.w_i2r.requires_grad
+
+
+def test_pair_order_matches_the_released_models():
+    # context pairs: first N (render k, crop) for render->image, then N (crop, render k) for image->render
+    est = _estimator()
+    seen = _capture(est.network.cnet)
+    pairs, G, r2i, i2r = scene(B=1, N=2)
+    est.begin(pairs)
+    x = seen[0][0]  # (2N, 6, Hc, Wc)
+    crop, renders = pairs.crop_rgb[0], pairs.render_rgb[0]
+    for k in range(2):
+        assert torch.equal(x[k, :3], renders[k]) and torch.equal(x[k, 3:], crop)
+        assert torch.equal(x[2 + k, :3], crop) and torch.equal(x[2 + k, 3:], renders[k])
