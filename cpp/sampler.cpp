@@ -107,12 +107,7 @@ void bilinear_backward(py::array image_a, py::array coords_a, py::array grad_out
           if (need_coords) blend_row_coord_grad(m, taps.idx.data(), taps.inside.data(), taps.fx.data(), taps.fy.data(),
                                                 g, Wo, gx.data(), gy.data());
           if (need_image) {
-            T* gm = gimg.data + (b * C + ch) * H * W;
-            for (int k = 0; k < 4; ++k) {
-              const int32_t* idx = taps.idx.data() + k * Wo;
-              const T* w = taps.w.data() + k * Wo;
-              for (int64_t q = 0; q < Wo; ++q) gm[idx[q]] += w[q] * g[q];
-            }
+            scatter_row(gimg.data + (b * C + ch) * H * W, taps.idx.data(), taps.w.data(), g, Wo);
           }
         }
         if (need_coords) {

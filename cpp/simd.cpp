@@ -1,5 +1,9 @@
 #include "simd.h"
 
+#if defined(__x86_64__)
+#include <immintrin.h>
+#endif
+
 #include <algorithm>
 #include <cmath>
 
@@ -104,7 +108,6 @@ inline void blend_row_coord_grad_impl(const T* m, const int32_t* idx, const T* i
 }  // namespace
 
 #if defined(__GNUC__) && defined(__x86_64__)
-#include <immintrin.h>
 #define CIR_HAVE_AVX2_PATH 1
 
 // GCC does not vectorise the generic loop above well (it keeps a scalar
@@ -243,6 +246,53 @@ CIR_CLONES void accumulate_normal_equations(const double* J, const double* Jw, c
     for (int k = 0; k < n; ++k) s += ci[k] * rw[k];
     g[i] += s;
   }
+}
+
+// gm[idx[k n + q]] += w[k n + q] g[q] over the four corners k. The two corners
+// of a row are usually neighbours in memory: one 2-lane read-modify-write
+// (SSE, part of every x86-64) then does the work of two scalar ones.
+namespace {
+template <typename T>
+inline void scatter_pair(T* p, T a, T b) {
+  p[0] += a;
+  p[1] += b;
+}
+#if defined(__x86_64__) || defined(__SSE2__)
+template <>
+inline void scatter_pair<float>(float* p, float a, float b) {
+  const __m128 v = _mm_loadl_pi(_mm_setzero_ps(), reinterpret_cast<const __m64*>(p));
+  _mm_storel_pi(reinterpret_cast<__m64*>(p), _mm_add_ps(v, _mm_setr_ps(a, b, 0.f, 0.f)));
+}
+template <>
+inline void scatter_pair<double>(double* p, double a, double b) {
+  _mm_storeu_pd(p, _mm_add_pd(_mm_loadu_pd(p), _mm_setr_pd(a, b)));
+}
+#endif
+
+template <typename T>
+inline void scatter_row_impl(T* gm, const int32_t* idx, const T* w, const T* g, int64_t n) {
+  for (int64_t q = 0; q < n; ++q) {
+    const T gq = g[q];
+    const int32_t i00 = idx[q], i01 = idx[n + q], i10 = idx[2 * n + q], i11 = idx[3 * n + q];
+    const T g00 = w[q] * gq, g01 = w[n + q] * gq, g10 = w[2 * n + q] * gq, g11 = w[3 * n + q] * gq;
+    if (i01 == i00 + 1 && i11 == i10 + 1) {
+      scatter_pair(gm + i00, g00, g01);
+      scatter_pair(gm + i10, g10, g11);
+    } else {  // at the map's edge the clamped corners coincide: one at a time
+      gm[i00] += g00;
+      gm[i01] += g01;
+      gm[i10] += g10;
+      gm[i11] += g11;
+    }
+  }
+}
+}  // namespace
+
+void scatter_row(float* gm, const int32_t* idx, const float* w, const float* g, int64_t n) {
+  scatter_row_impl(gm, idx, w, g, n);
+}
+void scatter_row(double* gm, const int32_t* idx, const double* w, const double* g, int64_t n) {
+  scatter_row_impl(gm, idx, w, g, n);
 }
 
 }  // namespace cir

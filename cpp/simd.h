@@ -53,4 +53,8 @@ void blend_row_coord_grad(const float* m, const int32_t* idx, const float* insid
 void blend_row_coord_grad(const double* m, const int32_t* idx, const double* inside, const double* fx, const double* fy,
                           const double* g, int64_t n, double* gx, double* gy);
 
+// Adjoint of blend_row for the map: gm[idx[k n + q]] += w[k n + q] * g[q].
+void scatter_row(float* gm, const int32_t* idx, const float* w, const float* g, int64_t n);
+void scatter_row(double* gm, const int32_t* idx, const double* w, const double* g, int64_t n);
+
 }  // namespace cir
