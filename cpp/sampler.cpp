@@ -73,8 +73,9 @@ int64_t bilinear_forward(py::array image_a, py::array coords_a, py::array out_a,
   return total;
 }
 
-// grad_image must be zero-filled by the caller. Parallel over the batch: one
-// batch element's scatter into its own map never races with another's.
+// grad_image is overwritten. Parallel over the batch: one batch element's
+// scatter into its own map never races with another's, and the thread that
+// scatters also zeroes the map (its cache lines then stay on that core).
 template <typename T>
 void bilinear_backward(py::array image_a, py::array coords_a, py::array grad_out_a, py::array grad_image_a,
                        py::array grad_coords_a, bool need_image, bool need_coords, int threads) {
@@ -95,7 +96,8 @@ void bilinear_backward(py::array image_a, py::array coords_a, py::array grad_out
   parallel_for(B, 1, threads, [&](int64_t begin, int64_t end, int) {
     RowTaps<T> taps(Wo);
     std::vector<T> gx(Wo), gy(Wo);
-    for (int64_t b = begin; b < end; ++b)
+    for (int64_t b = begin; b < end; ++b) {
+      if (need_image) std::fill(gimg.data + b * C * H * W, gimg.data + (b + 1) * C * H * W, T(0));
       for (int64_t r = 0; r < Ho; ++r) {
         const int64_t q0 = r * Wo;
         taps.compute(coords.data + 2 * (b * Q + q0), Wo, W, H);
@@ -118,6 +120,7 @@ void bilinear_backward(py::array image_a, py::array coords_a, py::array grad_out
           }
         }
       }
+    }
   });
 }
 

@@ -36,7 +36,7 @@ class _BilinearNative(torch.autograd.Function):
     def backward(ctx, grad_out: torch.Tensor):
         image, coords = ctx.saved_tensors
         need_image, need_coords = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-        g_image = torch.zeros_like(image) if need_image else image.new_empty(0, 0, 0, 0)
+        g_image = torch.empty_like(image) if need_image else image.new_empty(0, 0, 0, 0)  # zeroed by the kernel
         g_coords = torch.empty_like(coords) if need_coords else coords.new_empty(0, 0, 0, 0)
         native_module().bilinear_backward(
             as_numpy(image), as_numpy(coords), as_numpy(grad_out), g_image.numpy(), g_coords.numpy(),
