@@ -101,19 +101,26 @@ void bilinear_backward(py::array image_a, py::array coords_a, py::array grad_out
       for (int64_t r = 0; r < Ho; ++r) {
         const int64_t q0 = r * Wo;
         taps.compute(coords.data + 2 * (b * Q + q0), Wo, W, H);
-        std::fill(gx.begin(), gx.end(), T(0));
-        std::fill(gy.begin(), gy.end(), T(0));
+        T* gc = need_coords ? gcrd.data + 2 * (b * Q + q0) : nullptr;
+        const bool single = C == 1;  // one channel: write the interleaved gradient directly
+        if (need_coords && !single) {
+          std::fill(gx.begin(), gx.end(), T(0));
+          std::fill(gy.begin(), gy.end(), T(0));
+        }
         for (int64_t ch = 0; ch < C; ++ch) {
           const T* m = image.data + (b * C + ch) * H * W;
           const T* g = gout.data + (b * C + ch) * Q + q0;
-          if (need_coords) blend_row_coord_grad(m, taps.idx.data(), taps.inside.data(), taps.fx.data(), taps.fy.data(),
-                                                g, Wo, gx.data(), gy.data());
+          if (need_coords && single)
+            blend_row_coord_grad_xy(m, taps.idx.data(), taps.inside.data(), taps.fx.data(), taps.fy.data(), g, Wo,
+                                    gc);
+          else if (need_coords)
+            blend_row_coord_grad(m, taps.idx.data(), taps.inside.data(), taps.fx.data(), taps.fy.data(), g, Wo,
+                                 gx.data(), gy.data());
           if (need_image) {
             scatter_row(gimg.data + (b * C + ch) * H * W, taps.idx.data(), taps.w.data(), g, Wo);
           }
         }
-        if (need_coords) {
-          T* gc = gcrd.data + 2 * (b * Q + q0);
+        if (need_coords && !single) {
           for (int64_t q = 0; q < Wo; ++q) {
             gc[2 * q] = gx[q];
             gc[2 * q + 1] = gy[q];

@@ -105,6 +105,19 @@ inline void blend_row_coord_grad_impl(const T* m, const int32_t* idx, const T* i
   }
 }
 
+// Single-channel form writing the interleaved (x, y) coordinate gradient directly.
+template <typename T>
+inline void blend_row_coord_grad_xy_impl(const T* m, const int32_t* idx, const T* inside, const T* fx, const T* fy,
+                                         const T* g, int64_t n, T* gxy) {
+#pragma omp simd
+  for (int64_t q = 0; q < n; ++q) {
+    const T v00 = inside[q] * m[idx[q]], v01 = inside[n + q] * m[idx[n + q]];
+    const T v10 = inside[2 * n + q] * m[idx[2 * n + q]], v11 = inside[3 * n + q] * m[idx[3 * n + q]];
+    gxy[2 * q] = g[q] * ((v01 - v00) * (1 - fy[q]) + (v11 - v10) * fy[q]);
+    gxy[2 * q + 1] = g[q] * ((v10 - v00) * (1 - fx[q]) + (v11 - v01) * fx[q]);
+  }
+}
+
 }  // namespace
 
 #if defined(__GNUC__) && defined(__x86_64__)
@@ -210,6 +223,16 @@ CIR_CLONES void blend_row_coord_grad(const float* m, const int32_t* idx, const f
 CIR_CLONES void blend_row_coord_grad(const double* m, const int32_t* idx, const double* inside, const double* fx,
                                      const double* fy, const double* g, int64_t n, double* gx, double* gy) {
   blend_row_coord_grad_impl(m, idx, inside, fx, fy, g, n, gx, gy);
+}
+
+CIR_CLONES void blend_row_coord_grad_xy(const float* m, const int32_t* idx, const float* inside, const float* fx,
+                                        const float* fy, const float* g, int64_t n, float* gxy) {
+  blend_row_coord_grad_xy_impl(m, idx, inside, fx, fy, g, n, gxy);
+}
+CIR_CLONES void blend_row_coord_grad_xy(const double* m, const int32_t* idx, const double* inside,
+                                        const double* fx, const double* fy, const double* g, int64_t n,
+                                        double* gxy) {
+  blend_row_coord_grad_xy_impl(m, idx, inside, fx, fy, g, n, gxy);
 }
 
 CIR_CLONES void patch_dots(const float* a, const float* level, const int64_t* offsets, int count, int64_t C,

@@ -53,6 +53,12 @@ void blend_row_coord_grad(const float* m, const int32_t* idx, const float* insid
 void blend_row_coord_grad(const double* m, const int32_t* idx, const double* inside, const double* fx, const double* fy,
                           const double* g, int64_t n, double* gx, double* gy);
 
+// The same for one channel, written (not added) interleaved: gxy[2q] = gx, gxy[2q+1] = gy.
+void blend_row_coord_grad_xy(const float* m, const int32_t* idx, const float* inside, const float* fx,
+                             const float* fy, const float* g, int64_t n, float* gxy);
+void blend_row_coord_grad_xy(const double* m, const int32_t* idx, const double* inside, const double* fx,
+                             const double* fy, const double* g, int64_t n, double* gxy);
+
 // Adjoint of blend_row for the map: gm[idx[k n + q]] += w[k n + q] * g[q].
 void scatter_row(float* gm, const int32_t* idx, const float* w, const float* g, int64_t n);
 void scatter_row(double* gm, const int32_t* idx, const double* w, const double* g, int64_t n);
