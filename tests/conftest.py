@@ -9,3 +9,13 @@ requires_native = pytest.mark.skipif(not backends()["native"], reason="native ex
 @pytest.fixture(autouse=True)
 def _seed():
     torch.manual_seed(0)
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """One torch thread for a module: the CI machine's two cores are shared, and
+    OpenMP threads spin-waiting against other work slow the refinement loop down."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

@@ -7,15 +7,7 @@ import cir
 from cir.refine.validate import check_depth, check_K, check_rgb, pose_problem
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # the CPUs are shared: one torch thread avoids OpenMP spin-waiting against other work
-    import torch as _torch
-
-    before = _torch.get_num_threads()
-    _torch.set_num_threads(1)
-    yield
-    _torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
 SIZE = (480, 640)

@@ -9,15 +9,7 @@ from cir.geometry.symmetry import symmetries
 from cir.refine.noise import perturbed_ground_truth
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # the CPUs are shared: one torch thread avoids OpenMP spin-waiting against other work
-    import torch as _torch
-
-    before = _torch.get_num_threads()
-    _torch.set_num_threads(1)
-    yield
-    _torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -14,15 +14,7 @@ from cir.refine.presets import RefineConfig, preset
 from cir.refine.views import grid_intrinsics, render_poses, to_grid
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # the CPUs are shared: one torch thread avoids OpenMP spin-waiting against other work
-    import torch as _torch
-
-    before = _torch.get_num_threads()
-    _torch.set_num_threads(1)
-    yield
-    _torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 W, H = 320, 240
 K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])

@@ -10,15 +10,7 @@ from cir.refine.presets import RefineConfig
 model = pytest.importorskip("cir.model")
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # the CPUs are shared: one torch thread avoids OpenMP spin-waiting against other work
-    import torch as _torch
-
-    before = _torch.get_num_threads()
-    _torch.set_num_threads(1)
-    yield
-    _torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_from_pretrained_runs_the_loop(tmp_path):
