@@ -38,13 +38,14 @@ constexpr int64_t kChunk = 256;
 template <typename T>
 struct Problem {
   View<T> G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r;
+  View<T> depth_damping;  // (B, H, W) added to each crop pixel's Schur denominator; empty = none
   int64_t B = 0, N = 0, H = 0, W = 0;
   int64_t HW() const { return H * W; }
 };
 
 template <typename T>
 Problem<T> parse(const py::list& in, const BdpnpOptions& o) {
-  if (in.size() != 9) throw std::invalid_argument("bdpnp: expected 9 input arrays");
+  if (in.size() != 10) throw std::invalid_argument("bdpnp: expected 10 input arrays");
   Problem<T> p;
   p.G0 = view<T>(in[0].cast<py::array>(), "G0", 3);
   p.Gr = view<T>(in[1].cast<py::array>(), "Gr", 4);
@@ -73,6 +74,8 @@ Problem<T> parse(const py::list& in, const BdpnpOptions& o) {
     expect_shape(p.tgt_i2r, "tgt_i2r", {B, N, H, W, 3});
     expect_shape(p.w_i2r, "w_i2r", {B, N, H, W, 3});
   }
+  p.depth_damping = view<T>(in[9].cast<py::array>(), "depth_damping", 3);
+  if (p.depth_damping.size() > 0) expect_shape(p.depth_damping, "depth_damping", {B, H, W});
   if (o.iters < 0) throw std::invalid_argument("bdpnp: iters must be >= 0");
   return p;
 }
@@ -304,6 +307,14 @@ SchurSums schur_sums(const Problem<T>& p, const BdpnpOptions& o, const Camera& c
   return s;
 }
 
+// D of a crop pixel's Schur complement: its damped depth-depth entry.
+template <typename T>
+inline double schur_denominator(const Problem<T>& p, const BdpnpOptions& o, const SchurSums& sc, int64_t b,
+                                int64_t pix) {
+  const double eta = p.depth_damping.size() > 0 ? double(p.depth_damping.data[b * p.HW() + pix]) : 0.0;
+  return sc.Hdd * (1 + o.lm) + o.ep + eta;
+}
+
 template <typename T>
 void assemble(const Problem<T>& p, const BdpnpOptions& o, const ItemSpace& items, int64_t b, int64_t begin,
               int64_t end, const ViewTransforms& vt, Accumulator& acc) {
@@ -340,7 +351,7 @@ void assemble(const Problem<T>& p, const BdpnpOptions& o, const ItemSpace& items
       }
       if (o.depth_as_variable) {  // eliminate the pixel's inverse depth: H -= e e^T / D, g -= e gd / D
         const SchurSums sc = schur_sums(p, o, cam, vt, b, pix, px);
-        const double D = sc.Hdd * (1 + o.lm) + o.ep;
+        const double D = schur_denominator(p, o, sc, b, pix);
         if (D > 0) {
           for (int i = 0; i < 6; ++i)
             for (int j = i; j < 6; ++j) acc.H(i, j) -= sc.e[i] * sc.e[j] / D;
@@ -462,7 +473,7 @@ struct BackwardAcc {
 
 template <typename T>
 struct Grads {
-  View<T> tgt_r2i, w_r2i, tgt_i2r, w_i2r;
+  View<T> tgt_r2i, w_r2i, tgt_i2r, w_i2r, depth_damping;
 };
 
 template <typename T>
@@ -522,12 +533,14 @@ void replay(const Problem<T>& p, const BdpnpOptions& o, const ItemSpace& items, 
       Vec6 ge = Vec6::Zero();
       if (o.depth_as_variable) {
         const SchurSums sc = schur_sums(p, o, cam, vt, b, pix, px);
-        const double D = sc.Hdd * (1 + o.lm) + o.ep;
+        const double D = schur_denominator(p, o, sc, b, pix);
         if (D > 0) {
           const double eMe = adj.quad(sc.e), ye = y.dot(sc.e);
           ge = -(adj.sym(sc.e) + y * sc.gd) / D;
           ggd = -ye / D;
-          gHdd = (eMe + ye * sc.gd) / (D * D) * (1 + o.lm);
+          const double gD = (eMe + ye * sc.gd) / (D * D);
+          gHdd = gD * (1 + o.lm);
+          if (g.depth_damping.size() > 0) g.depth_damping.data[b * HW + pix] += static_cast<T>(gD);
         }
       }
       // y.J = b.(y_v + y_w x X) for J = [b, X x b]; likewise for delta and ge
@@ -591,7 +604,7 @@ inline Vec6 exp_adjoint(const Vec6& delta, const Mat4& gE) {
 template <typename T>
 void bdpnp_backward(py::list inputs, py::array states_a, py::array systems_a, py::array steps_a, py::array ok_a,
                     py::array grad_G_a, py::array grad_G0_a, py::array gtr_a, py::array gwr_a, py::array gti_a,
-                    py::array gwi_a, const BdpnpOptions& o) {
+                    py::array gwi_a, py::array gdamp_a, const BdpnpOptions& o) {
   const Problem<T> p = parse<T>(inputs, o);
   const int64_t B = p.B, N = p.N, H = p.H, W = p.W;
   auto states = view<T>(states_a, "states", 4);
@@ -618,6 +631,10 @@ void bdpnp_backward(py::list inputs, py::array states_a, py::array systems_a, py
     g.w_i2r = view<T>(gwi_a, "grad_w_i2r", 5, true);
     expect_shape(g.tgt_i2r, "grad_tgt_i2r", {B, N, H, W, 3});
     expect_shape(g.w_i2r, "grad_w_i2r", {B, N, H, W, 3});
+  }
+  if (p.depth_damping.size() > 0) {
+    g.depth_damping = view<T>(gdamp_a, "grad_depth_damping", 3, true);
+    expect_shape(g.depth_damping, "grad_depth_damping", {B, H, W});
   }
   const ItemSpace items(N, p.HW(), o);
   py::gil_scoped_release release;
@@ -698,8 +715,8 @@ template void bdpnp_forward<float>(py::list, py::array, py::array, py::array, py
 template void bdpnp_forward<double>(py::list, py::array, py::array, py::array, py::array, py::array,
                                     const BdpnpOptions&);
 template void bdpnp_backward<float>(py::list, py::array, py::array, py::array, py::array, py::array, py::array,
-                                    py::array, py::array, py::array, py::array, const BdpnpOptions&);
+                                    py::array, py::array, py::array, py::array, py::array, const BdpnpOptions&);
 template void bdpnp_backward<double>(py::list, py::array, py::array, py::array, py::array, py::array, py::array,
-                                     py::array, py::array, py::array, py::array, const BdpnpOptions&);
+                                     py::array, py::array, py::array, py::array, py::array, const BdpnpOptions&);
 
 }  // namespace cir

@@ -28,7 +28,8 @@ template <typename T>
 struct View {
   T* data = nullptr;
   std::vector<int64_t> shape;
-  int64_t size() const {
+  int64_t size() const {  // 0 for a default (absent) view
+    if (shape.empty()) return 0;
     int64_t n = 1;
     for (auto s : shape) n *= s;
     return n;

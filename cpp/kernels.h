@@ -37,16 +37,17 @@ struct BdpnpOptions {
   int threads = 1;
 };
 
-// Inputs, in order: G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r.
+// Inputs, in order: G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r, depth_damping (may be empty).
 // Writes G (B,4,4), states (B,iters+1,4,4), damped systems (B,iters,6,6),
 // steps (B,iters,6) and ok flags (B,iters).
 template <typename T>
 void bdpnp_forward(py::list inputs, py::array G, py::array states, py::array systems, py::array steps, py::array ok,
                    const BdpnpOptions& opt);
-// Gradients w.r.t. G0 (B,4,4) and the four target/weight tensors.
+// Gradients w.r.t. G0 (B,4,4), the four target/weight tensors and the depth damping.
 template <typename T>
 void bdpnp_backward(py::list inputs, py::array states, py::array systems, py::array steps, py::array ok,
                     py::array grad_G, py::array grad_G0, py::array grad_tgt_r2i, py::array grad_w_r2i,
-                    py::array grad_tgt_i2r, py::array grad_w_i2r, const BdpnpOptions& opt);
+                    py::array grad_tgt_i2r, py::array grad_w_i2r, py::array grad_depth_damping,
+                    const BdpnpOptions& opt);
 
 }  // namespace cir

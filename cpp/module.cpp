@@ -85,11 +85,11 @@ PYBIND11_MODULE(_native, m) {
   });
   m.def("bdpnp_backward", [](py::list inputs, py::array states, py::array systems, py::array steps, py::array ok,
                              py::array gG, py::array gG0, py::array gtr, py::array gwr, py::array gti, py::array gwi,
-                             int iters, double lm, double ep, double min_depth, bool dav, bool use_r2i, bool use_i2r,
+                             py::array gdamp, int iters, double lm, double ep, double min_depth, bool dav, bool use_r2i, bool use_i2r,
                              int threads) {
     const BdpnpOptions o = options(iters, lm, ep, min_depth, dav, use_r2i, use_i2r, threads);
     by_dtype(gG, "grad_G",
-             [&] { bdpnp_backward<float>(inputs, states, systems, steps, ok, gG, gG0, gtr, gwr, gti, gwi, o); },
-             [&] { bdpnp_backward<double>(inputs, states, systems, steps, ok, gG, gG0, gtr, gwr, gti, gwi, o); });
+             [&] { bdpnp_backward<float>(inputs, states, systems, steps, ok, gG, gG0, gtr, gwr, gti, gwi, gdamp, o); },
+             [&] { bdpnp_backward<double>(inputs, states, systems, steps, ok, gG, gG0, gtr, gwr, gti, gwi, gdamp, o); });
   });
 }

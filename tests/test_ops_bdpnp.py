@@ -162,3 +162,62 @@ def test_native_is_deterministic_across_thread_counts():
     finally:
         torch.set_num_threads(old)
     assert torch.equal(G1, G2)
+
+
+def _damped_case(backend, seed=9):
+    p = bdpnp_problem(B=2, N=3, H=7, W=6, noise=0.7, holes=0.2, seed=seed)
+    a = [t.clone() for t in p.args()]
+    g = torch.Generator().manual_seed(seed)
+    a[8] = a[8] * torch.rand(a[8].shape, generator=g, dtype=f64)
+    damping = (torch.rand(2, 7, 6, generator=g, dtype=f64) * 1e4).requires_grad_(True)
+    for i in (0, 7, 8):
+        a[i].requires_grad_(True)
+    G = bdpnp(*a, iters=3, depth_as_variable=True, depth_damping=damping, backend=backend)
+    w = torch.randn(G.shape, generator=torch.Generator().manual_seed(1), dtype=f64)
+    (G * w).sum().backward()
+    return G.detach(), [a[0].grad, a[7].grad, a[8].grad, damping.grad]
+
+
+@requires_native
+def test_depth_damping_native_matches_torch():
+    Gn, gn = _damped_case("native")
+    Gt, gt = _damped_case("torch")
+    assert torch.allclose(Gn, Gt, atol=1e-12)
+    for a, b in zip(gn, gt):
+        assert b.abs().max() > 0
+        assert torch.allclose(a, b, atol=1e-10 * b.abs().max().item(), rtol=1e-8)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_depth_damping_changes_the_solve_and_zero_changes_nothing(backend):
+    p = bdpnp_problem(B=1, N=3, H=8, W=8, noise=0.5, seed=10)
+    base = bdpnp(*p.args(), iters=2, depth_as_variable=True, backend=backend)
+    zero = bdpnp(*p.args(), iters=2, depth_as_variable=True, depth_damping=torch.zeros(1, 8, 8, dtype=f64),
+                 backend=backend)
+    big = bdpnp(*p.args(), iters=2, depth_as_variable=True, depth_damping=torch.full((1, 8, 8), 1e6, dtype=f64),
+                backend=backend)
+    assert torch.allclose(base, zero, atol=1e-14)
+    assert not torch.allclose(base, big, atol=1e-9)
+
+
+@requires_native
+def test_gradcheck_native_depth_damping():
+    p = bdpnp_problem(B=1, N=2, H=4, W=5, noise=0.5, seed=11)
+    a = list(p.args())
+    damping = (0.5 + torch.rand(1, 4, 5, dtype=f64)) * 1e3
+    damping.requires_grad_(True)
+
+    def fn(d):
+        return bdpnp(*a, iters=2, depth_as_variable=True, depth_damping=d, backend="native")
+
+    assert torch.autograd.gradcheck(fn, (damping,), eps=1e-3, atol=1e-6, rtol=1e-4)
+
+
+def test_depth_damping_bad_input():
+    p = bdpnp_problem(B=1, N=2, H=4, W=5)
+    with pytest.raises(ValueError, match="only used with depth_as_variable"):
+        bdpnp(*p.args(), depth_damping=torch.zeros(1, 4, 5, dtype=f64))
+    with pytest.raises(ValueError, match="depth_damping must have shape"):
+        bdpnp(*p.args(), depth_as_variable=True, depth_damping=torch.zeros(1, 4, 4, dtype=f64))
+    with pytest.raises(ValueError, match="depth_damping must be >= 0"):
+        bdpnp(*p.args(), depth_as_variable=True, depth_damping=-torch.ones(1, 4, 5, dtype=f64))

@@ -64,7 +64,7 @@ def _safe_points(Y: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     return torch.where(valid[..., None], Y, safe)
 
 
-def _bdpnp_torch(G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r, o: _Options) -> torch.Tensor:
+def _bdpnp_torch(G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r, depth_damping, o: _Options) -> torch.Tensor:
     B = G0.shape[0]
     dtype, device = G0.dtype, G0.device
     Gr, K = Gr.detach(), K.detach()
@@ -110,6 +110,8 @@ def _bdpnp_torch(G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r, o: _
                 gd = (wv * Jd * r).sum(dim=(1, 4))
                 Hdd = (wv * Jd * Jd).sum(dim=(1, 4))
                 D = Hdd * (1 + o.lm) + o.ep
+                if depth_damping is not None:
+                    D = D + depth_damping
                 inv_D = torch.where(D > 0, 1 / torch.where(D > 0, D, torch.ones_like(D)), torch.zeros_like(D))
                 Hsys = Hsys - torch.einsum("bhwi,bhw,bhwj->bij", e, inv_D, e)
                 g = g - torch.einsum("bhwi,bhw->bi", e, inv_D * gd)
@@ -128,9 +130,9 @@ def _bdpnp_torch(G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r, o: _
 
 class _BdpnpNative(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, G0, tgt_r2i, w_r2i, tgt_i2r, w_i2r, Gr, K, invd_r, invd_i, o: _Options):
+    def forward(ctx, G0, tgt_r2i, w_r2i, tgt_i2r, w_i2r, depth_damping, Gr, K, invd_r, invd_i, o: _Options):
         B = G0.shape[0]
-        inputs = [G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r]
+        inputs = [G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r, depth_damping]
         inputs = [t.detach().contiguous() for t in inputs]
         G = G0.new_empty(B, 4, 4)
         states = G0.new_empty(B, o.iters + 1, 4, 4)
@@ -150,16 +152,17 @@ class _BdpnpNative(torch.autograd.Function):
     def backward(ctx, grad_G):
         *inputs, states, systems, steps, ok = ctx.saved_tensors
         o: _Options = ctx.options
-        tgt_r2i, tgt_i2r = inputs[4], inputs[7]
+        tgt_r2i, tgt_i2r, damping = inputs[4], inputs[7], inputs[9]
         g_G0 = torch.empty_like(inputs[0])
         g_tr, g_wr = torch.zeros_like(tgt_r2i), torch.zeros_like(tgt_r2i)
         g_ti, g_wi = torch.zeros_like(tgt_i2r), torch.zeros_like(tgt_i2r)
+        g_damp = torch.zeros_like(damping)
         native_module().bdpnp_backward(
             [t.numpy() for t in inputs], states.numpy(), systems.numpy(), steps.numpy(), ok.numpy(),
-            as_numpy(grad_G), g_G0.numpy(), g_tr.numpy(), g_wr.numpy(), g_ti.numpy(), g_wi.numpy(),
+            as_numpy(grad_G), g_G0.numpy(), g_tr.numpy(), g_wr.numpy(), g_ti.numpy(), g_wi.numpy(), g_damp.numpy(),
             o.iters, o.lm, o.ep, o.min_depth, o.depth_as_variable, o.use_r2i, o.use_i2r, num_threads(),
         )
-        return g_G0, g_tr, g_wr, g_ti, g_wi, None, None, None, None, None
+        return g_G0, g_tr, g_wr, g_ti, g_wi, (g_damp if damping.numel() else None), None, None, None, None, None
 
 
 # ---------------------------------------------------------------- public API
@@ -180,6 +183,7 @@ def bdpnp(
     ep: float = DEFAULT_EP,
     depth_as_variable: bool = False,
     min_depth: float = DEFAULT_MIN_DEPTH,
+    depth_damping: Optional[torch.Tensor] = None,
     backend: str = "auto",
 ) -> torch.Tensor:
     """Refine ``G0`` (B, 4, 4) with ``iters`` Gauss-Newton steps of BD-PnP; returns (B, 4, 4).
@@ -196,6 +200,9 @@ def bdpnp(
         lm, ep: Levenberg-Marquardt (relative) and constant damping.
         depth_as_variable: RGB mode; crop inverse depths become Schur-eliminated unknowns.
         min_depth: points closer than this (metres) to either camera are ignored.
+        depth_damping: optional (B, H, W) >= 0 with depth_as_variable: added to each crop
+            pixel's damped depth-depth entry (the learned damping of the authors' RGB models);
+            gradients flow to it.
         backend: "auto" | "native" | "torch".
 
     Pass ``None`` for both target and weight of a direction to leave it out.
@@ -243,10 +250,18 @@ def bdpnp(
         raise ValueError(f"{op}: lm and ep must be >= 0, got lm={lm}, ep={ep}")
     if depth_as_variable and not use_i2r:
         raise ValueError(f"{op}: depth_as_variable needs the image->render direction")
+    if depth_damping is not None:
+        if not depth_as_variable:
+            raise ValueError(f"{op}: depth_damping is only used with depth_as_variable=True")
+        check_tensor(op, "depth_damping", depth_damping, (B, H, W), ("B", "H", "W"))
+        check_same(op, {"G0": G0, "depth_damping": depth_damping})
+        check_finite(op, "depth_damping", depth_damping)
+        if bool((depth_damping < 0).any()):
+            raise ValueError(f"{op}: depth_damping must be >= 0")
     o = _Options(iters, float(lm), float(ep), float(min_depth), bool(depth_as_variable), use_r2i, use_i2r)
 
     if not use_native:
-        return _bdpnp_torch(G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r, o)
+        return _bdpnp_torch(G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r, depth_damping, o)
     empty5 = G0.new_zeros(B, N, H, W, 3)
     empty3 = G0.new_zeros(B, H, W)
     empty4 = G0.new_zeros(B, N, H, W)
@@ -254,5 +269,6 @@ def bdpnp(
         G0,
         tgt_r2i if use_r2i else empty5, w_r2i if use_r2i else empty5,
         tgt_i2r if use_i2r else empty5, w_i2r if use_i2r else empty5,
+        depth_damping if depth_damping is not None else G0.new_zeros(0, 0, 0),
         Gr, K, invd_r if invd_r is not None else empty4, invd_i if invd_i is not None else empty3, o,
     )
