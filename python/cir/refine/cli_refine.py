@@ -36,6 +36,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=1,
                         help="torch CPU threads (default 1: on the shared 2-core machine two threads made "
                              "BD-PnP ~20x slower through OpenMP spin-waiting; 0 = leave torch's setting)")
+    parser.add_argument("--save-heatmaps", metavar="DIR", default=None,
+                        help="with --weights: write the last iteration's confidence maps per image as "
+                             "DIR/SCENE_IMAGE.npz, for `cir viz --heatmaps DIR`")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -55,11 +58,14 @@ class DatasetRun:
 
 
 def refine_estimates(dataset: Any, estimates: list, refiner: Any, *, mode: str = "rgbd", targets_only: bool = False,
-                     report: Callable[[str], None] = _stderr, progress: bool = True, source: str = "init") -> DatasetRun:
+                     report: Callable[[str], None] = _stderr, progress: bool = True, source: str = "init",
+                     heatmaps: str | None = None) -> DatasetRun:
     """Refine ``estimates`` (``PoseEstimate``, metres) on a ``BopDataset``, image by image.
 
     ``refiner.objects`` must hold every object named; rows that cannot be refined are passed to
-    ``report`` and skipped. ``source`` names the estimates' file in the messages.
+    ``report`` and skipped. ``source`` names the estimates' file in the messages. ``heatmaps``: a
+    folder for each image's last confidence maps (:func:`cir.refine.viz.save_heatmaps`); only a
+    learned model gives them, for other estimators the images are reported without a file.
     """
     from tqdm import tqdm
 
@@ -127,6 +133,14 @@ def refine_estimates(dataset: Any, estimates: list, refiner: Any, *, mode: str =
         init_time = good[0].time if len(times) == 1 and good[0].time >= 0 else 0.0
         for e, pose, score in zip(good, res.poses, res.scores):
             run.estimates.append(PoseEstimate(scene_id, im_id, e.obj_id, pose, float(score), float(init_time + elapsed)))
+        if heatmaps is not None:
+            if res.confidence is None:
+                report(f"{where_im}: the estimator gave no confidence maps; no heat map file written")
+            else:
+                from .viz import heatmap_path, save_heatmaps
+
+                save_heatmaps(heatmap_path(heatmaps, scene_id, im_id), [e.obj_id for e in good], res.poses,
+                              res.confidence)
         for k, v in res.timings.items():
             run.timings[k] = run.timings.get(k, 0.0) + v
         run.images += 1
@@ -149,6 +163,9 @@ def run(args: argparse.Namespace) -> int:
     from ..data.objects import Objects
     from ..data.results import read_results, write_results
 
+    if args.save_heatmaps and not args.weights:
+        _stderr("error: --save-heatmaps needs --weights: only a learned model gives confidence maps (DIS does not)")
+        return 2
     try:
         ds = BopDataset(args.dataset, args.split, models=args.models)
         estimates = read_results(args.init)
@@ -157,7 +174,7 @@ def run(args: argparse.Namespace) -> int:
         objects = Objects(ds.load_objects(used))
         refiner = make_refiner(objects, weights=args.weights, flow=args.flow, preset=args.preset, threads=args.threads or None)
         result = refine_estimates(ds, estimates, refiner, mode=args.mode, targets_only=args.targets_only,
-                                  progress=not args.quiet, source=args.init)
+                                  progress=not args.quiet, source=args.init, heatmaps=args.save_heatmaps)
     except (OSError, RuntimeError, ValueError, KeyError) as err:
         _stderr(f"error: {err}")
         return 2

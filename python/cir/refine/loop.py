@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Hashable, Sequence
 
 import torch
@@ -42,6 +42,10 @@ class LoopResult:
     history: list[torch.Tensor] = field(default_factory=list)  # poses after each outer loop
     extras: dict[str, Any] | None = None  # the last revision's extras (e.g. confidence maps)
     boxes: torch.Tensor | None = None  # (B, 4) last crop boxes
+    # the last inner iteration's confidence maps, when the estimator gives them (learned models):
+    # {"r2i", "i2r"}: (B, N, H4, W4) on CPU; i2r lies on the last crop's grid, r2i on each render's
+    confidence: dict[str, torch.Tensor] | None = None
+    crop_size: tuple[int, int] | None = None  # (width, height) the crops were taken at
 
 
 class _Clock:
@@ -93,9 +97,9 @@ def refine_objects(
         poses: (B, 4, 4) initial object-to-camera poses, metres.
         renderer: a ``cir.render.Renderer`` knowing every obj_id.
         estimator: proposes correspondence revisions (DIS, oracle, network).
-        config: loop sizes.
+        config: loop sizes; ``crop_size=None`` takes the estimator's network size (else 320 x 240).
     """
-    config.validate()
+    config = replace(config, crop_size=config.crop_size_for(estimator)).validate()
     rgb_only = depth is None
     N = config.views_for(rgb_only)
     size = config.crop_size
@@ -149,5 +153,13 @@ def refine_objects(
     scores = _score(w_r2i, render_mask) if w_r2i is not None else torch.zeros(len(G))
     timings = dict(clock.t)
     timings["total"] = time.perf_counter() - start
+    extras = None if rev is None else rev.extras
     return LoopResult(poses=G, scores=scores, timings=timings, history=history,
-                      extras=None if rev is None else rev.extras, boxes=boxes)
+                      extras=extras, boxes=boxes, confidence=_confidence(extras), crop_size=tuple(size))
+
+
+def _confidence(extras: dict[str, Any] | None) -> dict[str, torch.Tensor] | None:
+    # only estimators that report both maps (cir.model.NetworkEstimator); DIS and the oracle do not
+    if not extras or not all(isinstance(extras.get(f"confidence_{d}"), torch.Tensor) for d in ("r2i", "i2r")):
+        return None
+    return {d: extras[f"confidence_{d}"].detach().to("cpu", torch.float32).clone() for d in ("r2i", "i2r")}

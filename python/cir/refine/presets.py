@@ -2,6 +2,18 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import Any
+
+DEFAULT_CROP_SIZE = (320, 240)  # (width, height): the authors' crops, used when the estimator has no size
+
+
+def estimator_crop_size(estimator: Any) -> tuple[int, int] | None:
+    """(width, height) the estimator's network was sized for (``estimator.config.crop_width/height``), or None."""
+    cfg = getattr(estimator, "config", None)
+    w, h = getattr(cfg, "crop_width", None), getattr(cfg, "crop_height", None)
+    if isinstance(w, int) and isinstance(h, int) and not isinstance(w, bool) and not isinstance(h, bool):
+        return (w, h)
+    return None
 
 
 @dataclass
@@ -13,7 +25,9 @@ class RefineConfig:
         inner_loops: revise -> BD-PnP iterations per outer loop (paper: 40).
         solver_steps: Gauss-Newton steps of BD-PnP per inner iteration (inference: 10).
         num_views: renders per object; None picks 7 for RGB-D and 13 for RGB.
-        crop_size: (width, height) of the object crops (the authors' 320 x 240).
+        crop_size: (width, height) of the object crops; None (default) takes the estimator's
+            network size (``estimator.config.crop_width/crop_height``, e.g. 224 x 160 for ``small``)
+            and otherwise the authors' 320 x 240 (DIS, oracle). See :meth:`crop_size_for`.
         stride: the correspondence grid is the crop subsampled by this factor (1/4).
     """
 
@@ -21,8 +35,14 @@ class RefineConfig:
     inner_loops: int = 3
     solver_steps: int = 10
     num_views: int | None = None
-    crop_size: tuple[int, int] = (320, 240)
+    crop_size: tuple[int, int] | None = None
     stride: int = 4
+
+    def crop_size_for(self, estimator: Any = None) -> tuple[int, int]:
+        """(width, height) of the crops with this estimator: explicit, the network's, or 320 x 240."""
+        if self.crop_size is not None:
+            return tuple(self.crop_size)
+        return estimator_crop_size(estimator) or DEFAULT_CROP_SIZE
 
     def views_for(self, rgb_only: bool) -> int:
         return self.num_views if self.num_views is not None else (13 if rgb_only else 7)
@@ -34,6 +54,11 @@ class RefineConfig:
                 raise ValueError(f"RefineConfig.{name} must be an int >= 1, got {value!r}")
         if self.num_views is not None and not (isinstance(self.num_views, int) and 1 <= self.num_views <= 13):
             raise ValueError(f"RefineConfig.num_views must be None or 1..13, got {self.num_views!r}")
+        if self.crop_size is None:
+            return self
+        if not (isinstance(self.crop_size, (tuple, list)) and len(self.crop_size) == 2
+                and all(isinstance(v, int) and not isinstance(v, bool) for v in self.crop_size)):
+            raise ValueError(f"RefineConfig.crop_size must be None or (width, height) ints, got {self.crop_size!r}")
         w, h = self.crop_size
         if w % self.stride or h % self.stride or w < 4 * self.stride or h < 4 * self.stride:
             raise ValueError(f"RefineConfig.crop_size {self.crop_size} must be multiples of stride {self.stride}")

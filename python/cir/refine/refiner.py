@@ -11,7 +11,7 @@ Example::
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Sequence
 
 import numpy as np
@@ -23,6 +23,23 @@ from .validate import check_depth, check_K, check_rgb, pose_problem
 
 
 @dataclass
+class ConfidenceMaps:
+    """The last inner iteration's confidence maps of a learned model for the M objects of an image.
+
+    Each map lies on the 1/4-resolution grid of the object's last crop: grid cell (i, j) is crop pixel
+    (offset + stride * j, offset + stride * i), and crop box ``boxes[m]`` (x1, y1, x2, y2, image pixels)
+    was resampled to ``crop_size``. See :func:`cir.refine.viz.paste_on_image`.
+    """
+
+    i2r: np.ndarray  # (M, N, H4, W4) image -> render k weights, on the crop's grid (what a heat map shows)
+    r2i: np.ndarray  # (M, N, H4, W4) render k -> image weights, on render k's grid
+    boxes: np.ndarray  # (M, 4) last crop boxes in image pixels
+    crop_size: tuple[int, int]  # (width, height)
+    stride: int = 4
+    offset: int = 1  # grid offset in crop pixels (views.GRID_OFFSET)
+
+
+@dataclass
 class RefineOutput:
     """Result of :meth:`Refiner.refine` for the M objects of one image."""
 
@@ -31,6 +48,7 @@ class RefineOutput:
     timings: dict[str, float]  # seconds per stage (crop, render, flow, solve) and total, for the image
     history: list[np.ndarray] = field(default_factory=list)  # (M, 4, 4) poses after each outer loop
     extras: dict[str, Any] | None = None  # the estimator's last extras (e.g. confidence maps)
+    confidence: ConfidenceMaps | None = None  # last iteration's maps, only from a learned model
 
 
 class Refiner:
@@ -60,7 +78,9 @@ class Refiner:
             estimator = DisEstimator(**DIS_OPTIONS.get(preset, {}))
         self.estimator = estimator
         self.flow = flow
-        self.config = (config or _preset(preset, learned)).validate()
+        cfg = config or _preset(preset, learned)
+        # crop at the network's size (small: 224 x 160) unless the config names one; DIS: 320 x 240
+        self.config = replace(cfg, crop_size=cfg.crop_size_for(estimator)).validate()
         self.objects = objects
         self._renderers: dict[int, tuple[Any, Any]] = {}
         if threads is not None:
@@ -132,8 +152,15 @@ class Refiner:
                 None if d is None else torch.from_numpy(d),
                 torch.from_numpy(Kn), obj_ids, points, torch.from_numpy(poses), renderer, self.estimator, self.config,
             )
+        confidence = None
+        if res.confidence is not None:
+            from .views import GRID_OFFSET
+
+            confidence = ConfidenceMaps(i2r=res.confidence["i2r"].numpy(), r2i=res.confidence["r2i"].numpy(),
+                                        boxes=res.boxes.detach().cpu().numpy().astype(np.float64),
+                                        crop_size=tuple(res.crop_size), stride=self.config.stride, offset=GRID_OFFSET)
         return RefineOutput(res.poses.numpy(), res.scores.numpy().astype(np.float64), res.timings,
-                            [h.numpy() for h in res.history], res.extras)
+                            [h.numpy() for h in res.history], res.extras, confidence)
 
 
 def _preset(name: str, learned: bool) -> RefineConfig:
