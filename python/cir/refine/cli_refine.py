@@ -33,9 +33,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", choices=PRESET_NAMES, default="default", help="speed / accuracy trade-off")
     parser.add_argument("--targets-only", action="store_true", help="only images listed in test_targets_bop19.json")
     parser.add_argument("--models", default="models", help="models folder inside the dataset (default: models)")
-    parser.add_argument("--threads", type=int, default=1,
-                        help="torch CPU threads (default 1: on the shared 2-core machine two threads made "
-                             "BD-PnP ~20x slower through OpenMP spin-waiting; 0 = leave torch's setting)")
+    parser.add_argument("--threads", type=int, default=0,
+                        help="torch CPU threads (default 0: torch's own setting, all cores; pass 1 on a machine "
+                             "busy with other work, where OpenMP threads spin-waiting for a core slow BD-PnP down)")
     parser.add_argument("--save-heatmaps", metavar="DIR", default=None,
                         help="with --weights: write the last iteration's confidence maps per image as "
                              "DIR/SCENE_IMAGE.npz, for `cir viz --heatmaps DIR`")

@@ -21,9 +21,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weights", default=None, help="a learned model's checkpoint instead of DIS flow")
     parser.add_argument("--images", type=int, default=2, help="synthetic images (default 2)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=1,
-                        help="torch CPU threads (default 1: on the shared 2-core machine two threads made "
-                             "BD-PnP ~20x slower through OpenMP spin-waiting; 0 = leave torch's setting)")
+    parser.add_argument("--threads", type=int, default=0,
+                        help="torch CPU threads (default 0: torch's own setting, all cores; pass 1 on a machine "
+                             "busy with other work, where OpenMP threads spin-waiting for a core slow BD-PnP down)")
 
 
 def score_table(before, after, time_before: float | None = None, time_after: float | None = None) -> str:
