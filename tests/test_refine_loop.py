@@ -106,7 +106,9 @@ def test_presets():
     fast, default, accurate = (preset(n) for n in ("fast", "default", "accurate"))
     assert fast.outer_loops * fast.inner_loops < default.outer_loops * default.inner_loops
     assert default.outer_loops * default.inner_loops <= accurate.outer_loops * accurate.inner_loops
-    assert preset("accurate", learned=True).inner_loops == 40 and preset("accurate", learned=True).outer_loops == 4
+    paper = preset("default", learned=True)  # the paper's test setting is the learned default
+    assert (paper.outer_loops, paper.inner_loops) == (4, 40)
+    assert preset("accurate", learned=True).outer_loops > paper.outer_loops
     learned = preset("default", learned=True)
     assert learned.views_for(False) == 7 and learned.views_for(True) == 13
     assert preset("default").views_for(True) == 7  # DIS: the +-45 deg views do not help flow

@@ -96,6 +96,16 @@ class NetworkEstimator:
         network = load_network(path, config=config, map_location=map_location).eval()
         return cls(network, backend=backend, corr_mode=corr_mode)
 
+    def solver_settings(self, rgb_only: bool) -> dict:
+        """BD-PnP damping matching the authors' solver, which the released weights were trained with.
+
+        Their RGB-D solver scales the weights by 1e-3 and damps with ep=10, lm=1e-5: in cir's
+        unscaled form ``(H + lm diag(H) + ep I)`` that is lm=1e-5, ep=1e4. (Their RGB solver's
+        depth block is damped separately from the pose block, which bdpnp does not model, so RGB
+        keeps bdpnp's defaults.)
+        """
+        return {} if rgb_only else {"lm": 1e-5, "ep": 1e4}
+
     @property
     def config(self) -> NetworkConfig:
         return self.network.config

@@ -6,6 +6,10 @@ BD-PnP fits are obtained: the learned GRU update (``cir.model``), OpenCV DIS
 optical flow (``cir.refine.dis``), or an oracle built from the ground truth
 (tests). All tensors live on the 1/4-resolution correspondence grid
 (H4 x W4 = 60 x 80 for 240 x 320 crops) unless named otherwise.
+
+An estimator may also define ``solver_settings(rgb_only) -> dict`` of
+``cir.ops.bdpnp`` keywords (e.g. the damping its weights were trained with);
+the loop passes them on.
 """
 from __future__ import annotations
 

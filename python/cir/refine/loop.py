@@ -101,6 +101,8 @@ def refine_objects(
     """
     config = replace(config, crop_size=config.crop_size_for(estimator)).validate()
     rgb_only = depth is None
+    # an estimator may name the solver damping its weights were trained with
+    solver = estimator.solver_settings(rgb_only) if hasattr(estimator, "solver_settings") else {}
     N = config.views_for(rgb_only)
     size = config.crop_size
     s = config.stride
@@ -143,7 +145,7 @@ def refine_objects(
                 w_r2i, w_i2r = _mask_weights(rev, render_mask, crop_ok)
                 G = bdpnp(G, Gr, K4, render_invd, rev.tgt_r2i.to(G.dtype), w_r2i.to(G.dtype),
                           crop_invd, rev.tgt_i2r.to(G.dtype), w_i2r.to(G.dtype),
-                          iters=config.solver_steps, depth_as_variable=rgb_only)
+                          iters=config.solver_steps, depth_as_variable=rgb_only, **solver)
             if rgb_only and it + 1 < config.inner_loops:
                 with clock("render"):
                     # The authors re-render the crop depth at each new pose; the solver's depth update is discarded.

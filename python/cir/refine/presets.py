@@ -79,8 +79,8 @@ _PRESETS = {
     },
     "learned": {
         "fast": RefineConfig(outer_loops=2, inner_loops=10),
-        "default": RefineConfig(outer_loops=3, inner_loops=20),
-        "accurate": RefineConfig(outer_loops=4, inner_loops=40),  # the paper's test setting
+        "default": RefineConfig(outer_loops=4, inner_loops=40),  # the paper's test setting
+        "accurate": RefineConfig(outer_loops=6, inner_loops=40),  # more outer loops: the paper's speed/accuracy trade
     },
 }
 
