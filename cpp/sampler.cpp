@@ -8,6 +8,7 @@
 // the Python layer can raise instead of returning garbage.
 #include <algorithm>
 #include <cmath>
+#include <type_traits>
 #include <vector>
 
 #include "kernels.h"
@@ -31,6 +32,13 @@ struct RowTaps {
   void compute(const T* coords, int64_t n, int64_t W, int64_t H) {
     nonfinite += bilinear_taps(coords, n, int32_t(W), int32_t(H), idx.data(), w.data(), inside.data(), fx.data(),
                                fy.data());
+  }
+  // indices and weights only, where the fast path allows it
+  void compute_forward(const T* coords, int64_t n, int64_t W, int64_t H) {
+    if constexpr (std::is_same_v<T, float>)
+      nonfinite += bilinear_taps(coords, n, int32_t(W), int32_t(H), idx.data(), w.data(), nullptr, nullptr, nullptr);
+    else
+      compute(coords, n, W, H);
   }
 };
 
@@ -61,7 +69,7 @@ int64_t bilinear_forward(py::array image_a, py::array coords_a, py::array out_a,
     RowTaps<T> taps(Wo);
     for (int64_t row = begin; row < end; ++row) {
       const int64_t b = row / Ho, q0 = (row % Ho) * Wo;
-      taps.compute(coords.data + 2 * (b * Q + q0), Wo, W, H);
+      taps.compute_forward(coords.data + 2 * (b * Q + q0), Wo, W, H);
       for (int64_t ch = 0; ch < C; ++ch)
         blend_row(image.data + (b * C + ch) * H * W, taps.idx.data(), taps.w.data(), Wo,
                   out.data + (b * C + ch) * Q + q0);

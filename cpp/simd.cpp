@@ -6,6 +6,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <vector>
 
 namespace cir {
 
@@ -166,17 +167,21 @@ __attribute__((target("avx2,fma"))) int64_t bilinear_taps_avx2(const float* coor
     _mm256_storeu_si256(reinterpret_cast<__m256i*>(idx + 3 * n + q), _mm256_add_epi32(cy1, cx1));
     const __m256 k00 = _mm256_mul_ps(ky0, kx0), k01 = _mm256_mul_ps(ky0, kx1);
     const __m256 k10 = _mm256_mul_ps(ky1, kx0), k11 = _mm256_mul_ps(ky1, kx1);
-    _mm256_storeu_ps(inside + q, k00);
-    _mm256_storeu_ps(inside + n + q, k01);
-    _mm256_storeu_ps(inside + 2 * n + q, k10);
-    _mm256_storeu_ps(inside + 3 * n + q, k11);
+    if (inside) {  // the forward needs only indices and weights
+      _mm256_storeu_ps(inside + q, k00);
+      _mm256_storeu_ps(inside + n + q, k01);
+      _mm256_storeu_ps(inside + 2 * n + q, k10);
+      _mm256_storeu_ps(inside + 3 * n + q, k11);
+    }
     const __m256 bx = _mm256_sub_ps(one, ax), by = _mm256_sub_ps(one, ay);
     _mm256_storeu_ps(w + q, _mm256_mul_ps(k00, _mm256_mul_ps(bx, by)));
     _mm256_storeu_ps(w + n + q, _mm256_mul_ps(k01, _mm256_mul_ps(ax, by)));
     _mm256_storeu_ps(w + 2 * n + q, _mm256_mul_ps(k10, _mm256_mul_ps(bx, ay)));
     _mm256_storeu_ps(w + 3 * n + q, _mm256_mul_ps(k11, _mm256_mul_ps(ax, ay)));
-    _mm256_storeu_ps(fx + q, ax);
-    _mm256_storeu_ps(fy + q, ay);
+    if (fx) {
+      _mm256_storeu_ps(fx + q, ax);
+      _mm256_storeu_ps(fy + q, ay);
+    }
   }
   return nonfinite;  // samples from 8 * (n / 8) on are left to the caller
 }
@@ -193,17 +198,26 @@ int64_t bilinear_taps(const float* coords, int64_t n, int32_t W, int32_t H, int3
     // the remainder, through the generic loop on scratch rows laid out like the full ones
     const int64_t m = n - done;
     int32_t ti[4 * 8];
-    float tw[4 * 8], tin[4 * 8];
-    const int64_t extra = bilinear_taps_impl(coords + 2 * done, m, W, H, ti, tw, tin, fx + done, fy + done);
+    float tw[4 * 8], tin[4 * 8], tfx[8], tfy[8];
+    const int64_t extra = bilinear_taps_impl(coords + 2 * done, m, W, H, ti, tw, tin, tfx, tfy);
+    for (int64_t j = 0; fx && j < m; ++j) {
+      fx[done + j] = tfx[j];
+      fy[done + j] = tfy[j];
+    }
     for (int k = 0; k < 4; ++k)
       for (int64_t j = 0; j < m; ++j) {
         idx[k * n + done + j] = ti[k * m + j];
         w[k * n + done + j] = tw[k * m + j];
-        inside[k * n + done + j] = tin[k * m + j];
+        if (inside) inside[k * n + done + j] = tin[k * m + j];
       }
     return nonfinite + extra;
   }
 #endif
+  if (!inside || !fx) {  // the generic loop stores everything: give it scratch
+    std::vector<float> scratch(6 * n);
+    return bilinear_taps_impl(coords, n, W, H, idx, w, scratch.data(), scratch.data() + 4 * n,
+                              scratch.data() + 5 * n);
+  }
   return bilinear_taps_impl(coords, n, W, H, idx, w, inside, fx, fy);
 }
 CIR_CLONES int64_t bilinear_taps(const double* coords, int64_t n, int32_t W, int32_t H, int32_t* idx, double* w,

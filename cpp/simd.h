@@ -36,7 +36,8 @@ void accumulate_normal_equations(const double* J, const double* Jw, const double
 // Bilinear corners of n interleaved (x, y) coordinates on a W x H map, in
 // blocks of n: idx (clamped to the map), w (0 for corners outside), inside
 // (1 or 0), and the fractional offsets fx, fy. Non-finite coordinates sample
-// nothing; the return value counts them. Needs W * H < 2^31.
+// nothing; the return value counts them. Needs W * H < 2^31. For float,
+// inside and fx/fy may be null (not stored; the forward needs idx and w only).
 int64_t bilinear_taps(const float* coords, int64_t n, int32_t W, int32_t H, int32_t* idx, float* w, float* inside,
                       float* fx, float* fy);
 int64_t bilinear_taps(const double* coords, int64_t n, int32_t W, int32_t H, int32_t* idx, double* w,
