@@ -16,6 +16,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("cir.data.synth", "write a synthetic BOP-format dataset (procedural or given objects)"),
     "refine": ("cir.refine.cli_refine", "refine the poses of a BOP results CSV (DIS flow or a learned model)"),
     "viz": ("cir.refine.viz", "overlay PNGs: model contours at the initial and refined poses"),
+    "train": ("cir.train.cli", "train the CIR network on a BOP-format dataset (checkpoints, --resume, CSV log)"),
     "demo": ("cir.refine.demo", "synthesise a scene, perturb, refine, score: the before/after table"),
 }
 

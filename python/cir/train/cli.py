@@ -1,0 +1,61 @@
+"""``cir train``: train the CIR network on a BOP-format dataset (real or from ``cir synth``)."""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from .step import BACKENDS
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("dataset", help="BOP dataset root (camera.json, models/, the split folders)")
+    parser.add_argument("--out", required=True, help="run folder: last.pth (with optimiser state) and log.csv")
+    parser.add_argument("--split", default="train_pbr", help="split folder to train on (default: train_pbr)")
+    parser.add_argument("--obj-ids", type=int, nargs="+", default=None, help="objects to train on (default: all)")
+    parser.add_argument("--network", default="small", choices=("small", "paper"), help="network preset")
+    parser.add_argument("--crop", type=int, nargs=2, metavar=("WIDTH", "HEIGHT"), default=None,
+                        help="crop size override (multiples of 4)")
+    parser.add_argument("--rgb", action="store_true", help="train the RGB network (no depth needed)")
+    parser.add_argument("--steps", type=int, default=1000)
+    parser.add_argument("--batch-size", type=int, default=4)
+    parser.add_argument("--lr", type=float, default=3e-4, help="peak learning rate")
+    parser.add_argument("--warmup", type=int, default=10000, help="linear warm-up steps")
+    parser.add_argument("--decay-every", type=int, default=20000, help="halve the learning rate every N steps")
+    parser.add_argument("--weight-decay", type=float, default=1e-5)
+    parser.add_argument("--clip", type=float, default=1.0, help="gradient-norm clip")
+    parser.add_argument("--checkpoint-every", type=int, default=500)
+    parser.add_argument("--num-views", type=int, default=1)
+    parser.add_argument("--inner-loops", type=int, default=10)
+    parser.add_argument("--solver-steps", type=int, default=3)
+    parser.add_argument("--backend", default="auto", choices=BACKENDS, help="BD-PnP backend (auto: native on CPU)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--resume", nargs="?", const="", default=None, metavar="CHECKPOINT",
+                        help="continue a run (default checkpoint: OUT/last.pth)")
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    from .step import TrainConfig
+    from .trainer import CHECKPOINT, Trainer, TrainerConfig
+
+    try:
+        config = TrainerConfig(
+            dataset=args.dataset, out=args.out, split=args.split, obj_ids=args.obj_ids, network=args.network,
+            crop_width=args.crop[0] if args.crop else None, crop_height=args.crop[1] if args.crop else None,
+            rgb_only=args.rgb, steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup,
+            decay_every=args.decay_every, weight_decay=args.weight_decay, clip_norm=args.clip,
+            checkpoint_every=args.checkpoint_every, seed=args.seed, progress=not args.no_progress,
+            step=TrainConfig(num_views=args.num_views, inner_loops=args.inner_loops,
+                             solver_steps=args.solver_steps, backend=args.backend),
+        )
+        resume = None
+        if args.resume is not None:
+            resume = args.resume or os.path.join(args.out, CHECKPOINT)
+        trainer = Trainer(config, resume=resume)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"cir train: error: {err}", file=sys.stderr)
+        return 2
+    trainer.fit()
+    print(f"cir train: step {trainer.step}, checkpoint {trainer.checkpoint_path}")
+    return 0

@@ -1,0 +1,138 @@
+"""Training samples: a random visible instance of a random image, its pose perturbed as in the paper.
+
+Augmentation (random, each with its probability): brightness, contrast and
+Gaussian blur of the colour image. Depth holes are filled before use.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+from ..refine.noise import EULER_STD_DEG, TRANSLATION_STD_M, perturb_poses
+
+MIN_VISIB_FRACT = 0.1
+
+
+@dataclass
+class AugmentConfig:
+    brightness_prob: float = 0.5
+    brightness: float = 0.2  # additive offset, uniform in +-brightness
+    contrast_prob: float = 0.5
+    contrast: float = 0.3  # gain, uniform in 1 +- contrast, about the mean
+    blur_prob: float = 0.3
+    blur_sigma: tuple[float, float] = (0.5, 1.5)
+
+    def validate(self) -> "AugmentConfig":
+        for name in ("brightness_prob", "contrast_prob", "blur_prob"):
+            v = getattr(self, name)
+            if not 0 <= v <= 1:
+                raise ValueError(f"AugmentConfig: {name} must be in [0, 1], got {v!r}")
+        for name in ("brightness", "contrast"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"AugmentConfig: {name} must be >= 0, got {getattr(self, name)!r}")
+        lo, hi = self.blur_sigma
+        if not 0 < lo <= hi:
+            raise ValueError(f"AugmentConfig: blur_sigma must be (lo, hi) with 0 < lo <= hi, got {self.blur_sigma!r}")
+        return self
+
+
+NO_AUGMENT = AugmentConfig(brightness_prob=0.0, contrast_prob=0.0, blur_prob=0.0)
+
+
+def augment(rgb: np.ndarray, rng: np.random.Generator, config: AugmentConfig = AugmentConfig()) -> np.ndarray:
+    """Randomly augmented copy of an (H, W, 3) float image in [0, 1]."""
+    out = np.asarray(rgb, dtype=np.float32).copy()
+    if rng.random() < config.brightness_prob:
+        out = out + np.float32(rng.uniform(-config.brightness, config.brightness))
+    if rng.random() < config.contrast_prob:
+        gain = np.float32(rng.uniform(1 - config.contrast, 1 + config.contrast))
+        mean = out.mean()
+        out = (out - mean) * gain + mean
+    if rng.random() < config.blur_prob:
+        out = cv2.GaussianBlur(out, (0, 0), float(rng.uniform(*config.blur_sigma)))
+    return np.clip(out, 0.0, 1.0)
+
+
+def fill_depth_holes(depth: np.ndarray) -> np.ndarray:
+    """Depth (H, W) with every missing (<= 0) pixel set to its nearest valid neighbour's depth."""
+    depth = np.asarray(depth, dtype=np.float32)
+    missing = ~(depth > 0)
+    if not missing.any() or missing.all():
+        return depth.copy()
+    idx = ndimage.distance_transform_edt(missing, return_distances=False, return_indices=True)
+    return depth[tuple(idx)]
+
+
+@dataclass
+class Sample:
+    rgb: np.ndarray  # (3, H, W) float32 in [0, 1]
+    depth: np.ndarray | None  # (H, W) float32 metres, holes filled; None for RGB
+    K: np.ndarray  # (3, 3)
+    obj_id: int
+    gt: np.ndarray  # (4, 4)
+    init: np.ndarray  # (4, 4)
+    key: tuple  # (scene_id, im_id, gt_id)
+
+
+class InstanceSampler:
+    """Draws training samples from a BOP dataset; checks the inputs before any training.
+
+    Args:
+        dataset: a ``cir.data.bop.BopDataset``.
+        obj_ids: objects to train on (None: all of the dataset's models that appear).
+        rgb_only: RGB training; otherwise every image must have depth.
+        min_visib_fract: instances less visible than this are never drawn.
+    """
+
+    def __init__(self, dataset: Any, *, obj_ids: Sequence[int] | None = None, rgb_only: bool = False,
+                 min_visib_fract: float = MIN_VISIB_FRACT, augment: AugmentConfig = AugmentConfig(),
+                 euler_std_deg: float = EULER_STD_DEG, translation_std_m=TRANSLATION_STD_M):
+        self.dataset = dataset
+        self.rgb_only = rgb_only
+        self.augment = augment.validate()
+        self.euler_std_deg = euler_std_deg
+        self.translation_std_m = translation_std_m
+        known = set(dataset.obj_ids)
+        if obj_ids is not None:
+            unknown = sorted(set(obj_ids) - known)
+            if unknown:
+                raise ValueError(f"obj_ids: unknown object(s) {unknown}; the dataset's models are {sorted(known)}")
+        self.items: list[tuple[int, int, int]] = []
+        for image, inst in dataset.instances(min_visib_fract=min_visib_fract, obj_ids=obj_ids):
+            if inst.obj_id not in known:
+                raise ValueError(f"dataset: instance of unknown object {inst.obj_id} in scene {image.scene_id} "
+                                 f"image {image.im_id}; the models are {sorted(known)}")
+            if not rgb_only and not image.has_depth():
+                raise ValueError(f"dataset: image {image.im_id} of scene {image.scene_id} in split "
+                                 f"{dataset.split!r} has no depth; RGB-D training needs depth (or train RGB)")
+            self.items.append((image.scene_id, image.im_id, inst.gt_id))
+        if not self.items:
+            raise ValueError(f"dataset: split {getattr(dataset, 'split', '?')!r} at {getattr(dataset, 'root', '?')} has no "
+                             f"instance with visib_fract >= {min_visib_fract}"
+                             + ("" if obj_ids is None else f" of objects {sorted(obj_ids)}"))
+        self.obj_ids = sorted({self._inst(k).obj_id for k in self.items}) if obj_ids is None else sorted(obj_ids)
+
+    def _inst(self, key):
+        image = self.dataset.image(key[0], key[1])
+        return next(i for i in image.instances if i.gt_id == key[2])
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def sample(self, rng: np.random.Generator) -> Sample:
+        scene_id, im_id, gt_id = self.items[int(rng.integers(len(self.items)))]
+        image = self.dataset.image(scene_id, im_id)
+        inst = next(i for i in image.instances if i.gt_id == gt_id)
+        rgb = augment(image.rgb().astype(np.float32) / 255.0, rng, self.augment)
+        depth = None if self.rgb_only else fill_depth_holes(image.depth())
+        init = perturb_poses(inst.pose[None], rng, euler_std_deg=self.euler_std_deg,
+                             translation_std_m=self.translation_std_m)[0]
+        return Sample(rgb=np.ascontiguousarray(rgb.transpose(2, 0, 1)), depth=depth, K=np.asarray(image.K),
+                      obj_id=inst.obj_id, gt=inst.pose, init=init, key=(scene_id, im_id, gt_id))
+
+    def batch(self, rng: np.random.Generator, size: int) -> list[Sample]:
+        return [self.sample(rng) for _ in range(size)]

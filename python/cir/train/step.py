@@ -1,0 +1,159 @@
+"""One training step: crop and render around the perturbed pose, unroll the inner loop, score it.
+
+The crop and render code is the refinement loop's own (``cir.data.crops``,
+``cir.refine.views``); the unrolled inner loop keeps the graph through the
+network's revisions and BD-PnP's Gauss-Newton steps.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import torch
+
+from ..data.crops import crop_inputs
+from ..ops import bdpnp
+from ..refine.estimator import PairBatch
+from ..refine.induced import induced
+from ..refine.loop import _mask_weights
+from ..refine.views import grid_intrinsics, inverse_depth, render_depth_on_grid, render_poses, render_views, to_grid
+from .losses import ground_truth_flow, pose_metrics, sequence_loss, stack_symmetries
+
+BACKENDS = ("auto", "native", "torch")
+STRIDE = 4
+VISIBLE_DEPTH_TOLERANCE_M = 0.02  # a crop pixel shows the object where its depth agrees with the GT render
+
+
+@dataclass
+class TrainConfig:
+    """Sizes of one training step (the paper: 1 view, 10 inner iterations, 3 GN steps)."""
+
+    num_views: int = 1
+    inner_loops: int = 10
+    solver_steps: int = 3
+    gamma: float = 0.8  # RAFT's iteration weight
+    pose_weight: float = 1.0
+    flow_weight: float = 0.1
+    backend: str = "auto"  # BD-PnP: "auto" = native on CPU, torch on GPU
+    detach_pose: bool = True  # stop gradients through the pose between inner iterations (as RAFT's flow)
+
+    def validate(self) -> "TrainConfig":
+        for name in ("num_views", "inner_loops", "solver_steps"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"TrainConfig: {name} must be a positive int, got {v!r}")
+        if not 0 < self.gamma <= 1:
+            raise ValueError(f"TrainConfig: gamma must be in (0, 1], got {self.gamma!r}")
+        for name in ("pose_weight", "flow_weight"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"TrainConfig: {name} must be >= 0, got {getattr(self, name)!r}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"TrainConfig: backend must be one of {BACKENDS}, got {self.backend!r}")
+        return self
+
+
+@dataclass
+class Batch:
+    """B training samples; images share one size."""
+
+    rgb: torch.Tensor  # (B, 3, H, W) float [0, 1]
+    depth: torch.Tensor | None  # (B, H, W) metres (holes filled), None for RGB
+    K: torch.Tensor  # (B, 3, 3)
+    obj_ids: list  # B renderer keys
+    gt: torch.Tensor  # (B, 4, 4) ground-truth object-to-camera poses
+    init: torch.Tensor  # (B, 4, 4) perturbed initial poses
+
+    @classmethod
+    def collate(cls, samples: Sequence[Any]) -> "Batch":
+        if not samples:
+            raise ValueError("Batch.collate: samples must not be empty")
+        depths = [s.depth for s in samples]
+        if any(d is None for d in depths) and not all(d is None for d in depths):
+            raise ValueError("Batch.collate: either every sample has depth or none does")
+        t = lambda xs, dt=torch.float64: torch.stack([torch.as_tensor(x).to(dt) for x in xs])  # noqa: E731
+        return cls(rgb=t([s.rgb for s in samples], torch.float32),
+                   depth=None if depths[0] is None else t(depths),
+                   K=t([s.K for s in samples]), obj_ids=[s.obj_id for s in samples],
+                   gt=t([s.gt for s in samples]), init=t([s.init for s in samples]))
+
+
+def prepare_pairs(batch: Batch, renderer: Any, points: torch.Tensor, crop_size: tuple[int, int], num_views: int):
+    """Crops at the initial pose, renders around it, the GT object depth on the grid: as the loop does."""
+    rgb_only = batch.depth is None
+    G = batch.init
+    crops = crop_inputs(batch.rgb, batch.K, G, points, depth=batch.depth, size=crop_size)
+    K4 = grid_intrinsics(crops.K, STRIDE)
+    Gr = render_poses(G, num_views)
+    renders = render_views(renderer, batch.obj_ids, Gr, crops.K, crop_size)
+    render_invd = inverse_depth(to_grid(renders.depth, STRIDE))
+    render_mask = render_invd > 0
+    grid = (crop_size[0] // STRIDE, crop_size[1] // STRIDE)
+    gt_invd = inverse_depth(render_depth_on_grid(renderer, batch.obj_ids, batch.gt, K4, grid))
+    if rgb_only:
+        crop_invd, crop_mask = render_invd[:, 0].clone(), render_mask[:, 0].clone()
+        visible = gt_invd > 0
+    else:
+        crop_invd = inverse_depth(to_grid(crops.depth.to(torch.float64), STRIDE))
+        crop_mask = torch.ones_like(crop_invd, dtype=torch.bool)
+        both = (crop_invd > 0) & (gt_invd > 0)
+        safe = lambda d: torch.where(both, d, torch.ones_like(d))  # noqa: E731
+        visible = both & ((1 / safe(crop_invd) - 1 / safe(gt_invd)).abs() < VISIBLE_DEPTH_TOLERANCE_M)
+    pairs = PairBatch(crop_rgb=crops.rgb, crop_invd=crop_invd, crop_mask=crop_mask, render_rgb=renders.rgb,
+                      render_invd=render_invd, render_mask=render_mask, K=K4, Gr=Gr, rgb_only=rgb_only)
+    return pairs, gt_invd, visible
+
+
+def _degrees(x: torch.Tensor) -> float:
+    return float(x.mean()) * 180 / math.pi
+
+
+def train_step(estimator: Any, batch: Batch, renderer: Any, points: torch.Tensor, symmetries: Sequence | None,
+               config: TrainConfig) -> tuple[torch.Tensor, dict[str, float]]:
+    """Forward the unrolled inner loop on ``batch`` and return (scalar loss with graph, metrics).
+
+    Args:
+        estimator: a ``cir.model.NetworkEstimator`` whose network is in training mode.
+        renderer: knows every obj_id of the batch.
+        points: (B, P, 3) model points (crop boxes).
+        symmetries: B arrays (S_b, 4, 4) of the objects' symmetries (or None: none).
+    """
+    config = config.validate()
+    size = (estimator.config.crop_width, estimator.config.crop_height)
+    pairs, gt_invd, visible = prepare_pairs(batch, renderer, points, size, config.num_views)
+    rgb_only = pairs.rgb_only
+    if rgb_only != estimator.config.rgb_only:
+        raise ValueError(f"train_step: the batch is {'RGB' if rgb_only else 'RGB-D'} but the network config "
+                         f"has rgb_only={estimator.config.rgb_only}")
+    sym = None if symmetries is None else stack_symmetries(symmetries)
+    solver = estimator.solver_settings(rgb_only)
+    gt_r2i, gt_i2r = ground_truth_flow(batch.gt, sym, pairs.Gr, pairs.K, pairs.render_invd, gt_invd)
+    mask_r2i = pairs.render_mask
+    mask_i2r = visible[:, None].expand_as(pairs.render_mask)
+    state = estimator.begin(pairs)
+    G = batch.init.clone()
+    crop_invd, crop_mask = pairs.crop_invd, pairs.crop_mask
+    poses, revisions = [], []
+    grid = (size[0] // STRIDE, size[1] // STRIDE)
+    for it in range(config.inner_loops):
+        Gin = G.detach() if config.detach_pose else G
+        ind_r2i, ind_i2r = induced(Gin, pairs.Gr, pairs.K, pairs.render_invd, crop_invd)
+        rev = estimator.revise(state, Gin, ind_r2i, ind_i2r)
+        crop_ok = crop_mask & (crop_invd > 0)
+        w_r2i, w_i2r = _mask_weights(rev, pairs.render_mask, crop_ok)
+        G = bdpnp(Gin, pairs.Gr, pairs.K, pairs.render_invd, rev.tgt_r2i.to(G.dtype), w_r2i.to(G.dtype),
+                  crop_invd, rev.tgt_i2r.to(G.dtype), w_i2r.to(G.dtype), iters=config.solver_steps,
+                  depth_as_variable=rgb_only, backend=config.backend, **solver)
+        poses.append(G)
+        revisions.append((rev.tgt_r2i, rev.tgt_i2r))
+        if rgb_only and it + 1 < config.inner_loops:
+            crop_invd = inverse_depth(render_depth_on_grid(renderer, batch.obj_ids, G.detach(), pairs.K, grid))
+            crop_mask = crop_invd > 0
+    loss, metrics = sequence_loss(poses, revisions, batch.gt, sym, gt_r2i, gt_i2r, mask_r2i, mask_i2r,
+                                  gamma=config.gamma, pose_weight=config.pose_weight, flow_weight=config.flow_weight)
+    with torch.no_grad():
+        t0, r0 = pose_metrics(batch.init, batch.gt, sym)
+        t1, r1 = pose_metrics(G.detach(), batch.gt, sym)
+    metrics.update(loss=float(loss.detach()), init_mm=float(t0.mean()) * 1000, init_deg=_degrees(r0),
+                   final_mm=float(t1.mean()) * 1000, final_deg=_degrees(r1))
+    return loss, metrics

@@ -1,0 +1,117 @@
+"""cir.train.trainer and `cir train`: resume continues the same run; bad input fails before training."""
+import csv
+import os
+import shutil
+
+import pytest
+import torch
+
+from _train_data import CROP, make_dataset
+from cir.cli import main
+from cir.train.schedule import learning_rate
+from cir.train.step import TrainConfig
+from cir.train.trainer import Trainer, TrainerConfig
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return str(make_dataset(tmp_path_factory.mktemp("ds")))
+
+
+def _config(dataset, out, **kw):
+    base = dict(dataset=dataset, out=str(out), split="train", steps=4, batch_size=2, warmup_steps=2,
+                decay_every=2, lr=1e-3, checkpoint_every=2, progress=False, step=TrainConfig(inner_loops=2),
+                **CROP)
+    base.update(kw)
+    return TrainerConfig(**base)
+
+
+def _same_state(a, b):
+    sa, sb = a.state_dict(), b.state_dict()
+    assert sa.keys() == sb.keys()
+    for k in sa:
+        assert torch.allclose(sa[k], sb[k], rtol=1e-5, atol=1e-7), k
+
+
+def _same_optimizer(a, b):
+    sa, sb = a.state_dict()["state"], b.state_dict()["state"]
+    assert sa.keys() == sb.keys() and sa
+    for k in sa:
+        assert float(sa[k]["step"]) == float(sb[k]["step"])
+        for name in ("exp_avg", "exp_avg_sq"):
+            assert torch.allclose(sa[k][name], sb[k][name], rtol=1e-5, atol=1e-9), (k, name)
+
+
+def test_resume_continues_the_same_run(dataset, tmp_path):
+    straight = Trainer(_config(dataset, tmp_path / "a"))
+    straight.fit()
+    assert straight.step == 4
+
+    first = Trainer(_config(dataset, tmp_path / "b"))
+    first.fit(steps=2)
+    resumed = Trainer(_config(dataset, tmp_path / "b"), resume=first.checkpoint_path)
+    assert resumed.step == 2
+    _same_optimizer(resumed.optimizer, first.optimizer)
+    _same_state(resumed.network, first.network)
+    resumed.fit()
+    assert resumed.step == 4
+    _same_state(resumed.network, straight.network)
+    _same_optimizer(resumed.optimizer, straight.optimizer)
+    with open(tmp_path / "b" / "log.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [int(r["step"]) for r in rows] == [0, 1, 2, 3]
+    with open(tmp_path / "a" / "log.csv") as fh:
+        straight_rows = list(csv.DictReader(fh))
+    assert float(rows[3]["loss"]) == pytest.approx(float(straight_rows[3]["loss"]), rel=1e-5)
+
+
+def test_learning_rate_warms_up_then_halves():
+    lr = lambda s: learning_rate(s, lr=3e-4, warmup_steps=10000, decay_every=20000, decay_factor=0.5)  # noqa: E731
+    assert lr(0) == pytest.approx(3e-8)
+    assert lr(4999) == pytest.approx(1.5e-4)
+    assert lr(9999) == lr(29999) == pytest.approx(3e-4)
+    assert lr(30000) == pytest.approx(1.5e-4)
+    assert lr(50000) == pytest.approx(7.5e-5)
+
+
+def test_unknown_object_fails_before_training(dataset, tmp_path):
+    with pytest.raises(ValueError, match=r"obj_ids: unknown object\(s\) \[99\]"):
+        Trainer(_config(dataset, tmp_path / "x", obj_ids=[99]))
+    assert not os.path.exists(tmp_path / "x")
+
+
+def test_empty_split_fails_before_training(dataset, tmp_path):
+    root = tmp_path / "empty_ds"
+    shutil.copytree(dataset, root)
+    os.makedirs(root / "empty")
+    with pytest.raises(ValueError, match="split 'empty'.*no instance"):
+        Trainer(_config(str(root), tmp_path / "x", split="empty"))
+    with pytest.raises(FileNotFoundError, match="nosuchsplit"):
+        Trainer(_config(dataset, tmp_path / "x", split="nosuchsplit"))
+
+
+def test_rgbd_without_depth_fails_before_training(dataset, tmp_path):
+    root = tmp_path / "no_depth"
+    shutil.copytree(dataset, root)
+    for scene in os.listdir(root / "train"):
+        shutil.rmtree(root / "train" / scene / "depth")
+    with pytest.raises(ValueError, match="has no depth; RGB-D training needs depth"):
+        Trainer(_config(str(root), tmp_path / "x"))
+    # RGB training needs no depth
+    Trainer(_config(str(root), tmp_path / "y", rgb_only=True))
+
+
+def test_cli_trains_resumes_and_reports_bad_input(dataset, tmp_path, capsys):
+    out = tmp_path / "run"
+    common = [dataset, "--split", "train", "--out", str(out), "--batch-size", "1", "--crop", "96", "64",
+              "--inner-loops", "2", "--warmup", "1", "--no-progress"]
+    assert main(["train", *common, "--steps", "1"]) == 0
+    assert os.path.isfile(out / "last.pth")
+    assert main(["train", *common, "--steps", "2", "--resume"]) == 0
+    assert "step 2" in capsys.readouterr().out
+    with open(out / "log.csv") as fh:
+        assert [int(r["step"]) for r in csv.DictReader(fh)] == [0, 1]
+    assert main(["train", *common, "--steps", "1", "--obj-ids", "99"]) == 2
+    assert "unknown object" in capsys.readouterr().err
