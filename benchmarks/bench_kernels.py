@@ -15,7 +15,6 @@ import argparse
 import json
 import os
 import platform
-import resource
 import subprocess
 import sys
 import textwrap
@@ -65,12 +64,19 @@ def bound(bytes_moved: float, flops: float, limits: dict) -> float:
     return max(bytes_moved / (limits["memory_bandwidth_GBps"] * 1e9), flops / (limits["matmul_GFLOPs_f32"] * 1e9))
 
 
-def bench_corr(repeats: int, limits: dict, shape=(14, 128, 60, 80), levels=4, radius=3) -> list[dict]:
+def feature_maps(shape, seed: int):
+    """Two random feature maps needing gradients and in-range lookup coordinates."""
     B, C, H, W = shape
-    g = torch.Generator().manual_seed(0)
+    g = torch.Generator().manual_seed(seed)
     f1 = torch.randn(B, C, H, W, generator=g).requires_grad_(True)
     f2 = torch.randn(B, C, H, W, generator=g).requires_grad_(True)
     coords = torch.rand(B, H, W, 2, generator=g) * torch.tensor([W - 1.0, H - 1.0])
+    return f1, f2, coords
+
+
+def bench_corr(repeats: int, limits: dict, shape=(14, 128, 60, 80), levels=4, radius=3) -> list[dict]:
+    B, C, H, W = shape
+    f1, f2, coords = feature_maps(shape, seed=0)
     K = 2 * radius + 1
     P = H * W
     rows = []
@@ -88,7 +94,6 @@ def bench_corr(repeats: int, limits: dict, shape=(14, 128, 60, 80), levels=4, ra
 
         times[backend] = (median_time(fwd, repeats), median_time(fwd_bwd, max(3, repeats // 2)))
         f1.grad = f2.grad = None
-        del pyr
     # ideal traffic: per pixel and level, (K+1) cache lines of the volume patch and K*K outputs
     fwd_bytes = B * P * levels * ((K + 1) * 64 + K * K * 4)
     # backward: per window cell one C-vector of pooled f2 read and updated, plus f1 and its gradient
@@ -102,10 +107,7 @@ def bench_corr(repeats: int, limits: dict, shape=(14, 128, 60, 80), levels=4, ra
 
 def bench_on_the_fly(repeats: int, limits: dict, shape=(14, 128, 60, 80), levels=4, radius=3) -> list[dict]:
     B, C, H, W = shape
-    g = torch.Generator().manual_seed(1)
-    f1 = torch.randn(B, C, H, W, generator=g).requires_grad_(True)
-    f2 = torch.randn(B, C, H, W, generator=g).requires_grad_(True)
-    coords = torch.rand(B, H, W, 2, generator=g) * torch.tensor([W - 1.0, H - 1.0])
+    f1, f2, coords = feature_maps(shape, seed=1)
     K = 2 * radius + 1
     times = {}
     for backend in ("native", "torch"):

@@ -19,3 +19,13 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+def synth_dataset(tmp_path_factory, name: str, **kwargs):
+    """A tiny synthetic BOP dataset in a fresh temporary folder (quiet; kwargs go to cir.data.synth.generate)."""
+    from cir.data.bop import BopDataset
+    from cir.data.synth import generate
+
+    root = tmp_path_factory.mktemp(name)
+    generate(root, scenes=1, progress=False, **kwargs)
+    return BopDataset(root)

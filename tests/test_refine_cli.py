@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from cir.cli import main
-from cir.data.bop import BopDataset
 from cir.data.results import HEADER, read_results, write_results
 from cir.refine.noise import perturbed_ground_truth
+from conftest import synth_dataset
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -16,12 +16,8 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    from cir.data.synth import generate
-
-    root = tmp_path_factory.mktemp("cli_synth")
-    generate(root, scenes=1, images=3, seed=2, width=320, height=240, objects_per_image=(2, 2),
-             num_procedural=3, progress=False)
-    return BopDataset(root)
+    return synth_dataset(tmp_path_factory, "cli_synth", images=3, seed=2, width=320, height=240,
+                         objects_per_image=(2, 2), num_procedural=3)
 
 
 def test_refine_cli_end_to_end(dataset, tmp_path, capsys):

@@ -3,10 +3,10 @@ import numpy as np
 import pytest
 
 import cir
-from cir.data.bop import BopDataset
 from cir.eval import mssd
 from cir.geometry.symmetry import symmetries
 from cir.refine.noise import perturbed_ground_truth
+from conftest import synth_dataset
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -14,11 +14,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    from cir.data.synth import generate
-
-    root = tmp_path_factory.mktemp("dis_synth")
-    generate(root, scenes=1, images=1, seed=5, objects_per_image=(4, 4), num_procedural=4, progress=False)
-    return BopDataset(root)
+    return synth_dataset(tmp_path_factory, "dis_synth", images=1, seed=5, objects_per_image=(4, 4), num_procedural=4)
 
 
 def _mssd_rel(obj, P, gt):

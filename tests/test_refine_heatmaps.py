@@ -20,6 +20,7 @@ model = pytest.importorskip("cir.model")
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 TINY = dict(outer_loops=1, inner_loops=1, num_views=2)
+from conftest import synth_dataset
 
 
 @pytest.fixture(scope="module")
@@ -103,13 +104,8 @@ def test_paste_on_image_is_exact():
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    from cir.data.bop import BopDataset
-    from cir.data.synth import generate
-
-    root = tmp_path_factory.mktemp("heat_synth")
-    generate(root, scenes=1, images=1, seed=3, width=320, height=240, objects_per_image=(2, 2),
-             num_procedural=2, progress=False)
-    return BopDataset(root)
+    return synth_dataset(tmp_path_factory, "heat_synth", images=1, seed=3, width=320, height=240,
+                         objects_per_image=(2, 2), num_procedural=2)
 
 
 def test_refine_saves_and_viz_draws_heatmaps(dataset, small_weights, tmp_path, monkeypatch, capsys):

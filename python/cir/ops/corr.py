@@ -13,7 +13,6 @@ f2) and takes the dot products at lookup time, without the volume.
 """
 from __future__ import annotations
 
-from typing import Optional
 
 import torch
 import torch.nn.functional as F
