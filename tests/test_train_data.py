@@ -42,3 +42,46 @@ def test_samples_are_visible_instances_with_perturbed_poses(tmp_path):
         assert s.rgb.shape[0] == 3 and s.depth is not None and np.all(s.depth > 0)
         shift = np.abs(s.init[:3, 3] - s.gt[:3, 3])
         assert np.all(shift < [0.06, 0.06, 0.3])
+
+
+def test_background_replacement_keeps_the_objects():
+    rng = np.random.default_rng(1)
+    img = rng.random((40, 60, 3)).astype(np.float32)
+    fg = np.zeros((40, 60), bool)
+    fg[10:30, 20:40] = True
+    only_bg = AugmentConfig(background_prob=1.0, hue_prob=0.0, sharpness_prob=0.0, brightness_prob=0.0,
+                            contrast_prob=0.0, blur_prob=0.0)
+    out = augment(img, rng, only_bg, fg)
+    assert np.array_equal(out[fg], img[fg])
+    assert np.abs(out[~fg] - img[~fg]).mean() > 0.05
+    calls = []
+    loader = lambda: calls.append(1) or fg  # noqa: E731
+    augment(img, rng, NO_AUGMENT, loader)
+    assert not calls  # the masks are loaded only when the background is replaced
+    assert np.array_equal(augment(img, rng, only_bg, None), img)  # no masks: background stays
+    with pytest.raises(ValueError, match="foreground must be"):
+        augment(img, rng, only_bg, fg[:10])
+
+
+def test_hue_and_sharpness():
+    rng = np.random.default_rng(2)
+    img = rng.random((32, 32, 3)).astype(np.float32)
+    hue = AugmentConfig(background_prob=0.0, hue_prob=1.0, hue=0.25, sharpness_prob=0.0, brightness_prob=0.0,
+                        contrast_prob=0.0, blur_prob=0.0)
+    out = augment(img, rng, hue)
+    # a hue rotation keeps each pixel's max and min channel (value and chroma), changes the colours
+    np.testing.assert_allclose(out.max(-1), img.max(-1), atol=1e-5)
+    np.testing.assert_allclose(out.min(-1), img.min(-1), atol=1e-5)
+    assert np.abs(out - img).mean() > 0.01
+    keep = AugmentConfig(background_prob=0.0, hue_prob=0.0, sharpness_prob=1.0, sharpness=(1.0, 1.0),
+                         brightness_prob=0.0, contrast_prob=0.0, blur_prob=0.0)
+    np.testing.assert_allclose(augment(img, rng, keep), img, atol=1e-6)
+    sharper = AugmentConfig(background_prob=0.0, hue_prob=0.0, sharpness_prob=1.0, sharpness=(3.0, 3.0),
+                            brightness_prob=0.0, contrast_prob=0.0, blur_prob=0.0)
+    smooth = np.clip(img.cumsum(1) / np.arange(1, 33)[None, :, None], 0, 1).astype(np.float32)
+    grad = lambda x: np.abs(np.diff(x, axis=0)).mean()  # noqa: E731
+    assert grad(augment(smooth, rng, sharper)) > grad(smooth)
+    for bad, match in ((dict(hue=0.7), "hue must be"), (dict(sharpness=(2.0, 1.0)), "sharpness must be"),
+                       (dict(background_prob=-0.1), "background_prob")):
+        with pytest.raises(ValueError, match=match):
+            AugmentConfig(**bad).validate()

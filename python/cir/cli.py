@@ -17,6 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "refine": ("cir.refine.cli_refine", "refine the poses of a BOP results CSV (DIS flow or a learned model)"),
     "viz": ("cir.refine.viz", "overlay PNGs: model contours at the initial and refined poses"),
     "train": ("cir.train.cli", "train the CIR network on a BOP-format dataset (checkpoints, --resume, CSV log)"),
+    "plot-train": ("cir.train.plot", "PNG of a training run's loss, pose errors and validation AR"),
     "demo": ("cir.refine.demo", "synthesise a scene, perturb, refine, score: the before/after table"),
 }
 

@@ -1,4 +1,7 @@
-"""``cir train``: train the CIR network on a BOP-format dataset (real or from ``cir synth``)."""
+"""``cir train``: train the CIR network on a BOP-format dataset (real or from ``cir synth``).
+
+Several processes: ``torchrun --nproc_per_node=K -m cir.train DATASET --out DIR ...``.
+"""
 from __future__ import annotations
 
 import argparse
@@ -23,7 +26,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--warmup", type=int, default=10000, help="linear warm-up steps")
     parser.add_argument("--decay-every", type=int, default=20000, help="halve the learning rate every N steps")
     parser.add_argument("--weight-decay", type=float, default=1e-5)
-    parser.add_argument("--clip", type=float, default=1.0, help="gradient-norm clip")
+    parser.add_argument("--clip", type=float, default=10.0, help="gradient-norm clip")
     parser.add_argument("--checkpoint-every", type=int, default=500)
     parser.add_argument("--num-views", type=int, default=1)
     parser.add_argument("--inner-loops", type=int, default=10)
@@ -32,20 +35,41 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--resume", nargs="?", const="", default=None, metavar="CHECKPOINT",
                         help="continue a run (default checkpoint: OUT/last.pth)")
+    parser.add_argument("--val-dataset", default=None,
+                        help="held-out BOP dataset: validation AR (cir.eval) every --val-every steps, in OUT/val.csv")
+    parser.add_argument("--val-split", default="test")
+    parser.add_argument("--val-every", type=int, default=500)
+    parser.add_argument("--val-loops", type=int, nargs=2, default=(2, 10), metavar=("OUTER", "INNER"),
+                        help="refinement loops of the validation (default 2 10)")
+    parser.add_argument("--threads", type=int, default=0, help="torch CPU threads per process (0: torch's default)")
+    parser.add_argument("--no-tensorboard", action="store_true", help="CSV logs only, even with tensorboard installed")
     parser.add_argument("--no-progress", action="store_true")
 
 
 def run(args: argparse.Namespace) -> int:
+    import torch
+
     from .step import TrainConfig
     from .trainer import CHECKPOINT, Trainer, TrainerConfig
+    from .validate import ValidationConfig
 
+    if args.threads < 0:
+        print(f"cir train: error: --threads must be >= 0, got {args.threads}", file=sys.stderr)
+        return 2
+    if args.threads:
+        torch.set_num_threads(args.threads)
     try:
+        validation = None
+        if args.val_dataset:
+            validation = ValidationConfig(dataset=args.val_dataset, split=args.val_split, every=args.val_every,
+                                          outer_loops=args.val_loops[0], inner_loops=args.val_loops[1])
         config = TrainerConfig(
             dataset=args.dataset, out=args.out, split=args.split, obj_ids=args.obj_ids, network=args.network,
             crop_width=args.crop[0] if args.crop else None, crop_height=args.crop[1] if args.crop else None,
             rgb_only=args.rgb, steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup,
             decay_every=args.decay_every, weight_decay=args.weight_decay, clip_norm=args.clip,
             checkpoint_every=args.checkpoint_every, seed=args.seed, progress=not args.no_progress,
+            tensorboard=not args.no_tensorboard, validation=validation,
             step=TrainConfig(num_views=args.num_views, inner_loops=args.inner_loops,
                              solver_steps=args.solver_steps, backend=args.backend),
         )
@@ -56,6 +80,11 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, FileNotFoundError) as err:
         print(f"cir train: error: {err}", file=sys.stderr)
         return 2
-    trainer.fit()
-    print(f"cir train: step {trainer.step}, checkpoint {trainer.checkpoint_path}")
+    try:
+        trainer.fit()
+        main = trainer.dist.is_main
+    finally:
+        trainer.close()
+    if main:
+        print(f"cir train: step {trainer.step}, checkpoint {trainer.checkpoint_path}")
     return 0

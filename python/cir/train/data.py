@@ -1,17 +1,20 @@
 """Training samples: a random visible instance of a random image, its pose perturbed as in the paper.
 
-Augmentation (random, each with its probability): brightness, contrast and
-Gaussian blur of the colour image. Depth holes are filled before use.
+Augmentation (random, each with its probability): background replacement by
+a procedural texture (where no object is), then hue, sharpness, contrast,
+brightness and Gaussian blur of the colour image; depth is never changed.
+Depth holes are filled before use.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import cv2
 import numpy as np
 from scipy import ndimage
 
+from ..data.procedural import random_texture
 from ..refine.noise import EULER_STD_DEG, TRANSLATION_STD_M, perturb_poses
 
 MIN_VISIB_FRACT = 0.1
@@ -19,6 +22,11 @@ MIN_VISIB_FRACT = 0.1
 
 @dataclass
 class AugmentConfig:
+    background_prob: float = 0.3  # replace the background by a random procedural texture
+    hue_prob: float = 0.3
+    hue: float = 0.05  # rotation of the hue circle, uniform in +-hue turns
+    sharpness_prob: float = 0.3
+    sharpness: tuple[float, float] = (0.0, 4.0)  # 0 blurs, 1 keeps, > 1 sharpens (unsharp mask gain)
     brightness_prob: float = 0.5
     brightness: float = 0.2  # additive offset, uniform in +-brightness
     contrast_prob: float = 0.5
@@ -27,25 +35,63 @@ class AugmentConfig:
     blur_sigma: tuple[float, float] = (0.5, 1.5)
 
     def validate(self) -> "AugmentConfig":
-        for name in ("brightness_prob", "contrast_prob", "blur_prob"):
+        for name in ("background_prob", "hue_prob", "sharpness_prob", "brightness_prob", "contrast_prob", "blur_prob"):
             v = getattr(self, name)
             if not 0 <= v <= 1:
                 raise ValueError(f"AugmentConfig: {name} must be in [0, 1], got {v!r}")
         for name in ("brightness", "contrast"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"AugmentConfig: {name} must be >= 0, got {getattr(self, name)!r}")
+        if not 0 <= self.hue <= 0.5:
+            raise ValueError(f"AugmentConfig: hue must be in [0, 0.5] turns, got {self.hue!r}")
+        lo, hi = self.sharpness
+        if not 0 <= lo <= hi:
+            raise ValueError(f"AugmentConfig: sharpness must be (lo, hi) with 0 <= lo <= hi, got {self.sharpness!r}")
         lo, hi = self.blur_sigma
         if not 0 < lo <= hi:
             raise ValueError(f"AugmentConfig: blur_sigma must be (lo, hi) with 0 < lo <= hi, got {self.blur_sigma!r}")
         return self
 
 
-NO_AUGMENT = AugmentConfig(brightness_prob=0.0, contrast_prob=0.0, blur_prob=0.0)
+NO_AUGMENT = AugmentConfig(background_prob=0.0, hue_prob=0.0, sharpness_prob=0.0, brightness_prob=0.0,
+                           contrast_prob=0.0, blur_prob=0.0)
 
 
-def augment(rgb: np.ndarray, rng: np.random.Generator, config: AugmentConfig = AugmentConfig()) -> np.ndarray:
-    """Randomly augmented copy of an (H, W, 3) float image in [0, 1]."""
+def _random_background(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
+    tile = random_texture(rng, 256).astype(np.float32) / 255.0
+    return cv2.resize(tile, (width, height), interpolation=cv2.INTER_LINEAR)
+
+
+def _shift_hue(rgb: np.ndarray, turns: float) -> np.ndarray:
+    hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)  # float input: hue in degrees [0, 360)
+    hsv[..., 0] = np.mod(hsv[..., 0] + 360.0 * turns, 360.0)
+    return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
+
+
+def augment(rgb: np.ndarray, rng: np.random.Generator, config: AugmentConfig = AugmentConfig(),
+            foreground: np.ndarray | Callable[[], np.ndarray | None] | None = None) -> np.ndarray:
+    """Randomly augmented copy of an (H, W, 3) float image in [0, 1].
+
+    ``foreground``: (H, W) bool, the pixels of objects, or a function that loads
+    it (called only when the background is replaced); without it the
+    background stays.
+    """
     out = np.asarray(rgb, dtype=np.float32).copy()
+    if foreground is not None and rng.random() < config.background_prob:
+        fg = foreground() if callable(foreground) else foreground
+        fg = None if fg is None else np.asarray(fg, dtype=bool)
+    else:
+        fg = None
+    if fg is not None:
+        if fg.shape != out.shape[:2]:
+            raise ValueError(f"augment: foreground must be {out.shape[:2]}, got {fg.shape}")
+        out = np.where(fg[..., None], out, _random_background(rng, *out.shape[:2]))
+    if rng.random() < config.hue_prob:
+        out = _shift_hue(np.clip(out, 0.0, 1.0), float(rng.uniform(-config.hue, config.hue)))
+    if rng.random() < config.sharpness_prob:
+        gain = np.float32(rng.uniform(*config.sharpness))
+        smooth = cv2.GaussianBlur(out, (0, 0), 1.0)
+        out = smooth + gain * (out - smooth)
     if rng.random() < config.brightness_prob:
         out = out + np.float32(rng.uniform(-config.brightness, config.brightness))
     if rng.random() < config.contrast_prob:
@@ -127,12 +173,21 @@ class InstanceSampler:
         scene_id, im_id, gt_id = self.items[int(rng.integers(len(self.items)))]
         image = self.dataset.image(scene_id, im_id)
         inst = next(i for i in image.instances if i.gt_id == gt_id)
-        rgb = augment(image.rgb().astype(np.float32) / 255.0, rng, self.augment)
+        rgb = augment(image.rgb().astype(np.float32) / 255.0, rng, self.augment, lambda: self._foreground(image))
         depth = None if self.rgb_only else fill_depth_holes(image.depth())
         init = perturb_poses(inst.pose[None], rng, euler_std_deg=self.euler_std_deg,
                              translation_std_m=self.translation_std_m)[0]
         return Sample(rgb=np.ascontiguousarray(rgb.transpose(2, 0, 1)), depth=depth, K=np.asarray(image.K),
                       obj_id=inst.obj_id, gt=inst.pose, init=init, key=(scene_id, im_id, gt_id))
+
+    @staticmethod
+    def _foreground(image: Any) -> np.ndarray | None:
+        """Union of the instances' full masks (None when the dataset has no masks)."""
+        try:
+            masks = [image.mask(i.gt_id) for i in image.instances]
+        except FileNotFoundError:
+            return None
+        return np.logical_or.reduce([m > 0 for m in masks]) if masks else None
 
     def batch(self, rng: np.random.Generator, size: int) -> list[Sample]:
         return [self.sample(rng) for _ in range(size)]

@@ -33,8 +33,9 @@ class TrainConfig:
     inner_loops: int = 10
     solver_steps: int = 3
     gamma: float = 0.8  # RAFT's iteration weight
-    pose_weight: float = 1.0
-    flow_weight: float = 0.1
+    # The authors' weights (10 on the geodesic, 3.3 on the flow error's mean over u and v; ours sums u and v)
+    pose_weight: float = 10.0
+    flow_weight: float = 1.65
     backend: str = "auto"  # BD-PnP: "auto" = native on CPU, torch on GPU
     detach_pose: bool = True  # stop gradients through the pose between inner iterations (as RAFT's flow)
 

@@ -1,7 +1,10 @@
-"""The training run: sampler, network, AdamW, schedule, clipping, checkpoints, CSV log, progress.
+"""The training run: sampler, network, AdamW, schedule, clipping, checkpoints, logs, validation, progress.
 
-Every step draws its batch from ``np.random.default_rng([seed, step])``, so a
-resumed run sees exactly the batches the uninterrupted run would have.
+Every step draws its batch from ``np.random.default_rng([seed, step])`` (with
+the rank appended under ``torchrun``), so a resumed run sees exactly the
+batches the uninterrupted run would have. Under ``torchrun`` each rank trains
+on its own shard through DistributedDataParallel; rank 0 alone writes the
+checkpoint, the logs and validates.
 """
 from __future__ import annotations
 
@@ -17,14 +20,18 @@ import torch
 
 from ..model import CIRNetwork, NetworkEstimator, get_config
 from ..model.checkpoint import FORMAT, load_into, load_state_dict_compat, saved_config
+from . import distributed
 from .data import AugmentConfig, InstanceSampler
 from .schedule import learning_rate
 from .step import Batch, TrainConfig, train_step
+from .validate import FIELDS as VAL_FIELDS, ValidationConfig, Validator
 
 LOG_FIELDS = ("step", "lr", "loss", "pose_loss", "flow_loss", "init_mm", "init_deg", "final_mm", "final_deg",
               "grad_norm", "step_s")
 CHECKPOINT = "last.pth"
 LOG = "log.csv"
+VAL_LOG = "val.csv"
+TENSORBOARD = "tensorboard"
 
 
 @dataclass
@@ -44,12 +51,14 @@ class TrainerConfig:
     decay_every: int = 20000
     decay_factor: float = 0.5
     weight_decay: float = 1e-5
-    clip_norm: float = 1.0
+    clip_norm: float = 10.0  # the authors' (their loss has the same scale)
     checkpoint_every: int = 500
     seed: int = 0
     progress: bool = True
+    tensorboard: bool = True  # also log to OUT/tensorboard when the tensorboard package is installed
     step: TrainConfig = field(default_factory=TrainConfig)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
+    validation: ValidationConfig | None = None
 
     def validate(self) -> "TrainerConfig":
         for name in ("steps", "batch_size", "checkpoint_every"):
@@ -69,28 +78,50 @@ class TrainerConfig:
             raise ValueError(f"TrainerConfig: decay_factor must be in (0, 1], got {self.decay_factor!r}")
         self.step.validate()
         self.augment.validate()
+        if self.validation is not None:
+            self.validation.validate()
         return self
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
 
 
+class TrainStep(torch.nn.Module):
+    """The network and the unrolled training step as one ``forward``, the unit DistributedDataParallel wraps."""
+
+    def __init__(self, network: CIRNetwork, backend: str, step: TrainConfig):
+        super().__init__()
+        self.network = network
+        self.estimator = NetworkEstimator(network, backend=backend)
+        self.step_config = step
+
+    def forward(self, batch: Batch, renderer, points: torch.Tensor, symmetries: Sequence):
+        return train_step(self.estimator, batch, renderer, points, symmetries, self.step_config)
+
+
 class Trainer:
     """Build everything and check the inputs (dataset, split, objects, depth) before any step.
 
     ``resume``: a checkpoint written by a previous run; training continues at its step with its
-    network, optimiser state and schedule.
+    network, optimiser state and schedule. ``dist_info``: rank and world size (default: from the
+    environment ``torchrun`` sets; one process otherwise).
     """
 
-    def __init__(self, config: TrainerConfig, *, resume: str | os.PathLike | None = None):
+    def __init__(self, config: TrainerConfig, *, resume: str | os.PathLike | None = None,
+                 dist_info: distributed.DistInfo | None = None):
         from ..data.bop import BopDataset
         from ..render import Renderer
 
         self.config = config.validate()
+        self.dist = dist_info or distributed.from_environment()
         dataset = BopDataset(config.dataset, config.split)  # FileNotFoundError names a missing split
         self.sampler = InstanceSampler(dataset, obj_ids=config.obj_ids, rgb_only=config.rgb_only,
                                        augment=config.augment)
+        self.sampler.items = distributed.shard(self.sampler.items, self.dist)
         self.objects = dataset.load_objects(self.sampler.obj_ids)
+        self.validator = None
+        if config.validation is not None and self.dist.is_main:
+            self.validator = Validator(config.validation, rgb_only=config.rgb_only)
         checkpoint = None
         if resume is not None:
             if not os.path.isfile(resume):
@@ -107,8 +138,8 @@ class Trainer:
                              f"the run asks rgb_only={config.rgb_only}")
         torch.manual_seed(config.seed)  # the initial weights follow the run's seed
         self.network = CIRNetwork(net_config)
-        backend = config.step.backend
-        self.estimator = NetworkEstimator(self.network, backend=backend)
+        step_module = TrainStep(self.network, config.step.backend, config.step)
+        self.estimator = step_module.estimator
         self.optimizer = torch.optim.AdamW(self.network.parameters(), lr=config.lr, weight_decay=config.weight_decay)
         self.step = 0
         if checkpoint is not None:
@@ -116,7 +147,14 @@ class Trainer:
             self.optimizer.load_state_dict(checkpoint["optimizer"])
             self.step = int(checkpoint["step"])
         self.renderer = Renderer(dict(self.objects), net_config.crop_width, net_config.crop_height)
-        os.makedirs(config.out, exist_ok=True)
+        self.model: torch.nn.Module = step_module
+        if self.dist.enabled:
+            distributed.init(self.dist, torch.device("cpu"))
+            # the broadcast from rank 0 at wrap time makes every rank start from the same weights
+            self.model = torch.nn.parallel.DistributedDataParallel(self.model)
+        if self.dist.is_main:
+            os.makedirs(config.out, exist_ok=True)
+        distributed.barrier(self.dist)
 
     @property
     def checkpoint_path(self) -> str:
@@ -128,20 +166,30 @@ class Trainer:
                              decay_factor=c.decay_factor)
 
     def batch_at(self, step: int) -> tuple[Batch, torch.Tensor, list]:
-        rng = np.random.default_rng([self.config.seed, step])
-        batch = Batch.collate(self.sampler.batch(rng, self.config.batch_size))
+        key = [self.config.seed, step] + ([self.dist.rank] if self.dist.enabled else [])
+        rng = np.random.default_rng(key)
+        return self.inputs(self.sampler.batch(rng, self.config.batch_size))
+
+    def inputs(self, samples: Sequence) -> tuple[Batch, torch.Tensor, list]:
+        """(batch, model points, symmetries) of a list of samples, as ``gradients`` takes them."""
+        batch = Batch.collate(samples)
         points = torch.stack([torch.from_numpy(np.asarray(self.objects[i].points, dtype=np.float64))
                               for i in batch.obj_ids])
         return batch, points, [self.objects[i].symmetries for i in batch.obj_ids]
 
+    def gradients(self, batch: Batch, points: torch.Tensor, symmetries: Sequence) -> dict[str, float]:
+        """Forward and backward on ``batch``: leaves the (rank-averaged) gradients in the network."""
+        self.network.train()
+        self.optimizer.zero_grad(set_to_none=True)
+        loss, metrics = self.model(batch, self.renderer, points, symmetries)
+        loss.backward()
+        return metrics
+
     def train_once(self, batch: Batch, points: torch.Tensor, symmetries: Sequence, lr: float) -> dict[str, float]:
         """One optimiser step on a given batch; returns its metrics (loss before the update)."""
-        self.network.train()
         for group in self.optimizer.param_groups:
             group["lr"] = lr
-        self.optimizer.zero_grad(set_to_none=True)
-        loss, metrics = train_step(self.estimator, batch, self.renderer, points, symmetries, self.config.step)
-        loss.backward()
+        metrics = self.gradients(batch, points, symmetries)
         grad_norm = torch.nn.utils.clip_grad_norm_(self.network.parameters(), self.config.clip_norm)
         if torch.isfinite(grad_norm):
             self.optimizer.step()
@@ -163,32 +211,105 @@ class Trainer:
         os.replace(tmp, path)
         return path
 
+    def close(self) -> None:
+        """Leave the process group (torchrun runs); the trainer stays usable as a single process.
+
+        The DistributedDataParallel wrapper goes first: freeing it after the group
+        is destroyed can hang (seen with gloo).
+        """
+        if not self.dist.enabled:
+            return
+        import gc
+
+        import torch.distributed as dist
+
+        distributed.barrier(self.dist)
+        self.model = self.model.module
+        gc.collect()
+        if dist.is_initialized():
+            dist.destroy_process_group()
+        self.dist = distributed.DistInfo()
+
+    def validate_now(self) -> dict[str, float] | None:
+        """Validation AR of the current network (rank 0 with a validation set; None otherwise)."""
+        if self.validator is None:
+            return None
+        row = self.validator(self.network, backend=self.config.step.backend)
+        row["step"] = self.step
+        return row
+
+    def _tensorboard(self):
+        if not (self.config.tensorboard and self.dist.is_main):
+            return None
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError:  # tensorboard not installed: CSV only
+            return None
+        return SummaryWriter(os.path.join(self.config.out, TENSORBOARD))
+
     def fit(self, steps: int | None = None) -> list[dict[str, float]]:
-        """Train up to step ``steps`` (default: the config's), logging every step to log.csv."""
+        """Train up to step ``steps`` (default: the config's), logging every step to log.csv
+        (validation to val.csv) on rank 0."""
+        from contextlib import ExitStack
+
         from tqdm import tqdm
 
         end = self.config.steps if steps is None else steps
-        log_path = os.path.join(self.config.out, LOG)
-        new_log = not os.path.isfile(log_path) or self.step == 0
+        main = self.dist.is_main
         rows = []
-        with open(log_path, "w" if new_log else "a", newline="") as fh:
-            writer = csv.DictWriter(fh, fieldnames=LOG_FIELDS, extrasaction="ignore")
-            if new_log:
-                writer.writeheader()
-            bar = tqdm(total=end, initial=self.step, disable=not self.config.progress, desc="train", unit="step")
+        with ExitStack() as stack:
+            log = val_log = None
+            if main:
+                log = _CsvLog(stack, os.path.join(self.config.out, LOG), LOG_FIELDS, fresh=self.step == 0)
+                if self.validator is not None:
+                    val_log = _CsvLog(stack, os.path.join(self.config.out, VAL_LOG), VAL_FIELDS, fresh=self.step == 0)
+            board = self._tensorboard()
+            if board is not None:
+                stack.callback(board.close)
+            bar = stack.enter_context(tqdm(total=end, initial=self.step, disable=not (self.config.progress and main),
+                                           desc="train", unit="step"))
+            every = self.config.validation.every if self.config.validation is not None else 0
             while self.step < end:
                 start = time.perf_counter()
                 torch.manual_seed(self.config.seed * 1_000_003 + self.step)
                 batch, points, syms = self.batch_at(self.step)
                 metrics = self.train_once(batch, points, syms, self.lr_at(self.step))
                 metrics.update(step=self.step, step_s=time.perf_counter() - start)
-                writer.writerow(metrics)
-                fh.flush()
+                metrics = distributed.average_metrics(metrics, self.dist)
+                metrics["step"] = self.step
                 rows.append(metrics)
                 self.step += 1
-                bar.update(1)
-                bar.set_postfix(loss=f"{metrics['loss']:.4f}", step_s=f"{metrics['step_s']:.2f}")
-                if self.step % self.config.checkpoint_every == 0 or self.step == end:
-                    self.save()
-            bar.close()
+                if main:
+                    log.write(metrics)
+                    if board is not None:
+                        for k in LOG_FIELDS[1:]:
+                            board.add_scalar(f"train/{k}", metrics[k], metrics["step"])
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{metrics['loss']:.4f}", step_s=f"{metrics['step_s']:.2f}")
+                    if self.step % self.config.checkpoint_every == 0 or self.step == end:
+                        self.save()
+                if every and (self.step % every == 0 or self.step == end):
+                    val = self.validate_now()
+                    if val is not None:
+                        val_log.write(val)
+                        if board is not None:
+                            for k in VAL_FIELDS[1:]:
+                                board.add_scalar(f"val/{k}", val[k], val["step"])
+                        bar.write(f"step {val['step']}: validation AR {val['ar']:.3f} (init {val['ar_init']:.3f})")
+                    distributed.barrier(self.dist)
         return rows
+
+
+class _CsvLog:
+    """Append rows to a CSV file (a new file with its header when ``fresh`` or absent)."""
+
+    def __init__(self, stack, path: str, fields: Sequence[str], *, fresh: bool):
+        new = fresh or not os.path.isfile(path)
+        self._fh = stack.enter_context(open(path, "w" if new else "a", newline=""))
+        self._writer = csv.DictWriter(self._fh, fieldnames=list(fields), extrasaction="ignore")
+        if new:
+            self._writer.writeheader()
+
+    def write(self, row: dict) -> None:
+        self._writer.writerow(row)
+        self._fh.flush()
