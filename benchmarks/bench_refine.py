@@ -1,4 +1,4 @@
-"""Training-free refinement (``flow="dis"``): accuracy and speed on a ``cir synth`` test set.
+"""Refinement accuracy and speed on a ``cir synth`` test set: DIS flow and learned models side by side.
 
 Targets (issue 5, on the 2-core development machine):
   * RGB-D, default preset: BOP19 average recall (mean of VSD, MSSD, MSPD recall)
@@ -14,6 +14,11 @@ loaded machine one torch thread was 4-5x faster than two in BD-PnP (spinning
 OpenMP threads), hence ``--threads 1`` by default.
 
     python benchmarks/bench_refine.py [--scenes 2] [--images 5] [--modes rgbd,rgb] [--presets default]
+                                      [--methods dis,small-synth]
+
+``--methods``: ``dis`` (training-free), a shipped model's name (``small-synth``)
+or a checkpoint file. The objects of the default test set (seed 7) are not
+those ``small-synth`` trained on (``cir synth --seed 1000``): held-out shapes.
 
 Prints a table and writes benchmarks/results/bench_refine.json and .md.
 """
@@ -46,6 +51,7 @@ def main() -> None:
     ap.add_argument("--noise-seed", type=int, default=0)
     ap.add_argument("--modes", default="rgbd,rgb")
     ap.add_argument("--presets", default="default")
+    ap.add_argument("--methods", default="dis", help="comma-separated: dis, a shipped model name, or a checkpoint")
     ap.add_argument("--data", default=None, help="reuse/keep the synthetic dataset here")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1: the CPUs are shared, see below)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
@@ -62,9 +68,10 @@ def main() -> None:
     before = score_estimates(ds, init)
     score_s = time.perf_counter() - t0
     rows = []
-    for preset in args.presets.split(","):
+    for method, preset in ((m, p) for m in args.methods.split(",") for p in args.presets.split(",")):
         for mode in args.modes.split(","):
-            refiner = make_refiner(objects, preset=preset)
+            refiner = (make_refiner(objects, flow="dis", preset=preset) if method == "dis"
+                       else make_refiner(objects, weights=method, preset=preset))
             load0 = os.getloadavg()[0]
             start = time.perf_counter()
             run = refine_estimates(ds, init, refiner, mode=mode, progress=False, report=lambda m: None)
@@ -73,7 +80,7 @@ def main() -> None:
             after = score_estimates(ds, run.estimates)
             n = max(run.objects, 1)
             row = {
-                "mode": mode, "preset": preset, "objects": run.objects, "images": run.images, "skipped": run.skipped,
+                "method": os.path.basename(method), "mode": mode, "preset": preset, "objects": run.objects, "images": run.images, "skipped": run.skipped,
                 "config": {k: getattr(refiner.config, k) for k in ("outer_loops", "inner_loops", "solver_steps")}
                 | {"views": refiner.config.views_for(mode == "rgb")},
                 "ar_before": before.average_recall, "ar_after": after.average_recall,
@@ -85,15 +92,16 @@ def main() -> None:
                 "loadavg_start": load0, "loadavg_end": load1,
             }
             rows.append(row)
-            print(f"{mode:5s} {preset:8s} AR {row['ar_before']:.3f} -> {row['ar_after']:.3f}  "
+            print(f"{row['method']:12s} {mode:5s} {preset:8s} AR {row['ar_before']:.3f} -> {row['ar_after']:.3f}  "
                   f"{row['s_per_object']:.3f} s/object  (load {load0:.1f}-{load1:.1f})", flush=True)
 
-    header = ("| mode | preset | objects | AR before | AR after | VSD | MSSD | MSPD | s/object | crop | render | flow | solve |\n"
-              "|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    header = ("| method | mode | preset | loops | objects | AR before | AR after | VSD | MSSD | MSPD | s/object | crop | render | flow | solve |\n"
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     lines = [header]
     for r in rows:
         lines.append(
-            f"| {r['mode']} | {r['preset']} | {r['objects']} | {r['ar_before']:.3f} | **{r['ar_after']:.3f}** | "
+            f"| {r['method']} | {r['mode']} | {r['preset']} | {r['config']['outer_loops']}x{r['config']['inner_loops']}, "
+            f"{r['config']['views']} views | {r['objects']} | {r['ar_before']:.3f} | **{r['ar_after']:.3f}** | "
             f"{r['ar_vsd_before']:.2f}→{r['ar_vsd_after']:.2f} | {r['ar_mssd_before']:.2f}→{r['ar_mssd_after']:.2f} | "
             f"{r['ar_mspd_before']:.2f}→{r['ar_mspd_after']:.2f} | {r['s_per_object']:.3f} | {r['s_crop_per_object']:.3f} | "
             f"{r['s_render_per_object']:.3f} | {r['s_flow_per_object']:.3f} | {r['s_solve_per_object']:.3f} |")
@@ -112,7 +120,7 @@ def main() -> None:
     with open(os.path.join(args.out, "bench_refine.json"), "w") as f:
         json.dump(result, f, indent=1)
     with open(os.path.join(args.out, "bench_refine.md"), "w") as f:
-        f.write("# DIS refinement on a cir synth test set\n\n" + table + "\n")
+        f.write("# Refinement on a cir synth test set (held-out objects)\n\n" + table + "\n")
 
 
 if __name__ == "__main__":

@@ -111,5 +111,7 @@ def test_refine_runs_and_keeps_a_good_pose(objects):
 
 
 def test_from_pretrained_errors(tmp_path):
-    with pytest.raises((FileNotFoundError, RuntimeError), match="not found|not available"):
+    with pytest.raises(FileNotFoundError, match="missing.pth.* neither a checkpoint file nor a shipped model"):
         cir.Refiner.from_pretrained(tmp_path / "missing.pth")
+    with pytest.raises(FileNotFoundError, match="small-synth"):
+        cir.Refiner.from_pretrained("small-synthh")

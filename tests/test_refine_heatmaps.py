@@ -164,8 +164,8 @@ def test_heatmap_bad_input(dataset, tmp_path, capsys):
     init_csv = tmp_path / "init.csv"
     write_results(init_csv, perturbed_ground_truth(dataset, seed=0))
     base = ["refine", "--dataset", dataset.root, "--init", str(init_csv), "--out", str(tmp_path / "o.csv"), "--quiet"]
-    assert main(base + ["--save-heatmaps", str(tmp_path / "h")]) == 2  # DIS has no confidence maps
-    assert "--save-heatmaps needs --weights" in capsys.readouterr().err
+    assert main(base + ["--flow", "dis", "--save-heatmaps", str(tmp_path / "h")]) == 2  # DIS has no confidence maps
+    assert "--save-heatmaps needs a learned model" in capsys.readouterr().err
     assert main(base + ["--weights", str(tmp_path / "missing.pth"), "--save-heatmaps", str(tmp_path / "h")]) == 2
     assert "missing.pth" in capsys.readouterr().err
     assert not os.path.exists(tmp_path / "o.csv")

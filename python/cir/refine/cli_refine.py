@@ -28,8 +28,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="where to write the refined poses (BOP results CSV)")
     parser.add_argument("--mode", choices=("rgbd", "rgb"), default="rgbd", help="use the depth images (rgbd) or not (rgb)")
     source = parser.add_mutually_exclusive_group()
-    source.add_argument("--weights", help="checkpoint of a learned model (cir.model)")
-    source.add_argument("--flow", choices=("dis",), default=None, help="training-free correspondences (default: dis)")
+    source.add_argument("--weights", help="a learned model: a checkpoint file or a shipped model's name "
+                                          "(default: the shipped small-synth)")
+    source.add_argument("--flow", choices=("dis",), default=None, help="training-free DIS correspondences instead")
     parser.add_argument("--preset", choices=PRESET_NAMES, default="default", help="speed / accuracy trade-off")
     parser.add_argument("--targets-only", action="store_true", help="only images listed in test_targets_bop19.json")
     parser.add_argument("--models", default="models", help="models folder inside the dataset (default: models)")
@@ -37,7 +38,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help="torch CPU threads (default 0: torch's own setting, all cores; pass 1 on a machine "
                              "busy with other work, where OpenMP threads spin-waiting for a core slow BD-PnP down)")
     parser.add_argument("--save-heatmaps", metavar="DIR", default=None,
-                        help="with --weights: write the last iteration's confidence maps per image as "
+                        help="with a learned model: write the last iteration's confidence maps per image as "
                              "DIR/SCENE_IMAGE.npz, for `cir viz --heatmaps DIR`")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -155,7 +156,7 @@ def make_refiner(objects: Any, *, weights: str | None = None, flow: str | None =
 
     if weights:
         return Refiner.from_pretrained(weights, preset=preset, objects=objects, threads=threads)
-    return Refiner(flow=flow or "dis", preset=preset, objects=objects, threads=threads)
+    return Refiner(flow=flow, preset=preset, objects=objects, threads=threads)  # flow None: small-synth
 
 
 def run(args: argparse.Namespace) -> int:
@@ -163,8 +164,8 @@ def run(args: argparse.Namespace) -> int:
     from ..data.objects import Objects
     from ..data.results import read_results, write_results
 
-    if args.save_heatmaps and not args.weights:
-        _stderr("error: --save-heatmaps needs --weights: only a learned model gives confidence maps (DIS does not)")
+    if args.save_heatmaps and args.flow == "dis":
+        _stderr("error: --save-heatmaps needs a learned model: DIS flow gives no confidence maps")
         return 2
     try:
         ds = BopDataset(args.dataset, args.split, models=args.models)

@@ -18,7 +18,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="cir_demo", help="output folder (default: ./cir_demo)")
     parser.add_argument("--mode", choices=("rgbd", "rgb"), default="rgbd")
     parser.add_argument("--preset", choices=PRESET_NAMES, default="default")
-    parser.add_argument("--weights", default=None, help="a learned model's checkpoint instead of DIS flow")
+    parser.add_argument("--weights", default=None,
+                        help="a learned model (checkpoint or shipped name; default: the shipped small-synth)")
+    parser.add_argument("--flow", choices=("dis",), default=None, help="training-free DIS flow instead")
     parser.add_argument("--images", type=int, default=2, help="synthetic images (default 2)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=0,
@@ -65,11 +67,14 @@ def run(args: argparse.Namespace) -> int:
 
     objects = Objects(ds.load_objects())
     try:
-        refiner = make_refiner(objects, weights=args.weights, preset=args.preset, threads=args.threads or None)
+        if args.weights and args.flow:
+            raise ValueError("give --weights or --flow, not both")
+        refiner = make_refiner(objects, weights=args.weights, flow=args.flow, preset=args.preset,
+                               threads=args.threads or None)
     except (OSError, RuntimeError, ValueError) as err:
         print(f"cir demo: error: {err}")
         return 2
-    what = "learned model" if args.weights else "DIS flow"
+    what = "DIS flow" if args.flow == "dis" else f"learned model {args.weights or refiner.flow}"
     print(f"cir demo: refining with {what}, {args.mode.upper()}, preset {args.preset!r}")
     result = refine_estimates(ds, init, refiner, mode=args.mode, progress=False)
     write_results(os.path.join(out, "refined.csv"), result.estimates)

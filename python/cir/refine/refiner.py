@@ -3,7 +3,7 @@
 Example::
 
     import cir
-    ref = cir.Refiner(flow="dis")                        # or cir.Refiner.from_pretrained(path)
+    ref = cir.Refiner()        # the shipped small-synth model; Refiner(flow="dis") or .from_pretrained(path)
     objects = cir.Objects.from_bop_models("models/")
     out = ref.refine(rgb, depth, K, obj_ids, init_poses, objects=objects)  # depth None -> RGB mode
     out.poses, out.scores, out.timings
@@ -55,19 +55,29 @@ class Refiner:
     """Coupled iterative refinement of 6D object poses.
 
     Args:
-        flow: ``"dis"`` (training-free OpenCV DIS flow); for a learned model use
-            :meth:`from_pretrained`.
+        flow: None (default): the shipped learned model ``small-synth`` (RGB-D and RGB
+            networks, picked by whether ``refine`` gets depth); ``"dis"``: training-free
+            OpenCV DIS flow. Other models: :meth:`from_pretrained`.
         objects: default :class:`cir.Objects` (or ``{obj_id: ObjectModel}``) for :meth:`refine`.
         preset: ``"fast"``, ``"default"`` or ``"accurate"``.
         config: a full :class:`RefineConfig` (overrides ``preset``).
         estimator: any ``CorrespondenceEstimator`` (overrides ``flow``).
+        rgb_estimator: used instead of ``estimator`` for images without depth (learned models
+            come as an RGB-D and an RGB network).
         threads: torch CPU threads, set process-wide (None: leave as is). On a machine whose
             cores are busy with other work, 1 can be far faster (measured ~10x per object on the
             shared 2-core development machine: OpenMP threads spin-wait between the small ops).
     """
 
-    def __init__(self, flow: str = "dis", *, objects: Any = None, preset: str = "default",
-                 config: RefineConfig | None = None, estimator: Any = None, threads: int | None = None):
+    def __init__(self, flow: str | None = None, *, objects: Any = None, preset: str = "default",
+                 config: RefineConfig | None = None, estimator: Any = None, rgb_estimator: Any = None,
+                 threads: int | None = None):
+        if estimator is None and flow is None:
+            from ..model.pretrained import DEFAULT_MODEL, get_pretrained, load_estimators
+
+            estimator, rgb_estimator = load_estimators(DEFAULT_MODEL)
+            config = config or _pretrained_preset(get_pretrained(DEFAULT_MODEL), preset)
+            flow = DEFAULT_MODEL
         learned = estimator is not None and flow != "dis"
         if estimator is None:
             if flow != "dis":
@@ -77,6 +87,7 @@ class Refiner:
 
             estimator = DisEstimator(**DIS_OPTIONS.get(preset, {}))
         self.estimator = estimator
+        self.rgb_estimator = rgb_estimator
         self.flow = flow
         cfg = config or _preset(preset, learned)
         # crop at the network's size (small: 224 x 160) unless the config names one; DIS: 320 x 240
@@ -87,15 +98,26 @@ class Refiner:
             torch.set_num_threads(int(threads))
 
     @classmethod
-    def from_pretrained(cls, path: str | os.PathLike, *, preset: str = "default", **kwargs: Any) -> "Refiner":
-        """A refiner with the learned correspondence network of checkpoint ``path``."""
+    def from_pretrained(cls, path: str | os.PathLike = "small-synth", *, preset: str = "default",
+                        **kwargs: Any) -> "Refiner":
+        """A refiner with a learned correspondence network: a shipped model by name
+        (``"small-synth"``, see :mod:`cir.model.pretrained`) or a checkpoint file."""
+        from ..model.pretrained import PRETRAINED
+
+        if isinstance(path, str) and path in PRETRAINED:
+            from ..model.pretrained import load_estimators
+
+            rgbd, rgb = load_estimators(path)
+            config = kwargs.pop("config", None) or _pretrained_preset(PRETRAINED[path], preset)
+            return cls(flow=path, estimator=rgbd, rgb_estimator=rgb, config=config, **kwargs)
         try:
             from ..model import NetworkEstimator  # provided by cir.model
         except ImportError as err:
             raise RuntimeError(f"Refiner.from_pretrained: the learned model (cir.model.NetworkEstimator) is not "
                                f"available in this installation ({err}); use Refiner(flow='dis')") from None
         if not os.path.exists(os.fspath(path)):
-            raise FileNotFoundError(f"Refiner.from_pretrained: checkpoint not found: {path}")
+            raise FileNotFoundError(f"Refiner.from_pretrained: {os.fspath(path)!r} is neither a checkpoint file nor a "
+                                    f"shipped model ({', '.join(sorted(PRETRAINED))})")
         est = NetworkEstimator.from_checkpoint(path)
         return cls(flow="learned", estimator=est, preset=preset, **kwargs)
 
@@ -144,13 +166,14 @@ class Refiner:
             if problem:
                 raise ValueError(f"init_poses[{i}] (obj_id {o}): {problem}")
         renderer = self._renderer(objects)
+        estimator = self.rgb_estimator if d is None and self.rgb_estimator is not None else self.estimator
         n_pts = min(len(objects[o].points) for o in obj_ids)
         points = torch.stack([torch.as_tensor(np.asarray(objects[o].points[:n_pts], np.float64)) for o in obj_ids])
         with torch.no_grad():  # inference: no graph through the renders and solver steps
             res = refine_objects(
                 torch.from_numpy(img).permute(2, 0, 1).contiguous(),
                 None if d is None else torch.from_numpy(d),
-                torch.from_numpy(Kn), obj_ids, points, torch.from_numpy(poses), renderer, self.estimator, self.config,
+                torch.from_numpy(Kn), obj_ids, points, torch.from_numpy(poses), renderer, estimator, self.config,
             )
         confidence = None
         if res.confidence is not None:
@@ -165,3 +188,11 @@ class Refiner:
 
 def _preset(name: str, learned: bool) -> RefineConfig:
     return _named_preset(name, learned=learned)
+
+
+def _pretrained_preset(model: Any, name: str) -> RefineConfig:
+    """A learned preset with the shipped model's own (outer, inner) loops."""
+    if name not in model.schedules:
+        return _named_preset(name, learned=True)  # names the valid presets in its error
+    outer, inner = model.schedules[name]
+    return _named_preset(name, learned=True, outer_loops=outer, inner_loops=inner)
