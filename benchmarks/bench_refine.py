@@ -25,13 +25,13 @@ Prints a table and writes benchmarks/results/bench_refine.json and .md.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import tempfile
 import time
 
 import torch
+from _report import write_report
 
 import cir
 from cir.data.bop import BopDataset
@@ -116,11 +116,7 @@ def main() -> None:
         "scoring_s": score_s,
         "rows": rows,
     }
-    os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, "bench_refine.json"), "w") as f:
-        json.dump(result, f, indent=1)
-    with open(os.path.join(args.out, "bench_refine.md"), "w") as f:
-        f.write("# Refinement on a cir synth test set (held-out objects)\n\n" + table + "\n")
+    write_report(args.out, "bench_refine", result, "Refinement on a cir synth test set (held-out objects)", table)
 
 
 if __name__ == "__main__":

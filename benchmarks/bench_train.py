@@ -17,7 +17,6 @@ Writes benchmarks/results/bench_train.json and .md.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -25,6 +24,7 @@ import tempfile
 import time
 
 import torch
+from _report import write_report
 
 import cir
 from cir.data.synth import generate
@@ -93,11 +93,7 @@ def main() -> None:
     result = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch_threads": args.threads,
                           "torch": torch.__version__, "cir": cir.__version__, "loadavg": os.getloadavg()},
               "repeats": args.repeats, "rows": rows}
-    os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, "bench_train.json"), "w") as f:
-        json.dump(result, f, indent=1)
-    with open(os.path.join(args.out, "bench_train.md"), "w") as f:
-        f.write("# One training step (batch 4, small, 10 inner, 1 view), native vs torch\n\n" + table + "\n")
+    write_report(args.out, "bench_train", result, "One training step (batch 4, small, 10 inner, 1 view), native vs torch", table)
 
 
 if __name__ == "__main__":

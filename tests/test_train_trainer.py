@@ -51,6 +51,8 @@ def test_resume_continues_the_same_run(dataset, tmp_path):
 
     first = Trainer(_config(dataset, tmp_path / "b"))
     first.fit(steps=2)
+    with open(tmp_path / "b" / "log.csv", "a") as fh:  # a crash after logging step 2, before its checkpoint
+        fh.write("2" + ",0" * 10 + "\n")
     resumed = Trainer(_config(dataset, tmp_path / "b"), resume=first.checkpoint_path)
     assert resumed.step == 2
     _same_optimizer(resumed.optimizer, first.optimizer)

@@ -37,7 +37,7 @@ class PretrainedModel:
 
 PRETRAINED: dict[str, PretrainedModel] = {
     "small-synth": PretrainedModel(
-        name="small-synth", rgbd_file="small-synth-rgbd.pth", rgb_file="small-synth-rgb.pth",
+        name="small-synth", rgbd_file="small-synth-rgbd.pth", rgb_file=None,
         schedules={"fast": (2, 6), "default": (3, 10), "accurate": (4, 20)},
     ),
 }

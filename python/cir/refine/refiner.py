@@ -11,6 +11,7 @@ Example::
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass, field, replace
 from typing import Any, Sequence
 
@@ -55,15 +56,15 @@ class Refiner:
     """Coupled iterative refinement of 6D object poses.
 
     Args:
-        flow: None (default): the shipped learned model ``small-synth`` (RGB-D and RGB
-            networks, picked by whether ``refine`` gets depth); ``"dis"``: training-free
-            OpenCV DIS flow. Other models: :meth:`from_pretrained`.
+        flow: None (default): the shipped learned model ``small-synth`` (an RGB-D network;
+            images without depth go to DIS flow, with one warning); ``"dis"``:
+            training-free OpenCV DIS flow. Other models: :meth:`from_pretrained`.
         objects: default :class:`cir.Objects` (or ``{obj_id: ObjectModel}``) for :meth:`refine`.
         preset: ``"fast"``, ``"default"`` or ``"accurate"``.
         config: a full :class:`RefineConfig` (overrides ``preset``).
         estimator: any ``CorrespondenceEstimator`` (overrides ``flow``).
-        rgb_estimator: used instead of ``estimator`` for images without depth (learned models
-            come as an RGB-D and an RGB network).
+        rgb_estimator: used instead of ``estimator`` for images without depth (a learned
+            model may come as an RGB-D and an RGB network).
         threads: torch CPU threads, set process-wide (None: leave as is). On a machine whose
             cores are busy with other work, 1 can be far faster (measured ~10x per object on the
             shared 2-core development machine: OpenMP threads spin-wait between the small ops).
@@ -94,6 +95,11 @@ class Refiner:
         self.config = replace(cfg, crop_size=cfg.crop_size_for(estimator)).validate()
         self.objects = objects
         self._renderers: dict[int, tuple[Any, Any]] = {}
+        self._rgb_fallback: Refiner | None = None
+        if rgb_estimator is None and getattr(getattr(estimator, "config", None), "rgb_only", None) is False \
+                and flow in _pretrained_names():
+            # a shipped RGB-D-only model: RGB images are refined with DIS flow instead
+            self._rgb_fallback = Refiner(flow="dis", objects=objects, preset=preset)
         if threads is not None:
             torch.set_num_threads(int(threads))
 
@@ -165,6 +171,12 @@ class Refiner:
             problem = pose_problem(poses[i], Kn, size, np.asarray(objects[o].points, np.float64))
             if problem:
                 raise ValueError(f"init_poses[{i}] (obj_id {o}): {problem}")
+        if d is None and self._rgb_fallback is not None:
+            if not getattr(self, "_warned_rgb", False):
+                warnings.warn(f"Refiner: {self.flow} has no RGB network; refining images without depth with DIS flow",
+                              stacklevel=2)
+                self._warned_rgb = True
+            return self._rgb_fallback.refine(rgb, None, K, obj_ids, init_poses, objects=objects)
         renderer = self._renderer(objects)
         estimator = self.rgb_estimator if d is None and self.rgb_estimator is not None else self.estimator
         n_pts = min(len(objects[o].points) for o in obj_ids)
@@ -184,6 +196,12 @@ class Refiner:
                                         crop_size=tuple(res.crop_size), stride=self.config.stride, offset=GRID_OFFSET)
         return RefineOutput(res.poses.numpy(), res.scores.numpy().astype(np.float64), res.timings,
                             [h.numpy() for h in res.history], res.extras, confidence)
+
+
+def _pretrained_names() -> tuple[str, ...]:
+    from ..model.pretrained import PRETRAINED
+
+    return tuple(PRETRAINED)
 
 
 def _preset(name: str, learned: bool) -> RefineConfig:

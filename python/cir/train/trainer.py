@@ -260,9 +260,11 @@ class Trainer:
         with ExitStack() as stack:
             log = val_log = None
             if main:
-                log = _CsvLog(stack, os.path.join(self.config.out, LOG), LOG_FIELDS, fresh=self.step == 0)
+                log = _CsvLog(stack, os.path.join(self.config.out, LOG), LOG_FIELDS, fresh=self.step == 0,
+                              resume_step=self.step)
                 if self.validator is not None:
-                    val_log = _CsvLog(stack, os.path.join(self.config.out, VAL_LOG), VAL_FIELDS, fresh=self.step == 0)
+                    val_log = _CsvLog(stack, os.path.join(self.config.out, VAL_LOG), VAL_FIELDS, fresh=self.step == 0,
+                                      resume_step=self.step + 1)
             board = self._tensorboard()
             if board is not None:
                 stack.callback(board.close)
@@ -301,10 +303,21 @@ class Trainer:
 
 
 class _CsvLog:
-    """Append rows to a CSV file (a new file with its header when ``fresh`` or absent)."""
+    """Append rows to a CSV file (a new file with its header when ``fresh`` or absent).
 
-    def __init__(self, stack, path: str, fields: Sequence[str], *, fresh: bool):
+    ``resume_step``: rows logged at or after this step by an interrupted run (after its last
+    checkpoint) are dropped, so a resumed run leaves one row per step.
+    """
+
+    def __init__(self, stack, path: str, fields: Sequence[str], *, fresh: bool, resume_step: int | None = None):
         new = fresh or not os.path.isfile(path)
+        if not new and resume_step is not None:
+            with open(path, newline="") as fh:
+                kept = [r for r in csv.DictReader(fh) if int(float(r["step"])) < resume_step]
+            with open(path, "w", newline="") as fh:
+                writer = csv.DictWriter(fh, fieldnames=list(fields), extrasaction="ignore")
+                writer.writeheader()
+                writer.writerows(kept)
         self._fh = stack.enter_context(open(path, "w" if new else "a", newline=""))
         self._writer = csv.DictWriter(self._fh, fieldnames=list(fields), extrasaction="ignore")
         if new:

@@ -1,0 +1,59 @@
+"""The shipped small-synth model: in the package, small, the default refiner, and it refines held-out objects."""
+import os
+
+import numpy as np
+import pytest
+
+import cir
+from cir.eval import score_estimates
+from cir.model import NetworkEstimator
+from cir.model.pretrained import PRETRAINED, WEIGHTS_DIR, get_pretrained
+from cir.refine.cli_refine import refine_estimates
+from cir.refine.noise import perturbed_ground_truth
+from conftest import synth_dataset
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def test_weights_ship_in_the_package_and_are_small():
+    files = [f for f in os.listdir(WEIGHTS_DIR) if f.endswith(".pth")]
+    assert PRETRAINED["small-synth"].rgbd_file in files
+    assert sum(os.path.getsize(os.path.join(WEIGHTS_DIR, f)) for f in files) <= 20 * 2**20
+    with pytest.raises(ValueError, match="unknown pretrained model 'nope'.*small-synth"):
+        get_pretrained("nope")
+
+
+def test_default_refiner_is_small_synth():
+    ref = cir.Refiner()
+    assert ref.flow == "small-synth"
+    assert isinstance(ref.estimator, NetworkEstimator) and not ref.estimator.config.rgb_only
+    assert ref.rgb_estimator is None and ref._rgb_fallback.flow == "dis"  # RGB images: DIS flow
+    assert ref.config.crop_size == (128, 96)
+    outer, inner = PRETRAINED["small-synth"].schedules["default"]
+    assert (ref.config.outer_loops, ref.config.inner_loops) == (outer, inner)
+    named = cir.Refiner.from_pretrained("small-synth", preset="fast")
+    assert (named.config.outer_loops, named.config.inner_loops) == PRETRAINED["small-synth"].schedules["fast"]
+
+
+@pytest.fixture(scope="module")
+def held_out(tmp_path_factory):
+    # objects of seed 123: shapes the model never saw (it trained on the objects of seed 1000)
+    return synth_dataset(tmp_path_factory, "held_out", images=2, seed=123, num_procedural=4, objects_per_image=(3, 4))
+
+
+@pytest.mark.parametrize("mode", ["rgbd", "rgb"])
+def test_small_synth_refines_held_out_objects(held_out, mode):
+    init = perturbed_ground_truth(held_out, seed=0)
+    ref = cir.Refiner(objects=cir.Objects(held_out.load_objects()), preset="fast")
+    if mode == "rgb":
+        with pytest.warns(UserWarning, match="no RGB network; refining images without depth with DIS flow"):
+            run = refine_estimates(held_out, init, ref, mode=mode, progress=False, report=lambda m: None)
+    else:
+        run = refine_estimates(held_out, init, ref, mode=mode, progress=False, report=lambda m: None)
+    assert run.objects == len(init) and not run.skipped
+    assert all(np.isfinite(e.pose).all() for e in run.estimates)
+    before, after = score_estimates(held_out, init), score_estimates(held_out, run.estimates)
+    if mode == "rgbd":
+        assert after.average_recall > before.average_recall + 0.1, (before.average_recall, after.average_recall)
+    else:
+        assert after.average_recall > before.average_recall, (before.average_recall, after.average_recall)
