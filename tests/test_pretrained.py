@@ -1,4 +1,4 @@
-"""The shipped small-synth model: in the package, small, the default refiner, and it refines held-out objects."""
+"""The shipped small-synth model: in the package, small, loadable by name, and it refines held-out objects."""
 import os
 
 import numpy as np
@@ -23,16 +23,27 @@ def test_weights_ship_in_the_package_and_are_small():
         get_pretrained("nope")
 
 
-def test_default_refiner_is_small_synth():
-    ref = cir.Refiner()
+def test_from_pretrained_small_synth():
+    ref = cir.Refiner.from_pretrained("small-synth")
+    model = PRETRAINED["small-synth"]
     assert ref.flow == "small-synth"
     assert isinstance(ref.estimator, NetworkEstimator) and not ref.estimator.config.rgb_only
     assert ref.rgb_estimator is None and ref._rgb_fallback.flow == "dis"  # RGB images: DIS flow
-    assert ref.config.crop_size == (128, 96)
-    outer, inner = PRETRAINED["small-synth"].schedules["default"]
-    assert (ref.config.outer_loops, ref.config.inner_loops) == (outer, inner)
-    named = cir.Refiner.from_pretrained("small-synth", preset="fast")
-    assert (named.config.outer_loops, named.config.inner_loops) == PRETRAINED["small-synth"].schedules["fast"]
+    assert ref.config.crop_size == (model.crop_size or (ref.estimator.config.crop_width, ref.estimator.config.crop_height))
+    for preset, (outer, inner) in model.schedules.items():
+        cfg = cir.Refiner.from_pretrained("small-synth", preset=preset).config
+        assert (cfg.outer_loops, cfg.inner_loops) == (outer, inner)
+
+
+def test_default_refiner_follows_the_registry():
+    from cir.model.pretrained import DEFAULT_MODEL
+    from cir.refine.dis import DisEstimator
+
+    ref = cir.Refiner()
+    if DEFAULT_MODEL is None:  # no shipped model beats DIS yet
+        assert ref.flow == "dis" and isinstance(ref.estimator, DisEstimator)
+    else:
+        assert ref.flow == DEFAULT_MODEL and isinstance(ref.estimator, NetworkEstimator)
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +55,7 @@ def held_out(tmp_path_factory):
 @pytest.mark.parametrize("mode", ["rgbd", "rgb"])
 def test_small_synth_refines_held_out_objects(held_out, mode):
     init = perturbed_ground_truth(held_out, seed=0)
-    ref = cir.Refiner(objects=cir.Objects(held_out.load_objects()), preset="fast")
+    ref = cir.Refiner.from_pretrained("small-synth", objects=cir.Objects(held_out.load_objects()), preset="fast")
     if mode == "rgb":
         with pytest.warns(UserWarning, match="no RGB network; refining images without depth with DIS flow"):
             run = refine_estimates(held_out, init, ref, mode=mode, progress=False, report=lambda m: None)

@@ -24,6 +24,7 @@ class PretrainedModel:
     rgbd_file: str  # inside WEIGHTS_DIR
     rgb_file: str | None
     schedules: dict[str, tuple[int, int]] = field(default_factory=dict)  # preset -> (outer, inner) loops
+    crop_size: tuple[int, int] | None = None  # (width, height) at test time; None: the size it trained at
 
     def path(self, rgb: bool = False) -> str:
         name = self.rgb_file if rgb else self.rgbd_file
@@ -38,10 +39,13 @@ class PretrainedModel:
 PRETRAINED: dict[str, PretrainedModel] = {
     "small-synth": PretrainedModel(
         name="small-synth", rgbd_file="small-synth-rgbd.pth", rgb_file=None,
-        schedules={"fast": (2, 6), "default": (3, 10), "accurate": (4, 20)},
+        # default measured on a validation set (cir synth --seed 11); fast / accurate are not tuned
+        schedules={"fast": (2, 6), "default": (3, 10), "accurate": (4, 10)},
+        crop_size=(192, 144),  # trained at 128 x 96; larger test crops measured better (AR 0.573 vs 0.551 at 160 x 120)
     ),
 }
-DEFAULT_MODEL = "small-synth"
+# The model Refiner() uses when no weights are named (None: DIS flow).
+DEFAULT_MODEL: str | None = "small-synth"
 
 
 def get_pretrained(name: str) -> PretrainedModel:

@@ -76,9 +76,12 @@ class Refiner:
         if estimator is None and flow is None:
             from ..model.pretrained import DEFAULT_MODEL, get_pretrained, load_estimators
 
-            estimator, rgb_estimator = load_estimators(DEFAULT_MODEL)
-            config = config or _pretrained_preset(get_pretrained(DEFAULT_MODEL), preset)
-            flow = DEFAULT_MODEL
+            if DEFAULT_MODEL is None:
+                flow = "dis"
+            else:
+                estimator, rgb_estimator = load_estimators(DEFAULT_MODEL)
+                config = config or _pretrained_preset(get_pretrained(DEFAULT_MODEL), preset)
+                flow = DEFAULT_MODEL
         learned = estimator is not None and flow != "dis"
         if estimator is None:
             if flow != "dis":
@@ -213,4 +216,4 @@ def _pretrained_preset(model: Any, name: str) -> RefineConfig:
     if name not in model.schedules:
         return _named_preset(name, learned=True)  # names the valid presets in its error
     outer, inner = model.schedules[name]
-    return _named_preset(name, learned=True, outer_loops=outer, inner_loops=inner)
+    return _named_preset(name, learned=True, outer_loops=outer, inner_loops=inner, crop_size=model.crop_size)
