@@ -99,6 +99,7 @@ class Refiner:
         self.objects = objects
         self._renderers: dict[int, tuple[Any, Any]] = {}
         self._rgb_fallback: Refiner | None = None
+        self._warned_rgb = False
         if rgb_estimator is None and getattr(getattr(estimator, "config", None), "rgb_only", None) is False \
                 and flow in _pretrained_names():
             # a shipped RGB-D-only model: RGB images are refined with DIS flow instead
@@ -175,7 +176,7 @@ class Refiner:
             if problem:
                 raise ValueError(f"init_poses[{i}] (obj_id {o}): {problem}")
         if d is None and self._rgb_fallback is not None:
-            if not getattr(self, "_warned_rgb", False):
+            if not self._warned_rgb:
                 warnings.warn(f"Refiner: {self.flow} has no RGB network; refining images without depth with DIS flow",
                               stacklevel=2)
                 self._warned_rgb = True
