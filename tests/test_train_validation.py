@@ -84,3 +84,14 @@ def test_plot_train_bad_input(tmp_path, capsys):
     bad.write_text("a,b\n1,2\n")
     assert main(["plot-train", str(bad), "--out", str(tmp_path / "x.png")]) == 2
     assert "not a cir train log" in capsys.readouterr().err
+
+
+def test_cli_bad_numbers(data, tmp_path, capsys):
+    train, _ = data
+    assert main(["train", train, "--out", str(tmp_path / "r"), "--split", "train", "--threads", "-1"]) == 2
+    assert "--threads must be >= 0, got -1" in capsys.readouterr().err
+    assert main(["train", train, "--out", str(tmp_path / "r"), "--split", "train", "--crop", "96", "64",
+                 "--val-dataset", train, "--val-split", "train", "--val-every", "0", "--no-progress"]) == 2
+    assert "every must be a positive int, got 0" in capsys.readouterr().err
+    assert main(["plot-train", str(tmp_path), "--out", str(tmp_path / "x.png"), "--smooth", "0"]) == 2
+    assert "--smooth must be >= 1, got 0" in capsys.readouterr().err
