@@ -1,14 +1,15 @@
 // Bilinear sampling of (B, C, H, W) maps at (B, H', W', 2) pixel coordinates,
 // forward and backward (gradients to the map and to the coordinates).
 //
-// Work goes row by row of the output grid: the corner indices and weights of
-// a row are computed once, then every channel is a gather-and-blend over the
-// row (vectorised, see simd.h). Corners outside the map get weight 0 and a
-// clamped, valid index. Non-finite coordinates are counted and reported so
-// the Python layer can raise instead of returning garbage.
+// Each thread copies a batch element's maps into zero-bordered scratch maps
+// (see simd.h), so that every corner read or write is in bounds without masks
+// or branches. Work then goes row by row of the output grid: a row's corner
+// indices and fractional offsets are computed once, then every channel is a
+// vectorised gather-and-blend over the row; the map gradient is a scalar
+// scatter. Non-finite coordinates are counted and reported so the Python
+// layer can raise instead of returning garbage.
 #include <algorithm>
 #include <cmath>
-#include <type_traits>
 #include <vector>
 
 #include "kernels.h"
@@ -21,27 +22,6 @@ namespace cir {
 
 namespace {
 
-template <typename T>
-struct RowTaps {
-  std::vector<int32_t> idx;  // 4 x n corner indices, clamped into the map
-  std::vector<T> w;          // 4 x n corner weights (0 outside the map)
-  std::vector<T> inside;     // 4 x n: 1 where the corner lies in the map
-  std::vector<T> fx, fy;     // fractional offsets, for the coordinate gradient
-  int64_t nonfinite = 0;
-  explicit RowTaps(int64_t n) : idx(4 * n), w(4 * n), inside(4 * n), fx(n), fy(n) {}
-  void compute(const T* coords, int64_t n, int64_t W, int64_t H) {
-    nonfinite += bilinear_taps(coords, n, int32_t(W), int32_t(H), idx.data(), w.data(), inside.data(), fx.data(),
-                               fy.data());
-  }
-  // indices and weights only, where the fast path allows it
-  void compute_forward(const T* coords, int64_t n, int64_t W, int64_t H) {
-    if constexpr (std::is_same_v<T, float>)
-      nonfinite += bilinear_taps(coords, n, int32_t(W), int32_t(H), idx.data(), w.data(), nullptr, nullptr, nullptr);
-    else
-      compute(coords, n, W, H);
-  }
-};
-
 void check_map_size(int64_t H, int64_t W) {
   if (H < 1 || W < 1) throw std::invalid_argument("image: empty spatial size");
   if (H * W >= (int64_t(1) << 31) || W > (1 << 30) || H > (1 << 30))
@@ -49,6 +29,20 @@ void check_map_size(int64_t H, int64_t W) {
 }
 
 }  // namespace
+
+// Copies an H x W map into the interior of a padded map (see simd.h), zeroing only the border.
+template <typename T>
+void pad_map(const T* m, int64_t H, int64_t W, T* mp) {
+  const int64_t Wp = W + kPadBefore + kPadAfter;
+  std::fill(mp, mp + kPadBefore * Wp + kPadBefore, T(0));
+  for (int64_t y = 0; y < H; ++y) {
+    T* row = mp + (y + kPadBefore) * Wp + kPadBefore;
+    std::copy(m + y * W, m + (y + 1) * W, row);
+    std::fill(row + W, row + W + kPadAfter + kPadBefore, T(0));  // this row's right border and the next one's left
+  }
+  T* tail = mp + (H + kPadBefore) * Wp + kPadBefore;
+  std::fill(tail, mp + (H + kPadBefore + kPadAfter) * Wp, T(0));
+}
 
 template <typename T>
 int64_t bilinear_forward(py::array image_a, py::array coords_a, py::array out_a, int threads) {
@@ -59,31 +53,41 @@ int64_t bilinear_forward(py::array image_a, py::array coords_a, py::array out_a,
   const int64_t Ho = coords.dim(1), Wo = coords.dim(2);
   expect_shape(coords, "coords", {B, Ho, Wo, 2});
   expect_shape(out, "out", {B, C, Ho, Wo});
-  check_map_size(H, W);
-  const int64_t Q = Ho * Wo;
+  check_map_size(H + kPadBefore + kPadAfter, W + kPadBefore + kPadAfter);
+  const int64_t Q = Ho * Wo, Wp = W + kPadBefore + kPadAfter, P = (H + kPadBefore + kPadAfter) * Wp;
+  const int64_t group = std::clamp<int64_t>((int64_t(1) << 20) / P, 1, C);  // channels per pass
   std::vector<int64_t> nonfinite(std::max(1, threads), 0);
   py::gil_scoped_release release;
-  // two chunks per thread: enough balance, few scratch allocations
-  const int64_t grain = std::max<int64_t>(1, (B * Ho + 2 * threads - 1) / (2 * std::max(1, threads)));
-  parallel_for(B * Ho, grain, threads, [&](int64_t begin, int64_t end, int thread) {
-    RowTaps<T> taps(Wo);
-    for (int64_t row = begin; row < end; ++row) {
-      const int64_t b = row / Ho, q0 = (row % Ho) * Wo;
-      taps.compute_forward(coords.data + 2 * (b * Q + q0), Wo, W, H);
-      for (int64_t ch = 0; ch < C; ++ch)
-        blend_row(image.data + (b * C + ch) * H * W, taps.idx.data(), taps.w.data(), Wo,
-                  out.data + (b * C + ch) * Q + q0);
+  parallel_for(B, 1, threads, [&](int64_t begin, int64_t end, int thread) {
+    std::vector<int32_t> pidx(Wo);
+    std::vector<T> ax(Wo), ay(Wo), padded(group * P);
+    int64_t bad = 0;  // summed locally: a shared counter per row would bounce between cores
+    for (int64_t b = begin; b < end; ++b) {
+      for (int64_t c0 = 0; c0 < C; c0 += group) {
+        const int64_t nc = std::min(group, C - c0);
+        for (int64_t k = 0; k < nc; ++k) pad_map(image.data + (b * C + c0 + k) * H * W, H, W, padded.data() + k * P);
+        for (int64_t r = 0; r < Ho; ++r) {
+          const int64_t q0 = r * Wo;
+          const int64_t n =
+              padded_taps(coords.data + 2 * (b * Q + q0), Wo, int32_t(W), int32_t(H), pidx.data(), ax.data(), ay.data());
+          if (c0 == 0) bad += n;
+          for (int64_t k = 0; k < nc; ++k)
+            padded_blend(padded.data() + k * P, int32_t(Wp), pidx.data(), ax.data(), ay.data(), Wo,
+                         out.data + (b * C + c0 + k) * Q + q0);
+        }
+      }
     }
-    nonfinite[thread] += taps.nonfinite;
+    nonfinite[thread] += bad;
   });
   int64_t total = 0;
   for (auto n : nonfinite) total += n;
   return total;
 }
 
-// grad_image is overwritten. Parallel over the batch: one batch element's
-// scatter into its own map never races with another's, and the thread that
-// scatters also zeroes the map (its cache lines then stay on that core).
+// grad_image and grad_coords are overwritten. Parallel over the batch: one
+// batch element's scatter into its own map never races with another's. Each
+// thread scatters into padded scratch maps (see simd.h), whose interior is
+// then copied out; channels go in groups so the scratch stays a few MB.
 template <typename T>
 void bilinear_backward(py::array image_a, py::array coords_a, py::array grad_out_a, py::array grad_image_a,
                        py::array grad_coords_a, bool need_image, bool need_coords, int threads) {
@@ -98,41 +102,54 @@ void bilinear_backward(py::array image_a, py::array coords_a, py::array grad_out
   expect_shape(gout, "grad_out", {B, C, Ho, Wo});
   if (need_image) expect_shape(gimg, "grad_image", {B, C, H, W});
   if (need_coords) expect_shape(gcrd, "grad_coords", {B, Ho, Wo, 2});
-  check_map_size(H, W);
-  const int64_t Q = Ho * Wo;
+  check_map_size(H + kPadBefore + kPadAfter, W + kPadBefore + kPadAfter);
+  if (!need_image && !need_coords) return;
+  const int64_t Q = Ho * Wo, Wp = W + kPadBefore + kPadAfter, P = (H + kPadBefore + kPadAfter) * Wp;
+  const int64_t group = std::clamp<int64_t>((int64_t(1) << 20) / P, 1, C);  // channels per pass
   py::gil_scoped_release release;
   parallel_for(B, 1, threads, [&](int64_t begin, int64_t end, int) {
-    RowTaps<T> taps(Wo);
-    std::vector<T> gx(Wo), gy(Wo);
+    std::vector<int32_t> pidx(Wo);
+    // with one channel the coordinate gradient is written interleaved directly
+    const bool direct = C == 1;
+    std::vector<T> ax(Wo), ay(Wo), gx(need_coords && !direct ? Q : 0), gy(need_coords && !direct ? Q : 0);
+    std::vector<T> padded_image(need_coords ? group * P : 0), padded_grad(need_image ? group * P : 0);
     for (int64_t b = begin; b < end; ++b) {
-      if (need_image) std::fill(gimg.data + b * C * H * W, gimg.data + (b + 1) * C * H * W, T(0));
-      for (int64_t r = 0; r < Ho; ++r) {
-        const int64_t q0 = r * Wo;
-        taps.compute(coords.data + 2 * (b * Q + q0), Wo, W, H);
-        T* gc = need_coords ? gcrd.data + 2 * (b * Q + q0) : nullptr;
-        const bool single = C == 1;  // one channel: write the interleaved gradient directly
-        if (need_coords && !single) {
-          std::fill(gx.begin(), gx.end(), T(0));
-          std::fill(gy.begin(), gy.end(), T(0));
+      std::fill(gx.begin(), gx.end(), T(0));
+      std::fill(gy.begin(), gy.end(), T(0));
+      for (int64_t c0 = 0; c0 < C; c0 += group) {
+        const int64_t nc = std::min(group, C - c0);
+        for (int64_t k = 0; k < nc; ++k) {
+          if (need_coords) pad_map(image.data + ((b * C + c0 + k) * H) * W, H, W, padded_image.data() + k * P);
+          if (need_image) std::fill(padded_grad.data() + k * P, padded_grad.data() + (k + 1) * P, T(0));
         }
-        for (int64_t ch = 0; ch < C; ++ch) {
-          const T* m = image.data + (b * C + ch) * H * W;
-          const T* g = gout.data + (b * C + ch) * Q + q0;
-          if (need_coords && single)
-            blend_row_coord_grad_xy(m, taps.idx.data(), taps.inside.data(), taps.fx.data(), taps.fy.data(), g, Wo,
-                                    gc);
-          else if (need_coords)
-            blend_row_coord_grad(m, taps.idx.data(), taps.inside.data(), taps.fx.data(), taps.fy.data(), g, Wo,
-                                 gx.data(), gy.data());
-          if (need_image) {
-            scatter_row(gimg.data + (b * C + ch) * H * W, taps.idx.data(), taps.w.data(), g, Wo);
+        for (int64_t r = 0; r < Ho; ++r) {
+          const int64_t q0 = r * Wo;
+          padded_taps(coords.data + 2 * (b * Q + q0), Wo, int32_t(W), int32_t(H), pidx.data(), ax.data(), ay.data());
+          for (int64_t k = 0; k < nc; ++k) {
+            const T* g = gout.data + (b * C + c0 + k) * Q + q0;
+            if (need_coords && direct)
+              padded_coord_grad_xy(padded_image.data(), int32_t(Wp), pidx.data(), ax.data(), ay.data(), g, Wo,
+                                   gcrd.data + 2 * (b * Q + q0));
+            else if (need_coords)
+              padded_coord_grad(padded_image.data() + k * P, int32_t(Wp), pidx.data(), ax.data(), ay.data(), g, Wo,
+                                gx.data() + q0, gy.data() + q0);
+            if (need_image)
+              padded_scatter(padded_grad.data() + k * P, int32_t(Wp), pidx.data(), ax.data(), ay.data(), g, Wo);
           }
         }
-        if (need_coords && !single) {
-          for (int64_t q = 0; q < Wo; ++q) {
-            gc[2 * q] = gx[q];
-            gc[2 * q + 1] = gy[q];
-          }
+        for (int64_t k = 0; need_image && k < nc; ++k) {
+          const T* src = padded_grad.data() + k * P;
+          T* dst = gimg.data + (b * C + c0 + k) * H * W;
+          for (int64_t y = 0; y < H; ++y)
+            std::copy(src + (y + kPadBefore) * Wp + kPadBefore, src + (y + kPadBefore) * Wp + kPadBefore + W,
+                      dst + y * W);
+        }
+      }
+      if (need_coords && !direct) {
+        T* gc = gcrd.data + 2 * b * Q;
+        for (int64_t q = 0; q < Q; ++q) {
+          gc[2 * q] = gx[q];
+          gc[2 * q + 1] = gy[q];
         }
       }
     }

@@ -33,35 +33,39 @@ void patch_dots_adjoint(const double* a, double* ga, const double* level, double
 void accumulate_normal_equations(const double* J, const double* Jw, const double* rw, int n, int stride, double* H,
                                  double* g);
 
-// Bilinear corners of n interleaved (x, y) coordinates on a W x H map, in
-// blocks of n: idx (clamped to the map), w (0 for corners outside), inside
-// (1 or 0), and the fractional offsets fx, fy. Non-finite coordinates sample
-// nothing; the return value counts them. Needs W * H < 2^31. For float,
-// inside and fx/fy may be null (not stored; the forward needs idx and w only).
-int64_t bilinear_taps(const float* coords, int64_t n, int32_t W, int32_t H, int32_t* idx, float* w, float* inside,
-                      float* fx, float* fy);
-int64_t bilinear_taps(const double* coords, int64_t n, int32_t W, int32_t H, int32_t* idx, double* w,
-                      double* inside, double* fx, double* fy);
+// Bilinear sampling works on maps padded by 2 pixels on the top and left and 3 on
+// the bottom and right (row stride Wp = W + 5), zeros in the border. Every
+// coordinate clamped to [-2, W + 1] x [-2, H + 1] then has its four corners
+// inside the padded map: no masks, no clamped indices, no branches.
+constexpr int32_t kPadBefore = 2, kPadAfter = 3;
 
-// out[q] = sum_k w[k n + q] * m[idx[k n + q]] over the four bilinear corners k.
-void blend_row(const float* m, const int32_t* idx, const float* w, int64_t n, float* out);
-void blend_row(const double* m, const int32_t* idx, const double* w, int64_t n, double* out);
+// pidx[q]: padded index of corner (floor x, floor y); ax, ay: fractional
+// offsets. Non-finite coordinates sample nothing; the return value counts them.
+int64_t padded_taps(const float* coords, int64_t n, int32_t W, int32_t H, int32_t* pidx, float* ax, float* ay);
+int64_t padded_taps(const double* coords, int64_t n, int32_t W, int32_t H, int32_t* pidx, double* ax, double* ay);
 
-// Coordinate gradient of blend_row: gx[q] += g[q] d out[q] / dx, gy likewise.
-// inside[k n + q] is 1 where corner k lies in the map, else 0 (its value counts as 0).
-void blend_row_coord_grad(const float* m, const int32_t* idx, const float* inside, const float* fx, const float* fy,
-                          const float* g, int64_t n, float* gx, float* gy);
-void blend_row_coord_grad(const double* m, const int32_t* idx, const double* inside, const double* fx, const double* fy,
-                          const double* g, int64_t n, double* gx, double* gy);
+// out[q]: the bilinear sample of the padded map mp at the taps.
+void padded_blend(const float* mp, int32_t Wp, const int32_t* pidx, const float* ax, const float* ay, int64_t n,
+                  float* out);
+void padded_blend(const double* mp, int32_t Wp, const int32_t* pidx, const double* ax, const double* ay, int64_t n,
+                  double* out);
 
-// The same for one channel, written (not added) interleaved: gxy[2q] = gx, gxy[2q+1] = gy.
-void blend_row_coord_grad_xy(const float* m, const int32_t* idx, const float* inside, const float* fx,
-                             const float* fy, const float* g, int64_t n, float* gxy);
-void blend_row_coord_grad_xy(const double* m, const int32_t* idx, const double* inside, const double* fx,
-                             const double* fy, const double* g, int64_t n, double* gxy);
+// Coordinate gradient of one channel from its padded map mp: gx[q] += g[q] d out[q] / dx, gy likewise.
+void padded_coord_grad(const float* mp, int32_t Wp, const int32_t* pidx, const float* ax, const float* ay,
+                       const float* g, int64_t n, float* gx, float* gy);
+void padded_coord_grad(const double* mp, int32_t Wp, const int32_t* pidx, const double* ax, const double* ay,
+                       const double* g, int64_t n, double* gx, double* gy);
 
-// Adjoint of blend_row for the map: gm[idx[k n + q]] += w[k n + q] * g[q].
-void scatter_row(float* gm, const int32_t* idx, const float* w, const float* g, int64_t n);
-void scatter_row(double* gm, const int32_t* idx, const double* w, const double* g, int64_t n);
+// The same for one channel, written (not added) interleaved: gxy[2q] = d/dx, gxy[2q+1] = d/dy.
+void padded_coord_grad_xy(const float* mp, int32_t Wp, const int32_t* pidx, const float* ax, const float* ay,
+                          const float* g, int64_t n, float* gxy);
+void padded_coord_grad_xy(const double* mp, int32_t Wp, const int32_t* pidx, const double* ax, const double* ay,
+                          const double* g, int64_t n, double* gxy);
+
+// Map gradient into the padded map gp: each corner += its bilinear weight * g[q].
+void padded_scatter(float* gp, int32_t Wp, const int32_t* pidx, const float* ax, const float* ay, const float* g,
+                    int64_t n);
+void padded_scatter(double* gp, int32_t Wp, const int32_t* pidx, const double* ax, const double* ay,
+                    const double* g, int64_t n);
 
 }  // namespace cir

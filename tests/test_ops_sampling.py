@@ -106,3 +106,35 @@ def test_native_counts_non_finite_coords(dtype):
     coords[0, 2, 3, 1] = float("inf")
     with pytest.raises(ValueError, match="2 NaN or infinite"):
         bilinear_sample(image, coords, backend="native")
+
+
+@requires_native
+def test_native_matches_torch_on_integer_and_edge_coordinates():
+    # corners exactly on the map's edge and just past it, where clamping or padding could differ
+    H, W = 5, 6
+    xs = torch.tensor([-3.0, -2.0, -1.5, -1.0, -0.5, 0.0, 2.0, W - 1.5, W - 1.0, W - 0.5, W, W + 1.0, W + 2.0], dtype=f64)
+    ys = torch.tensor([-2.0, -1.0, 0.0, H - 1.0, H - 0.5, H, H + 1.0], dtype=f64)
+    coords = torch.stack(torch.meshgrid(xs, ys, indexing="xy"), -1)[None]
+    image = torch.randn(1, 2, H, W, generator=torch.Generator().manual_seed(5), dtype=f64)
+    res = {}
+    for backend in ("native", "torch"):
+        im, co = image.clone().requires_grad_(True), coords.clone().requires_grad_(True)
+        out = bilinear_sample(im, co, backend=backend)
+        g_im, g_co = torch.autograd.grad((out * torch.arange(out.numel()).view(out.shape)).sum(), (im, co))
+        res[backend] = (out, g_im, g_co)
+    for a, b in zip(res["native"], res["torch"]):
+        assert torch.allclose(a, b, atol=1e-12)
+
+
+@requires_native
+def test_native_large_maps_work_in_channel_groups():
+    # a 600x600 map holds only two channels per scratch pass: three channels take two passes
+    image, coords = random_inputs(1, 3, 600, 600, 9, 10, seed=6)
+    res = {}
+    for backend in ("native", "torch"):
+        im, co = image.clone().requires_grad_(True), coords.clone().requires_grad_(True)
+        out = bilinear_sample(im, co, backend=backend)
+        weights = torch.randn(out.shape, generator=torch.Generator().manual_seed(7), dtype=f64)
+        res[backend] = (out, *torch.autograd.grad((out * weights).sum(), (im, co)))
+    for a, b in zip(res["native"], res["torch"]):
+        assert torch.allclose(a, b, atol=1e-12)
