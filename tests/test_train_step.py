@@ -100,3 +100,21 @@ def test_step_loss_symmetry_invariant():
     a, b = loss(gt, syms), loss(gt @ S, syms)
     assert a == pytest.approx(b, rel=1e-6, abs=1e-9)
     assert loss(gt @ S, None) > a + 0.5
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_rgb_step_trains_the_depth_damping_head(setup, backend):
+    # In RGB mode BD-PnP damps the crop-depth unknowns with the aggregation head's output,
+    # so the loss must reach that head's parameters.
+    import dataclasses
+
+    torch.manual_seed(0)
+    net = CIRNetwork(dataclasses.replace(TINY_SMALL, rgb_only=True)).train()
+    est = NetworkEstimator(net, backend=backend)
+    batch = dataclasses.replace(setup["batch"], depth=None)
+    loss, _ = train_step(est, batch, setup["renderer"], setup["points"], setup["syms"],
+                         TrainConfig(inner_loops=2, backend=backend))
+    loss.backward()
+    head = [p.grad for n, p in net.named_parameters() if n.startswith("agg.")]
+    assert head and all(g is not None and torch.isfinite(g).all() for g in head)
+    assert sum(float(g.abs().sum()) for g in head) > 0

@@ -68,6 +68,22 @@ def _mask_weights(rev: Revision, render_mask: torch.Tensor, crop_ok: torch.Tenso
     return w_r2i.clamp(min=0), w_i2r.clamp(min=0)
 
 
+def solve_pose(G: torch.Tensor, Gr: torch.Tensor, K: torch.Tensor, render_invd: torch.Tensor,
+               render_mask: torch.Tensor, crop_invd: torch.Tensor, crop_mask: torch.Tensor, rev: Revision, *,
+               iters: int, rgb_only: bool, **solver: Any) -> tuple[torch.Tensor, torch.Tensor]:
+    """BD-PnP on one revision (inference and training share it); returns (G, masked render->image weights).
+
+    In RGB mode the crop depth is a solver variable, damped by the estimator's learned
+    ``depth_damping`` when it reports one (the network's aggregation head).
+    """
+    w_r2i, w_i2r = _mask_weights(rev, render_mask, crop_mask & (crop_invd > 0))
+    damping = rev.extras.get("depth_damping") if rgb_only and rev.extras else None
+    G = bdpnp(G, Gr, K, render_invd, rev.tgt_r2i.to(G.dtype), w_r2i.to(G.dtype), crop_invd,
+              rev.tgt_i2r.to(G.dtype), w_i2r.to(G.dtype), iters=iters, depth_as_variable=rgb_only,
+              depth_damping=None if damping is None else damping.to(G.dtype), **solver)
+    return G, w_r2i
+
+
 def _score(w_r2i: torch.Tensor, render_mask: torch.Tensor) -> torch.Tensor:
     # confidence = mean (u) weight on the object in the view at the final crop's pose
     w = w_r2i[:, 0, ..., 0]
@@ -141,11 +157,8 @@ def refine_objects(
             with clock("flow"):
                 rev = estimator.revise(state, G, ind_r2i, ind_i2r)
             with clock("solve"):
-                crop_ok = crop_mask & (crop_invd > 0)
-                w_r2i, w_i2r = _mask_weights(rev, render_mask, crop_ok)
-                G = bdpnp(G, Gr, K4, render_invd, rev.tgt_r2i.to(G.dtype), w_r2i.to(G.dtype),
-                          crop_invd, rev.tgt_i2r.to(G.dtype), w_i2r.to(G.dtype),
-                          iters=config.solver_steps, depth_as_variable=rgb_only, **solver)
+                G, w_r2i = solve_pose(G, Gr, K4, render_invd, render_mask, crop_invd, crop_mask, rev,
+                                      iters=config.solver_steps, rgb_only=rgb_only, **solver)
             if rgb_only and it + 1 < config.inner_loops:
                 with clock("render"):
                     # The authors re-render the crop depth at each new pose; the solver's depth update is discarded.

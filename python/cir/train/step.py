@@ -13,10 +13,9 @@ from typing import Any, Sequence
 import torch
 
 from ..data.crops import crop_inputs
-from ..ops import bdpnp
 from ..refine.estimator import PairBatch
 from ..refine.induced import induced
-from ..refine.loop import _mask_weights
+from ..refine.loop import solve_pose
 from ..refine.views import grid_intrinsics, inverse_depth, render_depth_on_grid, render_poses, render_views, to_grid
 from .losses import ground_truth_flow, pose_metrics, sequence_loss, stack_symmetries
 
@@ -140,11 +139,8 @@ def train_step(estimator: Any, batch: Batch, renderer: Any, points: torch.Tensor
         Gin = G.detach() if config.detach_pose else G
         ind_r2i, ind_i2r = induced(Gin, pairs.Gr, pairs.K, pairs.render_invd, crop_invd)
         rev = estimator.revise(state, Gin, ind_r2i, ind_i2r)
-        crop_ok = crop_mask & (crop_invd > 0)
-        w_r2i, w_i2r = _mask_weights(rev, pairs.render_mask, crop_ok)
-        G = bdpnp(Gin, pairs.Gr, pairs.K, pairs.render_invd, rev.tgt_r2i.to(G.dtype), w_r2i.to(G.dtype),
-                  crop_invd, rev.tgt_i2r.to(G.dtype), w_i2r.to(G.dtype), iters=config.solver_steps,
-                  depth_as_variable=rgb_only, backend=config.backend, **solver)
+        G, _ = solve_pose(Gin, pairs.Gr, pairs.K, pairs.render_invd, pairs.render_mask, crop_invd, crop_mask, rev,
+                          iters=config.solver_steps, rgb_only=rgb_only, backend=config.backend, **solver)
         poses.append(G)
         revisions.append((rev.tgt_r2i, rev.tgt_i2r))
         if rgb_only and it + 1 < config.inner_loops:
