@@ -117,3 +117,43 @@ def test_cli_trains_resumes_and_reports_bad_input(dataset, tmp_path, capsys):
         assert [int(r["step"]) for r in csv.DictReader(fh)] == [0, 1]
     assert main(["train", *common, "--steps", "1", "--obj-ids", "99"]) == 2
     assert "unknown object" in capsys.readouterr().err
+
+
+def test_device_choice_and_its_errors(monkeypatch):
+    from cir.train import distributed as d
+
+    with pytest.raises(ValueError, match="device must be one of"):
+        d.resolve_device("gpu", d.DistInfo())
+    assert d.resolve_device("cpu", d.DistInfo()) == torch.device("cpu")
+    # each torchrun process takes the GPU of its LOCAL_RANK
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    assert d.resolve_device("cuda", d.DistInfo(rank=3, world_size=4, local_rank=1)) == torch.device("cuda", 1)
+    assert d.resolve_device("auto", d.DistInfo()) == torch.device("cuda", 0)
+    with pytest.raises(ValueError, match="LOCAL_RANK=2 but only 2 GPU"):
+        d.resolve_device("cuda", d.DistInfo(rank=2, world_size=3, local_rank=2))
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert d.resolve_device("auto", d.DistInfo()) == torch.device("cpu")
+    with pytest.raises(ValueError, match="sees no CUDA GPU"):
+        d.resolve_device("cuda", d.DistInfo())
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error on a machine without CUDA")
+def test_cuda_run_without_a_gpu_fails_before_training(dataset, tmp_path, capsys):
+    with pytest.raises(ValueError, match="no CUDA GPU"):
+        Trainer(_config(dataset, tmp_path / "cuda", device="cuda"))
+    assert main(["train", dataset, "--out", str(tmp_path / "cli"), "--split", "train", "--device", "cuda",
+                 "--steps", "1", "--no-progress"]) == 2
+    assert "no CUDA GPU" in capsys.readouterr().err
+    assert not os.path.exists(tmp_path / "cli" / "last.pth")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_cuda_training_steps_and_a_cpu_loadable_checkpoint(dataset, tmp_path):
+    trainer = Trainer(_config(dataset, tmp_path / "gpu", device="cuda"))
+    assert next(trainer.network.parameters()).device.type == "cuda"
+    rows = trainer.fit()
+    assert len(rows) == 4 and all(torch.isfinite(torch.tensor(r["loss"])) for r in rows)
+    resumed = Trainer(_config(dataset, tmp_path / "gpu", device="cpu"), resume=trainer.checkpoint_path)
+    assert resumed.step == 4
+    _same_state(resumed.network, trainer.network.cpu())

@@ -237,7 +237,7 @@ class NetworkEstimator:
                 f"NetworkEstimator.revise: induced_r2i and induced_i2r dtypes differ "
                 f"({induced_r2i.dtype} vs {induced_i2r.dtype})"
             )
-        out_dtype = induced_r2i.dtype
+        out_dtype, out_device = induced_r2i.dtype, induced_r2i.device  # the solver's side (a GPU network: the CPU)
         dtype, device = self.network.dtype, self.network.device
         P = B * 2 * N
 
@@ -278,16 +278,16 @@ class NetworkEstimator:
         state.prev_target = target.detach()
         state.step += 1
 
-        confidence = weight[..., :2].mean(dim=-1).detach()
+        confidence = weight[..., :2].mean(dim=-1).detach().to(out_device, out_dtype)
         extras: dict[str, Any] = {
-            "confidence_r2i": confidence[:, :N].to(out_dtype),
-            "confidence_i2r": confidence[:, N:].to(out_dtype),
+            "confidence_r2i": confidence[:, :N],
+            "confidence_i2r": confidence[:, N:],
             "step": state.step,
         }
         if self.config.rgb_only:
             net5 = net.view(B, 2 * N, -1, H, W)
-            extras["depth_damping"] = self.network.aggregate(net5[:, N:]).to(out_dtype)
-        target, weight = target.to(out_dtype), weight.to(out_dtype)
+            extras["depth_damping"] = self.network.aggregate(net5[:, N:]).to(out_device, out_dtype)
+        target, weight = target.to(out_device, out_dtype), weight.to(out_device, out_dtype)
         return Revision(
             tgt_r2i=target[:, :N], w_r2i=weight[:, :N], tgt_i2r=target[:, N:], w_i2r=weight[:, N:], extras=extras
         )

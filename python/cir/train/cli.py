@@ -33,6 +33,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--solver-steps", type=int, default=3)
     parser.add_argument("--backend", default="auto", choices=BACKENDS, help="BD-PnP backend (auto: native on CPU)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--device", default="cpu", choices=("auto", "cpu", "cuda"),
+                        help="where the network trains (cuda: one GPU per torchrun process, NCCL; auto: cuda when "
+                             "available). Rendering and BD-PnP run on the CPU")
     parser.add_argument("--resume", nargs="?", const="", default=None, metavar="CHECKPOINT",
                         help="continue a run (default checkpoint: OUT/last.pth)")
     parser.add_argument("--val-dataset", default=None,
@@ -68,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
             crop_width=args.crop[0] if args.crop else None, crop_height=args.crop[1] if args.crop else None,
             rgb_only=args.rgb, steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup,
             decay_every=args.decay_every, weight_decay=args.weight_decay, clip_norm=args.clip,
-            checkpoint_every=args.checkpoint_every, seed=args.seed, progress=not args.no_progress,
+            checkpoint_every=args.checkpoint_every, seed=args.seed, device=args.device, progress=not args.no_progress,
             tensorboard=not args.no_tensorboard, validation=validation,
             step=TrainConfig(num_views=args.num_views, inner_loops=args.inner_loops,
                              solver_steps=args.solver_steps, backend=args.backend),

@@ -48,6 +48,27 @@ def from_environment() -> DistInfo:
     return info
 
 
+DEVICES = ("auto", "cpu", "cuda")
+
+
+def resolve_device(name: str, info: DistInfo) -> torch.device:
+    """The device this rank trains on: "cpu", "cuda" (GPU LOCAL_RANK), or "auto" (CUDA when available)."""
+    if name not in DEVICES:
+        raise ValueError(f"device must be one of {DEVICES}, got {name!r}")
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cpu":
+        return torch.device("cpu")
+    if not torch.cuda.is_available():
+        raise ValueError("device='cuda' but this torch build sees no CUDA GPU (torch.cuda.is_available() is "
+                         "False); use device='cpu'")
+    index = info.local_rank if info.enabled else 0
+    if index >= torch.cuda.device_count():
+        raise ValueError(f"device='cuda': LOCAL_RANK={index} but only {torch.cuda.device_count()} GPU(s) are "
+                         "visible; start at most that many processes per node")
+    return torch.device("cuda", index)
+
+
 def init(info: DistInfo, device: torch.device) -> None:
     """Join the process group (no-op for one process or when already joined)."""
     if not info.enabled or dist.is_initialized():

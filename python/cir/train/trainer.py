@@ -54,6 +54,7 @@ class TrainerConfig:
     clip_norm: float = 10.0  # the authors' (their loss has the same scale)
     checkpoint_every: int = 500
     seed: int = 0
+    device: str = "cpu"  # "cpu", "cuda" (under torchrun: GPU LOCAL_RANK, NCCL) or "auto"
     progress: bool = True
     tensorboard: bool = True  # also log to OUT/tensorboard when the tensorboard package is installed
     step: TrainConfig = field(default_factory=TrainConfig)
@@ -74,6 +75,8 @@ class TrainerConfig:
                 raise ValueError(f"TrainerConfig: {name} must be > 0, got {getattr(self, name)!r}")
         if not getattr(self, "weight_decay") >= 0:
             raise ValueError(f"TrainerConfig: weight_decay must be >= 0, got {self.weight_decay!r}")
+        if self.device not in distributed.DEVICES:
+            raise ValueError(f"TrainerConfig: device must be one of {distributed.DEVICES}, got {self.device!r}")
         if not 0 < self.decay_factor <= 1:
             raise ValueError(f"TrainerConfig: decay_factor must be in (0, 1], got {self.decay_factor!r}")
         self.step.validate()
@@ -114,6 +117,7 @@ class Trainer:
 
         self.config = config.validate()
         self.dist = dist_info or distributed.from_environment()
+        self.device = distributed.resolve_device(config.device, self.dist)
         dataset = BopDataset(config.dataset, config.split)  # FileNotFoundError names a missing split
         self.sampler = InstanceSampler(dataset, obj_ids=config.obj_ids, rgb_only=config.rgb_only,
                                        augment=config.augment)
@@ -137,7 +141,7 @@ class Trainer:
             raise ValueError(f"resume: the checkpoint's network has rgb_only={net_config.rgb_only}, "
                              f"the run asks rgb_only={config.rgb_only}")
         torch.manual_seed(config.seed)  # the initial weights follow the run's seed
-        self.network = CIRNetwork(net_config)
+        self.network = CIRNetwork(net_config).to(self.device)  # the network only: rendering and BD-PnP stay on the CPU
         step_module = TrainStep(self.network, config.step.backend, config.step)
         self.estimator = step_module.estimator
         self.optimizer = torch.optim.AdamW(self.network.parameters(), lr=config.lr, weight_decay=config.weight_decay)
@@ -149,9 +153,10 @@ class Trainer:
         self.renderer = Renderer(dict(self.objects), net_config.crop_width, net_config.crop_height)
         self.model: torch.nn.Module = step_module
         if self.dist.enabled:
-            distributed.init(self.dist, torch.device("cpu"))
+            distributed.init(self.dist, self.device)
             # the broadcast from rank 0 at wrap time makes every rank start from the same weights
-            self.model = torch.nn.parallel.DistributedDataParallel(self.model)
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.model = torch.nn.parallel.DistributedDataParallel(self.model, device_ids=ids)
         if self.dist.is_main:
             os.makedirs(config.out, exist_ok=True)
         distributed.barrier(self.dist)
