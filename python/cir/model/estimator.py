@@ -27,6 +27,12 @@ CORR_MODES = ("auto", "all_pairs", "on_the_fly")
 AUTO_VOLUME_BYTES = 2 << 30  # "auto" builds the all-pairs volume up to this size, else looks up on the fly
 MISSING_INVD = 1e3  # inverse depth read where a target has no depth: the released models saw 1 / 1e-3 there
 DZ_LIMIT = 1.0  # depth residuals are clamped to +-1 before the GRU
+# The aggregation head's damping is in the authors' weight units: their solver
+# scales the confidence weights by 1e-3 and bdpnp does not, so it enters the
+# crop-depth normal equation 1e3 times larger. Unscaled (about 0.007 at
+# initialisation, against depth-depth entries of tens to hundreds) it could
+# hardly act.
+DEPTH_DAMPING_SCALE = 1e3
 
 
 @dataclass
@@ -286,7 +292,8 @@ class NetworkEstimator:
         }
         if self.config.rgb_only:
             net5 = net.view(B, 2 * N, -1, H, W)
-            extras["depth_damping"] = self.network.aggregate(net5[:, N:]).to(out_device, out_dtype)
+            damping = DEPTH_DAMPING_SCALE * self.network.aggregate(net5[:, N:])
+            extras["depth_damping"] = damping.to(out_device, out_dtype)
         target, weight = target.to(out_device, out_dtype), weight.to(out_device, out_dtype)
         return Revision(
             tgt_r2i=target[:, :N], w_r2i=weight[:, :N], tgt_i2r=target[:, N:], w_i2r=weight[:, N:], extras=extras
