@@ -312,7 +312,7 @@ template <typename T>
 inline double schur_denominator(const Problem<T>& p, const BdpnpOptions& o, const SchurSums& sc, int64_t b,
                                 int64_t pix) {
   const double eta = p.depth_damping.size() > 0 ? double(p.depth_damping.data[b * p.HW() + pix]) : 0.0;
-  return sc.Hdd * (1 + o.lm) + o.ep + eta;
+  return sc.Hdd * (1 + o.lm) + o.depth_ep + eta;
 }
 
 template <typename T>

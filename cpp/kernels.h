@@ -30,6 +30,7 @@ struct BdpnpOptions {
   int iters = 10;
   double lm = 1e-4;
   double ep = 1e-4;
+  double depth_ep = 1e-4;  // constant damping of the crop-depth unknowns (depth_as_variable)
   double min_depth = 0.05;
   bool depth_as_variable = false;
   bool use_r2i = true;

@@ -21,12 +21,13 @@ auto by_dtype(const py::array& key, const char* name, F32&& f32, F64&& f64) {
                               std::string(py::str(key.dtype())));
 }
 
-BdpnpOptions options(int iters, double lm, double ep, double min_depth, bool dav, bool use_r2i, bool use_i2r,
-                     int threads) {
+BdpnpOptions options(int iters, double lm, double ep, double depth_ep, double min_depth, bool dav, bool use_r2i,
+                     bool use_i2r, int threads) {
   BdpnpOptions o;
   o.iters = iters;
   o.lm = lm;
   o.ep = ep;
+  o.depth_ep = depth_ep;
   o.min_depth = min_depth;
   o.depth_as_variable = dav;
   o.use_r2i = use_r2i;
@@ -77,17 +78,17 @@ PYBIND11_MODULE(_native, m) {
              [&] { corr_otf_backward<double>(f1, f2, coords, gout, gf1, gf2, radius, scale, threads); });
   });
   m.def("bdpnp_forward", [](py::list inputs, py::array G, py::array states, py::array systems, py::array steps,
-                            py::array ok, int iters, double lm, double ep, double min_depth, bool dav, bool use_r2i,
-                            bool use_i2r, int threads) {
-    const BdpnpOptions o = options(iters, lm, ep, min_depth, dav, use_r2i, use_i2r, threads);
+                            py::array ok, int iters, double lm, double ep, double depth_ep, double min_depth, bool dav,
+                            bool use_r2i, bool use_i2r, int threads) {
+    const BdpnpOptions o = options(iters, lm, ep, depth_ep, min_depth, dav, use_r2i, use_i2r, threads);
     by_dtype(G, "G", [&] { bdpnp_forward<float>(inputs, G, states, systems, steps, ok, o); },
              [&] { bdpnp_forward<double>(inputs, G, states, systems, steps, ok, o); });
   });
   m.def("bdpnp_backward", [](py::list inputs, py::array states, py::array systems, py::array steps, py::array ok,
                              py::array gG, py::array gG0, py::array gtr, py::array gwr, py::array gti, py::array gwi,
-                             py::array gdamp, int iters, double lm, double ep, double min_depth, bool dav, bool use_r2i, bool use_i2r,
-                             int threads) {
-    const BdpnpOptions o = options(iters, lm, ep, min_depth, dav, use_r2i, use_i2r, threads);
+                             py::array gdamp, int iters, double lm, double ep, double depth_ep, double min_depth, bool dav,
+                             bool use_r2i, bool use_i2r, int threads) {
+    const BdpnpOptions o = options(iters, lm, ep, depth_ep, min_depth, dav, use_r2i, use_i2r, threads);
     by_dtype(gG, "grad_G",
              [&] { bdpnp_backward<float>(inputs, states, systems, steps, ok, gG, gG0, gtr, gwr, gti, gwi, gdamp, o); },
              [&] { bdpnp_backward<double>(inputs, states, systems, steps, ok, gG, gG0, gtr, gwr, gti, gwi, gdamp, o); });

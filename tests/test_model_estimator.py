@@ -243,8 +243,8 @@ def test_pair_order_matches_the_released_models():
         assert torch.equal(x[2 + k, :3], crop) and torch.equal(x[2 + k, 3:], renders[k])
 
 
-def test_solver_settings_match_the_authors_rgbd_damping():
+def test_solver_settings_match_the_authors_damping():
     # their weights x1e-3 and ep=10, lm=1e-5 equal cir's unscaled form with lm=1e-5, ep=1e4
     est = NetworkEstimator(CIRNetwork(NetworkConfig.small()))
     assert est.solver_settings(rgb_only=False) == {"lm": 1e-5, "ep": 1e4}
-    assert est.solver_settings(rgb_only=True) == {}
+    assert est.solver_settings(rgb_only=True) == {"lm": 1e-4, "ep": 100.0, "depth_ep": 1e-4}

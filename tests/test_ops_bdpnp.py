@@ -164,7 +164,7 @@ def test_native_is_deterministic_across_thread_counts():
     assert torch.equal(G1, G2)
 
 
-def _damped_case(backend, seed=9):
+def _damped_case(backend, seed=9, **solver):
     p = bdpnp_problem(B=2, N=3, H=7, W=6, noise=0.7, holes=0.2, seed=seed)
     a = [t.clone() for t in p.args()]
     g = torch.Generator().manual_seed(seed)
@@ -172,16 +172,17 @@ def _damped_case(backend, seed=9):
     damping = (torch.rand(2, 7, 6, generator=g, dtype=f64) * 1e4).requires_grad_(True)
     for i in (0, 7, 8):
         a[i].requires_grad_(True)
-    G = bdpnp(*a, iters=3, depth_as_variable=True, depth_damping=damping, backend=backend)
+    G = bdpnp(*a, iters=3, depth_as_variable=True, depth_damping=damping, backend=backend, **solver)
     w = torch.randn(G.shape, generator=torch.Generator().manual_seed(1), dtype=f64)
     (G * w).sum().backward()
     return G.detach(), [a[0].grad, a[7].grad, a[8].grad, damping.grad]
 
 
 @requires_native
-def test_depth_damping_native_matches_torch():
-    Gn, gn = _damped_case("native")
-    Gt, gt = _damped_case("torch")
+@pytest.mark.parametrize("solver", [{}, {"lm": 1e-4, "ep": 100.0, "depth_ep": 1e-4}])
+def test_depth_damping_native_matches_torch(solver):
+    Gn, gn = _damped_case("native", **solver)
+    Gt, gt = _damped_case("torch", **solver)
     assert torch.allclose(Gn, Gt, atol=1e-12)
     for a, b in zip(gn, gt):
         assert b.abs().max() > 0
@@ -221,3 +222,16 @@ def test_depth_damping_bad_input():
         bdpnp(*p.args(), depth_as_variable=True, depth_damping=torch.zeros(1, 4, 4, dtype=f64))
     with pytest.raises(ValueError, match="depth_damping must be >= 0"):
         bdpnp(*p.args(), depth_as_variable=True, depth_damping=-torch.ones(1, 4, 5, dtype=f64))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_depth_ep_damps_the_depth_unknowns_apart_from_the_pose(backend):
+    p = bdpnp_problem(B=1, N=3, H=8, W=8, noise=0.5, seed=12)
+    same = bdpnp(*p.args(), iters=2, ep=1e-2, depth_as_variable=True, backend=backend)
+    explicit = bdpnp(*p.args(), iters=2, ep=1e-2, depth_ep=1e-2, depth_as_variable=True, backend=backend)
+    apart = bdpnp(*p.args(), iters=2, ep=1e-2, depth_ep=1e6, depth_as_variable=True, backend=backend)
+    assert torch.equal(same, explicit)
+    assert not torch.allclose(same, apart, atol=1e-9)
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match="depth_ep must be >= 0"):
+            bdpnp(*p.args(), depth_ep=bad, depth_as_variable=True, backend=backend)

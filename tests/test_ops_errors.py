@@ -166,7 +166,7 @@ def test_raw_native_module_validates_buffers():
         _native.corr_lookup_forward([np.zeros((3, 2, 2), np.float32)], coords, np.zeros((1, 9, 2, 2), np.float32), 1, 1)
     with pytest.raises(ValueError, match="10 input arrays"):
         _native.bdpnp_forward([], np.zeros((1, 4, 4)), np.zeros((1, 2, 4, 4)), np.zeros((1, 1, 6, 6)),
-                              np.zeros((1, 1, 6)), np.zeros((1, 1)), 1, 1e-4, 1e-4, 0.05, False, True, True, 1)
+                              np.zeros((1, 1, 6)), np.zeros((1, 1)), 1, 1e-4, 1e-4, 1e-4, 0.05, False, True, True, 1)
 
 
 def test_missing_extension_falls_back_with_one_warning():

@@ -103,14 +103,17 @@ class NetworkEstimator:
         return cls(network, backend=backend, corr_mode=corr_mode)
 
     def solver_settings(self, rgb_only: bool) -> dict:
-        """BD-PnP damping matching the authors' solver, which the released weights were trained with.
+        """BD-PnP damping matching the authors' solvers, which the released weights were trained with.
 
-        Their RGB-D solver scales the weights by 1e-3 and damps with ep=10, lm=1e-5: in cir's
-        unscaled form ``(H + lm diag(H) + ep I)`` that is lm=1e-5, ep=1e4. (Their RGB solver's
-        depth block is damped separately from the pose block, which bdpnp does not model, so RGB
-        keeps bdpnp's defaults.)
+        Both scale the confidence weights by 1e-3; cir's bdpnp does not, so their constants
+        grow by 1e3 here. RGB-D: ep=10, lm=1e-5 on ``H + ep I + lm diag(H)``, i.e. lm=1e-5,
+        ep=1e4. RGB: the pose block ep=0.1, lm=1e-4 (ep=100 here); the crop-depth unknowns
+        1e-7 plus the learned damping (depth_ep=1e-4 here; the head's output is scaled to
+        match, see DEPTH_DAMPING_SCALE).
         """
-        return {} if rgb_only else {"lm": 1e-5, "ep": 1e4}
+        if rgb_only:
+            return {"lm": 1e-4, "ep": 100.0, "depth_ep": 1e-4}
+        return {"lm": 1e-5, "ep": 1e4}
 
     @property
     def config(self) -> NetworkConfig:

@@ -39,6 +39,7 @@ class _Options:
     iters: int
     lm: float
     ep: float
+    depth_ep: float
     min_depth: float
     depth_as_variable: bool
     use_r2i: bool
@@ -109,7 +110,7 @@ def _bdpnp_torch(G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r, dept
                 e = torch.einsum("bnhwci,bnhwc->bhwi", J, wv * Jd)
                 gd = (wv * Jd * r).sum(dim=(1, 4))
                 Hdd = (wv * Jd * Jd).sum(dim=(1, 4))
-                D = Hdd * (1 + o.lm) + o.ep
+                D = Hdd * (1 + o.lm) + o.depth_ep
                 if depth_damping is not None:
                     D = D + depth_damping
                 inv_D = torch.where(D > 0, 1 / torch.where(D > 0, D, torch.ones_like(D)), torch.zeros_like(D))
@@ -141,7 +142,7 @@ class _BdpnpNative(torch.autograd.Function):
         ok = G0.new_empty(B, o.iters)
         native_module().bdpnp_forward(
             [t.numpy() for t in inputs], G.numpy(), states.numpy(), systems.numpy(), steps.numpy(), ok.numpy(),
-            o.iters, o.lm, o.ep, o.min_depth, o.depth_as_variable, o.use_r2i, o.use_i2r, num_threads(),
+            o.iters, o.lm, o.ep, o.depth_ep, o.min_depth, o.depth_as_variable, o.use_r2i, o.use_i2r, num_threads(),
         )
         ctx.save_for_backward(*inputs, states, systems, steps, ok)
         ctx.options = o
@@ -160,7 +161,7 @@ class _BdpnpNative(torch.autograd.Function):
         native_module().bdpnp_backward(
             [t.numpy() for t in inputs], states.numpy(), systems.numpy(), steps.numpy(), ok.numpy(),
             as_numpy(grad_G), g_G0.numpy(), g_tr.numpy(), g_wr.numpy(), g_ti.numpy(), g_wi.numpy(), g_damp.numpy(),
-            o.iters, o.lm, o.ep, o.min_depth, o.depth_as_variable, o.use_r2i, o.use_i2r, num_threads(),
+            o.iters, o.lm, o.ep, o.depth_ep, o.min_depth, o.depth_as_variable, o.use_r2i, o.use_i2r, num_threads(),
         )
         return g_G0, g_tr, g_wr, g_ti, g_wi, (g_damp if damping.numel() else None), None, None, None, None, None
 
@@ -182,6 +183,7 @@ def bdpnp(
     lm: float = DEFAULT_LM,
     ep: float = DEFAULT_EP,
     depth_as_variable: bool = False,
+    depth_ep: Optional[float] = None,
     min_depth: float = DEFAULT_MIN_DEPTH,
     depth_damping: Optional[torch.Tensor] = None,
     backend: str = "auto",
@@ -199,6 +201,8 @@ def bdpnp(
         iters: Gauss-Newton steps (training 3, inference 10).
         lm, ep: Levenberg-Marquardt (relative) and constant damping.
         depth_as_variable: RGB mode; crop inverse depths become Schur-eliminated unknowns.
+        depth_ep: constant damping of those unknowns (default: ``ep``); each one's damped
+            depth-depth entry is ``Hdd (1 + lm) + depth_ep + depth_damping``.
         min_depth: points closer than this (metres) to either camera are ignored.
         depth_damping: optional (B, H, W) >= 0 with depth_as_variable: added to each crop
             pixel's damped depth-depth entry (the learned damping of the authors' RGB models);
@@ -246,8 +250,10 @@ def bdpnp(
         raise ValueError(f"{op}: K must have positive focal lengths fx = K[:, 0, 0] and fy = K[:, 1, 1]")
     if not isinstance(iters, int) or iters < 0:
         raise ValueError(f"{op}: iters must be an int >= 0, got {iters!r}")
-    if lm < 0 or ep < 0:
-        raise ValueError(f"{op}: lm and ep must be >= 0, got lm={lm}, ep={ep}")
+    if depth_ep is None:
+        depth_ep = ep
+    if not (lm >= 0 and ep >= 0 and depth_ep >= 0):  # also catches NaN
+        raise ValueError(f"{op}: lm, ep and depth_ep must be >= 0, got lm={lm}, ep={ep}, depth_ep={depth_ep}")
     if depth_as_variable and not use_i2r:
         raise ValueError(f"{op}: depth_as_variable needs the image->render direction")
     if depth_damping is not None:
@@ -258,7 +264,8 @@ def bdpnp(
         check_finite(op, "depth_damping", depth_damping)
         if bool((depth_damping < 0).any()):
             raise ValueError(f"{op}: depth_damping must be >= 0")
-    o = _Options(iters, float(lm), float(ep), float(min_depth), bool(depth_as_variable), use_r2i, use_i2r)
+    o = _Options(iters, float(lm), float(ep), float(depth_ep), float(min_depth), bool(depth_as_variable),
+                 use_r2i, use_i2r)
 
     if not use_native:
         return _bdpnp_torch(G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r, depth_damping, o)
