@@ -44,6 +44,27 @@ void pad_map(const T* m, int64_t H, int64_t W, T* mp) {
   std::fill(tail, mp + (H + kPadBefore + kPadAfter) * Wp, T(0));
 }
 
+// Forward over output rows [r0, r1) of batch element b for channels [c0, c0 + nc), whose
+// padded maps are at `padded`; returns the count of non-finite coordinates met.
+template <typename T>
+int64_t sample_rows(const View<T>& coords, View<T>& out, const T* padded, int64_t b, int64_t c0, int64_t nc,
+                    int64_t r0, int64_t r1, int64_t C, int64_t H, int64_t W, std::vector<int32_t>& pidx,
+                    std::vector<T>& ax, std::vector<T>& ay) {
+  const int64_t Ho = coords.dim(1), Wo = coords.dim(2), Q = Ho * Wo;
+  const int64_t Wp = W + kPadBefore + kPadAfter, P = (H + kPadBefore + kPadAfter) * Wp;
+  int64_t bad = 0;
+  for (int64_t r = r0; r < r1; ++r) {
+    const int64_t q0 = r * Wo;
+    bad += padded_taps(coords.data + 2 * (b * Q + q0), Wo, int32_t(W), int32_t(H), pidx.data(), ax.data(), ay.data());
+    for (int64_t k = 0; k < nc; ++k)
+      padded_blend(padded + k * P, int32_t(Wp), pidx.data(), ax.data(), ay.data(), Wo,
+                   out.data + (b * C + c0 + k) * Q + q0);
+  }
+  return bad;
+}
+
+// Parallel over the batch, each thread with its own scratch maps; with fewer
+// batch elements than threads, over the rows of each element instead.
 template <typename T>
 int64_t bilinear_forward(py::array image_a, py::array coords_a, py::array out_a, int threads) {
   auto image = view<T>(image_a, "image", 4);
@@ -54,31 +75,39 @@ int64_t bilinear_forward(py::array image_a, py::array coords_a, py::array out_a,
   expect_shape(coords, "coords", {B, Ho, Wo, 2});
   expect_shape(out, "out", {B, C, Ho, Wo});
   check_map_size(H + kPadBefore + kPadAfter, W + kPadBefore + kPadAfter);
-  const int64_t Q = Ho * Wo, Wp = W + kPadBefore + kPadAfter, P = (H + kPadBefore + kPadAfter) * Wp;
+  const int64_t P = (H + kPadBefore + kPadAfter) * (W + kPadBefore + kPadAfter);
   const int64_t group = std::clamp<int64_t>((int64_t(1) << 20) / P, 1, C);  // channels per pass
   std::vector<int64_t> nonfinite(std::max(1, threads), 0);
   py::gil_scoped_release release;
-  parallel_for(B, 1, threads, [&](int64_t begin, int64_t end, int thread) {
-    std::vector<int32_t> pidx(Wo);
-    std::vector<T> ax(Wo), ay(Wo), padded(group * P);
-    int64_t bad = 0;  // summed locally: a shared counter per row would bounce between cores
-    for (int64_t b = begin; b < end; ++b) {
+  if (B >= threads) {
+    parallel_for(B, 1, threads, [&](int64_t begin, int64_t end, int thread) {
+      std::vector<int32_t> pidx(Wo);
+      std::vector<T> ax(Wo), ay(Wo), padded(group * P);
+      int64_t bad = 0;  // summed locally: a shared counter per row would bounce between cores
+      for (int64_t b = begin; b < end; ++b)
+        for (int64_t c0 = 0; c0 < C; c0 += group) {
+          const int64_t nc = std::min(group, C - c0);
+          for (int64_t k = 0; k < nc; ++k) pad_map(image.data + (b * C + c0 + k) * H * W, H, W, padded.data() + k * P);
+          const int64_t n = sample_rows(coords, out, padded.data(), b, c0, nc, 0, Ho, C, H, W, pidx, ax, ay);
+          if (c0 == 0) bad += n;
+        }
+      nonfinite[thread] += bad;
+    });
+  } else {
+    std::vector<T> padded(group * P);
+    for (int64_t b = 0; b < B; ++b)
       for (int64_t c0 = 0; c0 < C; c0 += group) {
         const int64_t nc = std::min(group, C - c0);
         for (int64_t k = 0; k < nc; ++k) pad_map(image.data + (b * C + c0 + k) * H * W, H, W, padded.data() + k * P);
-        for (int64_t r = 0; r < Ho; ++r) {
-          const int64_t q0 = r * Wo;
-          const int64_t n =
-              padded_taps(coords.data + 2 * (b * Q + q0), Wo, int32_t(W), int32_t(H), pidx.data(), ax.data(), ay.data());
-          if (c0 == 0) bad += n;
-          for (int64_t k = 0; k < nc; ++k)
-            padded_blend(padded.data() + k * P, int32_t(Wp), pidx.data(), ax.data(), ay.data(), Wo,
-                         out.data + (b * C + c0 + k) * Q + q0);
-        }
+        const int64_t grain = std::max<int64_t>(1, (Ho + 2 * threads - 1) / (2 * threads));
+        parallel_for(Ho, grain, threads, [&](int64_t r0, int64_t r1, int thread) {
+          std::vector<int32_t> pidx(Wo);
+          std::vector<T> ax(Wo), ay(Wo);
+          const int64_t n = sample_rows(coords, out, padded.data(), b, c0, nc, r0, r1, C, H, W, pidx, ax, ay);
+          if (c0 == 0) nonfinite[thread] += n;
+        });
       }
-    }
-    nonfinite[thread] += bad;
-  });
+  }
   int64_t total = 0;
   for (auto n : nonfinite) total += n;
   return total;

@@ -138,3 +138,20 @@ def test_native_large_maps_work_in_channel_groups():
         res[backend] = (out, *torch.autograd.grad((out * weights).sum(), (im, co)))
     for a, b in zip(res["native"], res["torch"]):
         assert torch.allclose(a, b, atol=1e-12)
+
+
+@requires_native
+@pytest.mark.parametrize("B", [1, 3, 6])
+def test_native_forward_same_for_any_thread_count(B):
+    # B < threads splits each element's rows across threads, B >= threads splits the batch
+    image, coords = random_inputs(B, 2, 9, 11, 13, 7, dtype=torch.float32, seed=8)
+    old = torch.get_num_threads()
+    try:
+        outs = []
+        for n in (1, 4):
+            torch.set_num_threads(n)
+            outs.append(bilinear_sample(image, coords, backend="native"))
+    finally:
+        torch.set_num_threads(old)
+    assert torch.equal(outs[0], outs[1])
+    assert torch.allclose(outs[0], bilinear_sample(image, coords, backend="torch"), atol=1e-5)
