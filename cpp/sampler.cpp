@@ -113,76 +113,140 @@ int64_t bilinear_forward(py::array image_a, py::array coords_a, py::array out_a,
   return total;
 }
 
-// grad_image and grad_coords are overwritten. Parallel over the batch: one
-// batch element's scatter into its own map never races with another's. Each
-// thread scatters into padded scratch maps (see simd.h), whose interior is
-// then copied out; channels go in groups so the scratch stays a few MB.
+// The backward's inputs and outputs, shared by its two parallel strategies.
+template <typename T>
+struct BackwardArgs {
+  View<T> coords, gout, gimg, gcrd;
+  int64_t C, H, W, Ho, Wo;
+  bool need_image, need_coords;
+  bool direct() const { return C == 1; }  // one channel: the coordinate gradient is written interleaved directly
+};
+
+// Output rows [r0, r1) of batch element b, channels [c0, c0 + nc): the coordinate gradient
+// (into gcrd, or added to gx / gy, Q long, with several channels) and the map gradient
+// scattered into the padded maps at `padded_grad`.
+template <typename T>
+void backward_rows(const BackwardArgs<T>& a, const T* padded_image, T* padded_grad, int64_t b, int64_t c0,
+                   int64_t nc, int64_t r0, int64_t r1, T* gx, T* gy, std::vector<int32_t>& pidx, std::vector<T>& ax,
+                   std::vector<T>& ay) {
+  const int64_t Wo = a.Wo, Q = a.Ho * a.Wo, Wp = a.W + kPadBefore + kPadAfter;
+  const int64_t P = (a.H + kPadBefore + kPadAfter) * Wp;
+  for (int64_t r = r0; r < r1; ++r) {
+    const int64_t q0 = r * Wo;
+    padded_taps(a.coords.data + 2 * (b * Q + q0), Wo, int32_t(a.W), int32_t(a.H), pidx.data(), ax.data(), ay.data());
+    for (int64_t k = 0; k < nc; ++k) {
+      const T* g = a.gout.data + (b * a.C + c0 + k) * Q + q0;
+      if (a.need_coords && a.direct())
+        padded_coord_grad_xy(padded_image, int32_t(Wp), pidx.data(), ax.data(), ay.data(), g, Wo,
+                             a.gcrd.data + 2 * (b * Q + q0));
+      else if (a.need_coords)
+        padded_coord_grad(padded_image + k * P, int32_t(Wp), pidx.data(), ax.data(), ay.data(), g, Wo, gx + q0,
+                          gy + q0);
+      if (a.need_image) padded_scatter(padded_grad + k * P, int32_t(Wp), pidx.data(), ax.data(), ay.data(), g, Wo);
+    }
+  }
+}
+
+// Rows [y0, y1) of the interior of the padded maps `parts` (summed) -> grad_image[b, c].
+template <typename T>
+void unpad_sum(const std::vector<const T*>& parts, int64_t H, int64_t W, int64_t y0, int64_t y1, T* dst) {
+  const int64_t Wp = W + kPadBefore + kPadAfter;
+  for (int64_t y = y0; y < y1; ++y) {
+    const int64_t off = (y + kPadBefore) * Wp + kPadBefore;
+    std::copy(parts[0] + off, parts[0] + off + W, dst + y * W);
+    for (size_t t = 1; t < parts.size(); ++t)
+      for (int64_t x = 0; x < W; ++x) dst[y * W + x] += parts[t][off + x];
+  }
+}
+
+template <typename T>
+void interleave(const T* gx, const T* gy, int64_t n, T* gxy) {
+  for (int64_t q = 0; q < n; ++q) {
+    gxy[2 * q] = gx[q];
+    gxy[2 * q + 1] = gy[q];
+  }
+}
+
+// grad_image and grad_coords are overwritten. The map gradient is scattered
+// into zero-bordered scratch maps (see simd.h) whose interior is then copied
+// out; channels go in groups so the scratch stays a few MB. Parallel over the
+// batch (one element's scatter never races with another's); with fewer batch
+// elements than threads, over each element's rows, every thread scattering
+// into its own scratch, summed at the end.
 template <typename T>
 void bilinear_backward(py::array image_a, py::array coords_a, py::array grad_out_a, py::array grad_image_a,
                        py::array grad_coords_a, bool need_image, bool need_coords, int threads) {
   auto image = view<T>(image_a, "image", 4);
-  auto coords = view<T>(coords_a, "coords", 4);
-  auto gout = view<T>(grad_out_a, "grad_out", 4);
-  auto gimg = view<T>(grad_image_a, "grad_image", 4, true);
-  auto gcrd = view<T>(grad_coords_a, "grad_coords", 4, true);
-  const int64_t B = image.dim(0), C = image.dim(1), H = image.dim(2), W = image.dim(3);
-  const int64_t Ho = coords.dim(1), Wo = coords.dim(2);
-  expect_shape(coords, "coords", {B, Ho, Wo, 2});
-  expect_shape(gout, "grad_out", {B, C, Ho, Wo});
-  if (need_image) expect_shape(gimg, "grad_image", {B, C, H, W});
-  if (need_coords) expect_shape(gcrd, "grad_coords", {B, Ho, Wo, 2});
+  BackwardArgs<T> a{view<T>(coords_a, "coords", 4), view<T>(grad_out_a, "grad_out", 4),
+                    view<T>(grad_image_a, "grad_image", 4, true), view<T>(grad_coords_a, "grad_coords", 4, true),
+                    image.dim(1), image.dim(2), image.dim(3), 0, 0, need_image, need_coords};
+  const int64_t B = image.dim(0), C = a.C, H = a.H, W = a.W;
+  a.Ho = a.coords.dim(1);
+  a.Wo = a.coords.dim(2);
+  const int64_t Ho = a.Ho, Wo = a.Wo;
+  expect_shape(a.coords, "coords", {B, Ho, Wo, 2});
+  expect_shape(a.gout, "grad_out", {B, C, Ho, Wo});
+  if (need_image) expect_shape(a.gimg, "grad_image", {B, C, H, W});
+  if (need_coords) expect_shape(a.gcrd, "grad_coords", {B, Ho, Wo, 2});
   check_map_size(H + kPadBefore + kPadAfter, W + kPadBefore + kPadAfter);
   if (!need_image && !need_coords) return;
-  const int64_t Q = Ho * Wo, Wp = W + kPadBefore + kPadAfter, P = (H + kPadBefore + kPadAfter) * Wp;
+  const int64_t Q = Ho * Wo, P = (H + kPadBefore + kPadAfter) * (W + kPadBefore + kPadAfter);
   const int64_t group = std::clamp<int64_t>((int64_t(1) << 20) / P, 1, C);  // channels per pass
+  const bool sums = need_coords && !a.direct();                               // gx / gy over channels
+  auto pad_group = [&](int64_t b, int64_t c0, int64_t nc, T* padded_image) {
+    for (int64_t k = 0; need_coords && k < nc; ++k)
+      pad_map(image.data + (b * C + c0 + k) * H * W, H, W, padded_image + k * P);
+  };
   py::gil_scoped_release release;
-  parallel_for(B, 1, threads, [&](int64_t begin, int64_t end, int) {
-    std::vector<int32_t> pidx(Wo);
-    // with one channel the coordinate gradient is written interleaved directly
-    const bool direct = C == 1;
-    std::vector<T> ax(Wo), ay(Wo), gx(need_coords && !direct ? Q : 0), gy(need_coords && !direct ? Q : 0);
-    std::vector<T> padded_image(need_coords ? group * P : 0), padded_grad(need_image ? group * P : 0);
-    for (int64_t b = begin; b < end; ++b) {
-      std::fill(gx.begin(), gx.end(), T(0));
-      std::fill(gy.begin(), gy.end(), T(0));
-      for (int64_t c0 = 0; c0 < C; c0 += group) {
-        const int64_t nc = std::min(group, C - c0);
-        for (int64_t k = 0; k < nc; ++k) {
-          if (need_coords) pad_map(image.data + ((b * C + c0 + k) * H) * W, H, W, padded_image.data() + k * P);
-          if (need_image) std::fill(padded_grad.data() + k * P, padded_grad.data() + (k + 1) * P, T(0));
+  if (B >= threads) {
+    parallel_for(B, 1, threads, [&](int64_t begin, int64_t end, int) {
+      std::vector<int32_t> pidx(Wo);
+      std::vector<T> ax(Wo), ay(Wo), gx(sums ? Q : 0), gy(sums ? Q : 0);
+      std::vector<T> padded_image(need_coords ? group * P : 0), padded_grad(need_image ? group * P : 0);
+      for (int64_t b = begin; b < end; ++b) {
+        std::fill(gx.begin(), gx.end(), T(0));
+        std::fill(gy.begin(), gy.end(), T(0));
+        for (int64_t c0 = 0; c0 < C; c0 += group) {
+          const int64_t nc = std::min(group, C - c0);
+          pad_group(b, c0, nc, padded_image.data());
+          std::fill(padded_grad.begin(), padded_grad.end(), T(0));
+          backward_rows(a, padded_image.data(), padded_grad.data(), b, c0, nc, 0, Ho, gx.data(), gy.data(), pidx,
+                        ax, ay);
+          for (int64_t k = 0; need_image && k < nc; ++k)
+            unpad_sum<T>({padded_grad.data() + k * P}, H, W, 0, H, a.gimg.data + (b * C + c0 + k) * H * W);
         }
-        for (int64_t r = 0; r < Ho; ++r) {
-          const int64_t q0 = r * Wo;
-          padded_taps(coords.data + 2 * (b * Q + q0), Wo, int32_t(W), int32_t(H), pidx.data(), ax.data(), ay.data());
-          for (int64_t k = 0; k < nc; ++k) {
-            const T* g = gout.data + (b * C + c0 + k) * Q + q0;
-            if (need_coords && direct)
-              padded_coord_grad_xy(padded_image.data(), int32_t(Wp), pidx.data(), ax.data(), ay.data(), g, Wo,
-                                   gcrd.data + 2 * (b * Q + q0));
-            else if (need_coords)
-              padded_coord_grad(padded_image.data() + k * P, int32_t(Wp), pidx.data(), ax.data(), ay.data(), g, Wo,
-                                gx.data() + q0, gy.data() + q0);
-            if (need_image)
-              padded_scatter(padded_grad.data() + k * P, int32_t(Wp), pidx.data(), ax.data(), ay.data(), g, Wo);
-          }
-        }
-        for (int64_t k = 0; need_image && k < nc; ++k) {
-          const T* src = padded_grad.data() + k * P;
-          T* dst = gimg.data + (b * C + c0 + k) * H * W;
-          for (int64_t y = 0; y < H; ++y)
-            std::copy(src + (y + kPadBefore) * Wp + kPadBefore, src + (y + kPadBefore) * Wp + kPadBefore + W,
-                      dst + y * W);
-        }
+        if (sums) interleave(gx.data(), gy.data(), Q, a.gcrd.data + 2 * b * Q);
       }
-      if (need_coords && !direct) {
-        T* gc = gcrd.data + 2 * b * Q;
-        for (int64_t q = 0; q < Q; ++q) {
-          gc[2 * q] = gx[q];
-          gc[2 * q + 1] = gy[q];
-        }
+    });
+    return;
+  }
+  std::vector<T> gx(sums ? Q : 0), gy(sums ? Q : 0), padded_image(need_coords ? group * P : 0);
+  std::vector<std::vector<T>> padded_grads(threads, std::vector<T>(need_image ? group * P : 0));
+  const int64_t grain = std::max<int64_t>(1, (Ho + 2 * threads - 1) / (2 * threads));
+  for (int64_t b = 0; b < B; ++b) {
+    std::fill(gx.begin(), gx.end(), T(0));
+    std::fill(gy.begin(), gy.end(), T(0));
+    for (int64_t c0 = 0; c0 < C; c0 += group) {
+      const int64_t nc = std::min(group, C - c0);
+      pad_group(b, c0, nc, padded_image.data());
+      for (auto& g : padded_grads) std::fill(g.begin(), g.end(), T(0));
+      parallel_for(Ho, grain, threads, [&](int64_t r0, int64_t r1, int thread) {
+        std::vector<int32_t> pidx(Wo);
+        std::vector<T> ax(Wo), ay(Wo);
+        backward_rows(a, padded_image.data(), padded_grads[thread].data(), b, c0, nc, r0, r1, gx.data(), gy.data(),
+                      pidx, ax, ay);
+      });
+      if (!need_image) continue;
+      for (int64_t k = 0; k < nc; ++k) {
+        std::vector<const T*> parts;
+        for (auto& g : padded_grads) parts.push_back(g.data() + k * P);
+        T* dst = a.gimg.data + (b * C + c0 + k) * H * W;
+        parallel_for(H, std::max<int64_t>(1, (H + threads - 1) / threads), threads,
+                     [&](int64_t y0, int64_t y1, int) { unpad_sum(parts, H, W, y0, y1, dst); });
       }
     }
-  });
+    if (sums) interleave(gx.data(), gy.data(), Q, a.gcrd.data + 2 * b * Q);
+  }
 }
 
 template int64_t bilinear_forward<float>(py::array, py::array, py::array, int);

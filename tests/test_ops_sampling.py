@@ -155,3 +155,24 @@ def test_native_forward_same_for_any_thread_count(B):
         torch.set_num_threads(old)
     assert torch.equal(outs[0], outs[1])
     assert torch.allclose(outs[0], bilinear_sample(image, coords, backend="torch"), atol=1e-5)
+
+
+@requires_native
+@pytest.mark.parametrize("B,C", [(1, 1), (1, 3), (3, 1), (6, 2)])
+def test_native_backward_same_for_any_thread_count(B, C):
+    # with fewer batch elements than threads each thread scatters a share of the rows into its own map
+    image, coords = random_inputs(B, C, 9, 11, 13, 7, seed=9)
+    weights = torch.randn(B, C, 13, 7, generator=torch.Generator().manual_seed(10), dtype=f64)
+    old = torch.get_num_threads()
+    res = {}
+    try:
+        for n in (1, 4):
+            torch.set_num_threads(n)
+            im, co = image.clone().requires_grad_(True), coords.clone().requires_grad_(True)
+            res[n] = torch.autograd.grad((bilinear_sample(im, co, backend="native") * weights).sum(), (im, co))
+    finally:
+        torch.set_num_threads(old)
+    im, co = image.clone().requires_grad_(True), coords.clone().requires_grad_(True)
+    ref = torch.autograd.grad((bilinear_sample(im, co, backend="torch") * weights).sum(), (im, co))
+    for a, b, r in zip(res[1], res[4], ref):
+        assert torch.allclose(a, b, atol=1e-13) and torch.allclose(a, r, atol=1e-12)
