@@ -79,10 +79,11 @@ def main() -> None:
             load1 = os.getloadavg()[0]
             after = score_estimates(ds, run.estimates)
             n = max(run.objects, 1)
+            used = refiner.for_mode(mode == "rgb")  # a shipped RGB-D model hands RGB images to DIS
             row = {
-                "method": os.path.basename(method), "mode": mode, "preset": preset, "objects": run.objects, "images": run.images, "skipped": run.skipped,
-                "config": {k: getattr(refiner.config, k) for k in ("outer_loops", "inner_loops", "solver_steps")}
-                | {"views": refiner.config.views_for(mode == "rgb")},
+                "method": os.path.basename(method) + ("" if used is refiner else " (-> dis)"), "mode": mode, "preset": preset, "objects": run.objects, "images": run.images, "skipped": run.skipped,
+                "config": {k: getattr(used.config, k) for k in ("outer_loops", "inner_loops", "solver_steps")}
+                | {"views": used.config.views_for(mode == "rgb")},
                 "ar_before": before.average_recall, "ar_after": after.average_recall,
                 **{f"ar_{m}_before": before.average_recall_of(m) for m in before.tables},
                 **{f"ar_{m}_after": after.average_recall_of(m) for m in after.tables},

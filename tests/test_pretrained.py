@@ -28,7 +28,10 @@ def test_from_pretrained_small_synth():
     model = PRETRAINED["small-synth"]
     assert ref.flow == "small-synth"
     assert isinstance(ref.estimator, NetworkEstimator) and not ref.estimator.config.rgb_only
-    assert ref.rgb_estimator is None and ref._rgb_fallback.flow == "dis"  # RGB images: DIS flow
+    assert ref.rgb_estimator is None and ref.for_mode(rgb_only=True).flow == "dis"  # RGB images: DIS flow
+    assert ref.for_mode(rgb_only=False) is ref
+    dis = cir.Refiner(flow="dis")
+    assert dis.for_mode(rgb_only=True) is dis
     assert ref.config.crop_size == (model.crop_size or (ref.estimator.config.crop_width, ref.estimator.config.crop_height))
     for preset, (outer, inner) in model.schedules.items():
         cfg = cir.Refiner.from_pretrained("small-synth", preset=preset).config

@@ -107,6 +107,11 @@ class Refiner:
         if threads is not None:
             torch.set_num_threads(int(threads))
 
+    def for_mode(self, rgb_only: bool) -> "Refiner":
+        """The refiner that handles images without (``rgb_only=True``) or with depth: this one, or
+        for RGB its DIS fallback when the shipped model has no RGB network."""
+        return self._rgb_fallback if rgb_only and self._rgb_fallback is not None else self
+
     @classmethod
     def from_pretrained(cls, path: str | os.PathLike = "small-synth", *, preset: str = "default",
                         **kwargs: Any) -> "Refiner":
