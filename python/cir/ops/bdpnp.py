@@ -183,9 +183,9 @@ def bdpnp(
     lm: float = DEFAULT_LM,
     ep: float = DEFAULT_EP,
     depth_as_variable: bool = False,
-    depth_ep: Optional[float] = None,
     min_depth: float = DEFAULT_MIN_DEPTH,
     depth_damping: Optional[torch.Tensor] = None,
+    depth_ep: Optional[float] = None,
     backend: str = "auto",
 ) -> torch.Tensor:
     """Refine ``G0`` (B, 4, 4) with ``iters`` Gauss-Newton steps of BD-PnP; returns (B, 4, 4).
@@ -201,12 +201,12 @@ def bdpnp(
         iters: Gauss-Newton steps (training 3, inference 10).
         lm, ep: Levenberg-Marquardt (relative) and constant damping.
         depth_as_variable: RGB mode; crop inverse depths become Schur-eliminated unknowns.
-        depth_ep: constant damping of those unknowns (default: ``ep``); each one's damped
-            depth-depth entry is ``Hdd (1 + lm) + depth_ep + depth_damping``.
         min_depth: points closer than this (metres) to either camera are ignored.
         depth_damping: optional (B, H, W) >= 0 with depth_as_variable: added to each crop
             pixel's damped depth-depth entry (the learned damping of the authors' RGB models);
             gradients flow to it.
+        depth_ep: constant damping of the crop-depth unknowns (default: ``ep``); each one's damped
+            depth-depth entry is ``Hdd (1 + lm) + depth_ep + depth_damping``.
         backend: "auto" | "native" | "torch".
 
     Pass ``None`` for both target and weight of a direction to leave it out.
