@@ -30,18 +30,20 @@ void check_map_size(int64_t H, int64_t W) {
 
 }  // namespace
 
-// Copies an H x W map into the interior of a padded map (see simd.h), zeroing only the border.
+// Copies nc consecutive H x W maps into the interiors of consecutive padded
+// maps (see simd.h), zeroing only their borders.
 template <typename T>
-void pad_map(const T* m, int64_t H, int64_t W, T* mp) {
-  const int64_t Wp = W + kPadBefore + kPadAfter;
-  std::fill(mp, mp + kPadBefore * Wp + kPadBefore, T(0));
-  for (int64_t y = 0; y < H; ++y) {
-    T* row = mp + (y + kPadBefore) * Wp + kPadBefore;
-    std::copy(m + y * W, m + (y + 1) * W, row);
-    std::fill(row + W, row + W + kPadAfter + kPadBefore, T(0));  // this row's right border and the next one's left
+void pad_maps(const T* m, int64_t nc, int64_t H, int64_t W, T* mp) {
+  const int64_t Wp = W + kPadBefore + kPadAfter, P = (H + kPadBefore + kPadAfter) * Wp;
+  for (int64_t k = 0; k < nc; ++k, m += H * W, mp += P) {
+    std::fill(mp, mp + kPadBefore * Wp + kPadBefore, T(0));
+    for (int64_t y = 0; y < H; ++y) {
+      T* row = mp + (y + kPadBefore) * Wp + kPadBefore;
+      std::copy(m + y * W, m + (y + 1) * W, row);
+      std::fill(row + W, row + W + kPadAfter + kPadBefore, T(0));  // this row's right border and the next one's left
+    }
+    std::fill(mp + (H + kPadBefore) * Wp + kPadBefore, mp + P, T(0));
   }
-  T* tail = mp + (H + kPadBefore) * Wp + kPadBefore;
-  std::fill(tail, mp + (H + kPadBefore + kPadAfter) * Wp, T(0));
 }
 
 // Forward over output rows [r0, r1) of batch element b for channels [c0, c0 + nc), whose
@@ -87,7 +89,7 @@ int64_t bilinear_forward(py::array image_a, py::array coords_a, py::array out_a,
       for (int64_t b = begin; b < end; ++b)
         for (int64_t c0 = 0; c0 < C; c0 += group) {
           const int64_t nc = std::min(group, C - c0);
-          for (int64_t k = 0; k < nc; ++k) pad_map(image.data + (b * C + c0 + k) * H * W, H, W, padded.data() + k * P);
+          pad_maps(image.data + (b * C + c0) * H * W, nc, H, W, padded.data());
           const int64_t n = sample_rows(coords, out, padded.data(), b, c0, nc, 0, Ho, C, H, W, pidx, ax, ay);
           if (c0 == 0) bad += n;
         }
@@ -98,7 +100,7 @@ int64_t bilinear_forward(py::array image_a, py::array coords_a, py::array out_a,
     for (int64_t b = 0; b < B; ++b)
       for (int64_t c0 = 0; c0 < C; c0 += group) {
         const int64_t nc = std::min(group, C - c0);
-        for (int64_t k = 0; k < nc; ++k) pad_map(image.data + (b * C + c0 + k) * H * W, H, W, padded.data() + k * P);
+        pad_maps(image.data + (b * C + c0) * H * W, nc, H, W, padded.data());
         const int64_t grain = std::max<int64_t>(1, (Ho + 2 * threads - 1) / (2 * threads));
         parallel_for(Ho, grain, threads, [&](int64_t r0, int64_t r1, int thread) {
           std::vector<int32_t> pidx(Wo);
@@ -194,8 +196,7 @@ void bilinear_backward(py::array image_a, py::array coords_a, py::array grad_out
   const int64_t group = std::clamp<int64_t>((int64_t(1) << 20) / P, 1, C);  // channels per pass
   const bool sums = need_coords && !a.direct();                               // gx / gy over channels
   auto pad_group = [&](int64_t b, int64_t c0, int64_t nc, T* padded_image) {
-    for (int64_t k = 0; need_coords && k < nc; ++k)
-      pad_map(image.data + (b * C + c0 + k) * H * W, H, W, padded_image + k * P);
+    if (need_coords) pad_maps(image.data + (b * C + c0) * H * W, nc, H, W, padded_image);
   };
   py::gil_scoped_release release;
   if (B >= threads) {
