@@ -110,6 +110,46 @@ def load_network(
     return network
 
 
+def warm_start(network: CIRNetwork, path_or_dict: PathOrDict, map_location: Any = "cpu") -> dict[str, list[str]]:
+    """Initialise ``network`` from another network's weights, e.g. an RGB network from an RGB-D one.
+
+    Entries of the same name and shape are copied. A weight that only gained input channels
+    (the RGB correlation encoder takes two depth planes after the correlation planes) gets the
+    old weights in its leading channels and zeros in the new ones, so it starts out ignoring
+    them. Entries only the network has (the RGB aggregation head) keep their initialisation;
+    entries only the file has are ignored. Any other shape difference is an error naming it.
+    Returns ``{"copied": [...], "widened": [...], "kept": [...], "ignored": [...]}``.
+    """
+    source = load_state_dict_compat(_read(path_or_dict, map_location))
+    target = network.state_dict()
+    report: dict[str, list[str]] = {"copied": [], "widened": [], "kept": [], "ignored": []}
+    wrong = []
+    with torch.no_grad():
+        for name, value in target.items():
+            if name not in source:
+                report["kept"].append(name)
+                continue
+            old = source[name]
+            if old.shape == value.shape:
+                value.copy_(old)
+                report["copied"].append(name)
+            elif (old.dim() == value.dim() >= 2 and old.shape[0] == value.shape[0]
+                  and old.shape[2:] == value.shape[2:] and old.shape[1] < value.shape[1]):
+                value.zero_()
+                value[:, : old.shape[1]].copy_(old)
+                report["widened"].append(name)
+            else:
+                wrong.append(f"{name}: file {tuple(old.shape)}, network {tuple(value.shape)}")
+    if wrong:
+        raise ValueError("warm_start: the weights do not fit the network (same preset and sizes needed): "
+                         + "; ".join(wrong[:8]) + (" ..." if len(wrong) > 8 else ""))
+    report["ignored"] = sorted(set(source) - set(target))
+    if not report["copied"]:
+        raise ValueError("warm_start: no entry of the file matches the network; is it a CIR network?")
+    network.load_state_dict(target, strict=True)
+    return report
+
+
 def save(network: CIRNetwork, path: Union[str, "os.PathLike[str]"], **meta: Any) -> None:
     """Write the network's weights and config (plus JSON-able ``meta``) to ``path``."""
     if not isinstance(network, CIRNetwork):

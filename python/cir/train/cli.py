@@ -20,6 +20,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--crop", type=int, nargs=2, metavar=("WIDTH", "HEIGHT"), default=None,
                         help="crop size override (multiples of 4)")
     parser.add_argument("--rgb", action="store_true", help="train the RGB network (no depth needed)")
+    parser.add_argument("--init-from", default=None, metavar="WEIGHTS",
+                        help="start from these weights (a cir network file or checkpoint; e.g. the RGB network "
+                             "from an RGB-D one: new inputs start at zero, new layers fresh)")
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--lr", type=float, default=3e-4, help="peak learning rate")
@@ -69,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
         config = TrainerConfig(
             dataset=args.dataset, out=args.out, split=args.split, obj_ids=args.obj_ids, network=args.network,
             crop_width=args.crop[0] if args.crop else None, crop_height=args.crop[1] if args.crop else None,
-            rgb_only=args.rgb, steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup,
+            rgb_only=args.rgb, init_from=args.init_from, steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup,
             decay_every=args.decay_every, weight_decay=args.weight_decay, clip_norm=args.clip,
             checkpoint_every=args.checkpoint_every, seed=args.seed, device=args.device, progress=not args.no_progress,
             tensorboard=not args.no_tensorboard, validation=validation,

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from ..model import CIRNetwork, NetworkEstimator, get_config
-from ..model.checkpoint import FORMAT, load_into, load_state_dict_compat, saved_config
+from ..model.checkpoint import FORMAT, load_into, load_state_dict_compat, saved_config, warm_start
 from . import distributed
 from .data import AugmentConfig, InstanceSampler
 from .schedule import learning_rate
@@ -44,6 +44,7 @@ class TrainerConfig:
     crop_width: int | None = None  # override the preset's crop size
     crop_height: int | None = None
     rgb_only: bool = False
+    init_from: str | None = None  # weights to start from (e.g. the RGB network from an RGB-D one); not with resume
     steps: int = 1000
     batch_size: int = 4
     lr: float = 3e-4
@@ -127,6 +128,11 @@ class Trainer:
         if config.validation is not None and self.dist.is_main:
             self.validator = Validator(config.validation, rgb_only=config.rgb_only)
         checkpoint = None
+        if resume is not None and config.init_from is not None:
+            raise ValueError("init_from starts a new run from other weights; a resumed run continues its own: "
+                             "give one of them")
+        if config.init_from is not None and not os.path.isfile(config.init_from):
+            raise FileNotFoundError(f"init_from: no weights file at {config.init_from!r}")
         if resume is not None:
             if not os.path.isfile(resume):
                 raise FileNotFoundError(f"resume: no checkpoint at {os.fspath(resume)!r}")
@@ -150,6 +156,13 @@ class Trainer:
             load_into(self.network, load_state_dict_compat(checkpoint))
             self.optimizer.load_state_dict(checkpoint["optimizer"])
             self.step = int(checkpoint["step"])
+        self.warm_start: dict[str, list[str]] | None = None
+        if config.init_from is not None:
+            self.warm_start = warm_start(self.network, config.init_from)  # before DDP's broadcast from rank 0
+            if self.dist.is_main:
+                r = self.warm_start
+                print(f"cir train: initialised from {config.init_from}: {len(r['copied'])} tensors copied, "
+                      f"{len(r['widened'])} widened, {len(r['kept'])} new, {len(r['ignored'])} ignored", flush=True)
         self.renderer = Renderer(dict(self.objects), net_config.crop_width, net_config.crop_height)
         self.model: torch.nn.Module = step_module
         if self.dist.enabled:
