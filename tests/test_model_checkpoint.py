@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from cir.model import CIRNetwork, NetworkConfig, NetworkEstimator, load_network, load_state_dict_compat, save
-from cir.model.checkpoint import load_into
+from cir.model.checkpoint import load_into, warm_start
 
 AUTHORS_RGBD = {
     "fnet.conv1.weight": (32, 3, 7, 7),
@@ -189,3 +189,38 @@ def test_save_round_trip_keeps_config(tmp_path):
     for (k, a), (k2, b) in zip(net.state_dict().items(), back.state_dict().items()):
         assert k == k2 and torch.equal(a, b)
     assert torch.load(path, weights_only=True)["meta"] == {"step": 7}
+
+
+def test_warm_start_rgb_from_rgbd_starts_by_ignoring_the_depth_planes(tmp_path):
+    torch.manual_seed(0)
+    rgbd = CIRNetwork(NetworkConfig.small())
+    path = tmp_path / "rgbd.pt"
+    save(rgbd, path)
+    torch.manual_seed(1)
+    rgb = CIRNetwork(NetworkConfig.small(rgb_only=True))
+    fresh = {k: v.clone() for k, v in rgb.state_dict().items()}
+    report = warm_start(rgb, path)
+    assert report["ignored"] == [] and len(report["widened"]) == 1
+    assert report["kept"] and all(k.startswith("agg.") for k in report["kept"])
+    after, source = rgb.state_dict(), rgbd.state_dict()
+    for k in report["copied"]:
+        assert torch.equal(after[k], source[k]), k
+    for k in report["kept"]:
+        assert torch.equal(after[k], fresh[k]), k
+    # the widened layer: on (correlation planes, depth planes) it gives the RGB-D layer's output
+    name = report["widened"][0]
+    layer_rgb = dict(rgb.named_modules())[name.rsplit(".", 1)[0]]
+    layer_rgbd = dict(rgbd.named_modules())[name.rsplit(".", 1)[0]]
+    corr = torch.randn(2, rgbd.config.corr_planes, 5, 6)
+    depth_planes = torch.randn(2, rgb.config.corr_planes - rgbd.config.corr_planes, 5, 6)
+    with torch.no_grad():
+        torch.testing.assert_close(layer_rgb(torch.cat([corr, depth_planes], 1)), layer_rgbd(corr))
+
+
+def test_warm_start_names_what_does_not_fit(tmp_path):
+    path = tmp_path / "small.pt"
+    save(CIRNetwork(NetworkConfig.small()), path)
+    with pytest.raises(ValueError, match=r"warm_start: the weights do not fit .*fnet\.conv1\.weight: file"):
+        warm_start(CIRNetwork(NetworkConfig.paper()), path)
+    with pytest.raises(ValueError, match="no entry of the file matches"):
+        warm_start(CIRNetwork(NetworkConfig.small()), {"other.weight": torch.zeros(2)})

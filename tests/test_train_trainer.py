@@ -157,3 +157,28 @@ def test_cuda_training_steps_and_a_cpu_loadable_checkpoint(dataset, tmp_path):
     resumed = Trainer(_config(dataset, tmp_path / "gpu", device="cpu"), resume=trainer.checkpoint_path)
     assert resumed.step == 4
     _same_state(resumed.network, trainer.network.cpu())
+
+
+def test_init_from_warm_starts_an_rgb_run_and_its_errors(dataset, tmp_path, capsys):
+    from cir.model import load_network
+
+    rgbd = Trainer(_config(dataset, tmp_path / "rgbd", steps=1))
+    rgbd.fit()
+    rgb = Trainer(_config(dataset, tmp_path / "rgb", steps=1, rgb_only=True, init_from=rgbd.checkpoint_path))
+    assert rgb.network.config.rgb_only and rgb.step == 0
+    report = rgb.warm_start
+    assert report["copied"] and report["widened"] and report["kept"]
+    source = load_network(rgbd.checkpoint_path).state_dict()
+    for k in report["copied"]:
+        assert torch.equal(rgb.network.state_dict()[k], source[k]), k
+    rgb.fit()
+    assert rgb.step == 1 and os.path.isfile(rgb.checkpoint_path)
+    with pytest.raises(ValueError, match="give one of them"):
+        Trainer(_config(dataset, tmp_path / "rgb", rgb_only=True, init_from=rgbd.checkpoint_path),
+                resume=rgb.checkpoint_path)
+    with pytest.raises(FileNotFoundError, match="init_from: no weights file"):
+        Trainer(_config(dataset, tmp_path / "c", init_from=str(tmp_path / "missing.pth")))
+    # the CLI: a missing file is a clear error, exit 2
+    assert main(["train", dataset, "--out", str(tmp_path / "d"), "--split", "train", "--init-from",
+                 str(tmp_path / "missing.pth"), "--steps", "1", "--no-progress"]) == 2
+    assert "init_from: no weights file" in capsys.readouterr().err
