@@ -29,6 +29,7 @@ import os
 import platform
 import tempfile
 import time
+from dataclasses import replace
 
 import torch
 from _report import write_report
@@ -52,6 +53,8 @@ def main() -> None:
     ap.add_argument("--modes", default="rgbd,rgb")
     ap.add_argument("--presets", default="default")
     ap.add_argument("--methods", default="dis", help="comma-separated: dis, a shipped model name, or a checkpoint")
+    ap.add_argument("--views", type=int, default=None,
+                    help="renders per object for every method (default: each preset's, 7 RGB-D / 13 RGB learned)")
     ap.add_argument("--data", default=None, help="reuse/keep the synthetic dataset here")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1: the CPUs are shared, see below)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
@@ -72,6 +75,9 @@ def main() -> None:
         for mode in args.modes.split(","):
             refiner = (make_refiner(objects, flow="dis", preset=preset) if method == "dis"
                        else make_refiner(objects, weights=method, preset=preset))
+            if args.views is not None:
+                for r in {id(r): r for r in (refiner, refiner.for_mode(True))}.values():
+                    r.config = replace(r.config, num_views=args.views).validate()
             load0 = os.getloadavg()[0]
             start = time.perf_counter()
             run = refine_estimates(ds, init, refiner, mode=mode, progress=False, report=lambda m: None)

@@ -1,5 +1,6 @@
 """The shipped small-synth model: in the package, small, loadable by name, and it refines held-out objects."""
 import os
+import warnings
 
 import numpy as np
 import pytest
@@ -17,7 +18,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 def test_weights_ship_in_the_package_and_are_small():
     files = [f for f in os.listdir(WEIGHTS_DIR) if f.endswith(".pth")]
-    assert PRETRAINED["small-synth"].rgbd_file in files
+    assert PRETRAINED["small-synth"].rgbd_file in files and PRETRAINED["small-synth"].rgb_file in files
     assert sum(os.path.getsize(os.path.join(WEIGHTS_DIR, f)) for f in files) <= 20 * 2**20
     with pytest.raises(ValueError, match="unknown pretrained model 'nope'.*small-synth"):
         get_pretrained("nope")
@@ -28,8 +29,8 @@ def test_from_pretrained_small_synth():
     model = PRETRAINED["small-synth"]
     assert ref.flow == "small-synth"
     assert isinstance(ref.estimator, NetworkEstimator) and not ref.estimator.config.rgb_only
-    assert ref.rgb_estimator is None and ref.for_mode(rgb_only=True).flow == "dis"  # RGB images: DIS flow
-    assert ref.for_mode(rgb_only=False) is ref
+    assert isinstance(ref.rgb_estimator, NetworkEstimator) and ref.rgb_estimator.config.rgb_only
+    assert ref.for_mode(rgb_only=True) is ref and ref.for_mode(rgb_only=False) is ref
     dis = cir.Refiner(flow="dis")
     assert dis.for_mode(rgb_only=True) is dis
     assert ref.config.crop_size == (model.crop_size or (ref.estimator.config.crop_width, ref.estimator.config.crop_height))
@@ -59,15 +60,26 @@ def held_out(tmp_path_factory):
 def test_small_synth_refines_held_out_objects(held_out, mode):
     init = perturbed_ground_truth(held_out, seed=0)
     ref = cir.Refiner.from_pretrained("small-synth", objects=cir.Objects(held_out.load_objects()), preset="fast")
-    if mode == "rgb":
-        with pytest.warns(UserWarning, match="no RGB network; refining images without depth with DIS flow"):
-            run = refine_estimates(held_out, init, ref, mode=mode, progress=False, report=lambda m: None)
-    else:
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # each mode has its own network: no DIS fallback warning
         run = refine_estimates(held_out, init, ref, mode=mode, progress=False, report=lambda m: None)
     assert run.objects == len(init) and not run.skipped
     assert all(np.isfinite(e.pose).all() for e in run.estimates)
     before, after = score_estimates(held_out, init), score_estimates(held_out, run.estimates)
-    if mode == "rgbd":
-        assert after.average_recall > before.average_recall + 0.1, (before.average_recall, after.average_recall)
-    else:
-        assert after.average_recall > before.average_recall, (before.average_recall, after.average_recall)
+    assert after.average_recall > before.average_recall + 0.1, (before.average_recall, after.average_recall)
+
+
+def test_a_shipped_model_without_rgb_network_hands_rgb_images_to_dis(held_out, monkeypatch):
+    from dataclasses import replace
+
+    import cir.model.pretrained as pretrained
+
+    monkeypatch.setitem(pretrained.PRETRAINED, "small-synth", replace(PRETRAINED["small-synth"], rgb_file=None))
+    ref = cir.Refiner.from_pretrained("small-synth", objects=cir.Objects(held_out.load_objects()), preset="fast")
+    assert ref.rgb_estimator is None and ref.for_mode(rgb_only=True).flow == "dis"
+    assert ref.for_mode(rgb_only=False) is ref
+    init = perturbed_ground_truth(held_out, seed=0)
+    with pytest.warns(UserWarning, match="no RGB network; refining images without depth with DIS flow"):
+        run = refine_estimates(held_out, init, ref, mode="rgb", progress=False, report=lambda m: None)
+    before, after = score_estimates(held_out, init), score_estimates(held_out, run.estimates)
+    assert after.average_recall > before.average_recall, (before.average_recall, after.average_recall)

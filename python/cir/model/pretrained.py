@@ -38,7 +38,7 @@ class PretrainedModel:
 
 PRETRAINED: dict[str, PretrainedModel] = {
     "small-synth": PretrainedModel(
-        name="small-synth", rgbd_file="small-synth-rgbd.pth", rgb_file=None,
+        name="small-synth", rgbd_file="small-synth-rgbd.pth", rgb_file="small-synth-rgb.pth",
         # default measured on a validation set (cir synth --seed 11); fast / accurate are not tuned
         schedules={"fast": (2, 6), "default": (3, 10), "accurate": (4, 10)},
         crop_size=(192, 144),  # trained at 128 x 96; larger test crops measured better (AR 0.573 vs 0.551 at 160 x 120)

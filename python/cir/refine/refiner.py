@@ -56,8 +56,9 @@ class Refiner:
     """Coupled iterative refinement of 6D object poses.
 
     Args:
-        flow: None (default): the shipped learned model ``small-synth`` (an RGB-D network;
-            images without depth go to DIS flow, with one warning); ``"dis"``:
+        flow: None (default): the shipped learned model ``small-synth`` (an RGB-D and an
+            RGB network, picked by whether an image has depth; a shipped model without an RGB
+            network hands images without depth to DIS flow, with one warning); ``"dis"``:
             training-free OpenCV DIS flow. Other models: :meth:`from_pretrained`.
         objects: default :class:`cir.Objects` (or ``{obj_id: ObjectModel}``) for :meth:`refine`.
         preset: ``"fast"``, ``"default"`` or ``"accurate"``.
