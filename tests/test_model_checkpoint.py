@@ -220,7 +220,10 @@ def test_warm_start_rgb_from_rgbd_starts_by_ignoring_the_depth_planes(tmp_path):
 def test_warm_start_names_what_does_not_fit(tmp_path):
     path = tmp_path / "small.pt"
     save(CIRNetwork(NetworkConfig.small()), path)
+    paper = CIRNetwork(NetworkConfig.paper())
+    before = {k: v.clone() for k, v in paper.state_dict().items()}
     with pytest.raises(ValueError, match=r"warm_start: the weights do not fit .*fnet\.conv1\.weight: file"):
-        warm_start(CIRNetwork(NetworkConfig.paper()), path)
+        warm_start(paper, path)
+    assert all(torch.equal(v, before[k]) for k, v in paper.state_dict().items())  # nothing half-copied
     with pytest.raises(ValueError, match="no entry of the file matches"):
         warm_start(CIRNetwork(NetworkConfig.small()), {"other.weight": torch.zeros(2)})

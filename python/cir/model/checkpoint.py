@@ -121,32 +121,33 @@ def warm_start(network: CIRNetwork, path_or_dict: PathOrDict, map_location: Any 
     Returns ``{"copied": [...], "widened": [...], "kept": [...], "ignored": [...]}``.
     """
     source = load_state_dict_compat(_read(path_or_dict, map_location))
-    target = network.state_dict()
+    target = network.state_dict()  # shares storage with the parameters: copies below are in place
     report: dict[str, list[str]] = {"copied": [], "widened": [], "kept": [], "ignored": []}
     wrong = []
-    with torch.no_grad():
-        for name, value in target.items():
-            if name not in source:
-                report["kept"].append(name)
-                continue
-            old = source[name]
-            if old.shape == value.shape:
-                value.copy_(old)
-                report["copied"].append(name)
-            elif (old.dim() == value.dim() >= 2 and old.shape[0] == value.shape[0]
-                  and old.shape[2:] == value.shape[2:] and old.shape[1] < value.shape[1]):
-                value.zero_()
-                value[:, : old.shape[1]].copy_(old)
-                report["widened"].append(name)
-            else:
-                wrong.append(f"{name}: file {tuple(old.shape)}, network {tuple(value.shape)}")
+    for name, value in target.items():  # check everything before changing anything
+        old = source.get(name)
+        if old is None:
+            report["kept"].append(name)
+        elif old.shape == value.shape:
+            report["copied"].append(name)
+        elif (old.dim() == value.dim() >= 2 and old.shape[0] == value.shape[0]
+              and old.shape[2:] == value.shape[2:] and old.shape[1] < value.shape[1]):
+            report["widened"].append(name)
+        else:
+            wrong.append(f"{name}: file {tuple(old.shape)}, network {tuple(value.shape)}")
     if wrong:
         raise ValueError("warm_start: the weights do not fit the network (same preset and sizes needed): "
                          + "; ".join(wrong[:8]) + (" ..." if len(wrong) > 8 else ""))
-    report["ignored"] = sorted(set(source) - set(target))
     if not report["copied"]:
         raise ValueError("warm_start: no entry of the file matches the network; is it a CIR network?")
-    network.load_state_dict(target, strict=True)
+    report["ignored"] = sorted(set(source) - set(target))
+    with torch.no_grad():
+        for name in report["copied"]:
+            target[name].copy_(source[name])
+        for name in report["widened"]:
+            old = source[name]
+            target[name].zero_()
+            target[name][:, : old.shape[1]].copy_(old)
     return report
 
 
