@@ -72,7 +72,8 @@ def run(args: argparse.Namespace) -> int:
         config = TrainerConfig(
             dataset=args.dataset, out=args.out, split=args.split, obj_ids=args.obj_ids, network=args.network,
             crop_width=args.crop[0] if args.crop else None, crop_height=args.crop[1] if args.crop else None,
-            rgb_only=args.rgb, init_from=args.init_from, steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup,
+            rgb_only=args.rgb, init_from=args.init_from, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+            warmup_steps=args.warmup,
             decay_every=args.decay_every, weight_decay=args.weight_decay, clip_norm=args.clip,
             checkpoint_every=args.checkpoint_every, seed=args.seed, device=args.device, progress=not args.no_progress,
             tensorboard=not args.no_tensorboard, validation=validation,
