@@ -120,7 +120,7 @@ def warm_start(network: CIRNetwork, path_or_dict: PathOrDict, map_location: Any 
     entries only the file has are ignored. Any other shape difference is an error naming it.
     Returns ``{"copied": [...], "widened": [...], "kept": [...], "ignored": [...]}``.
     """
-    source = load_state_dict_compat(_read(path_or_dict, map_location))
+    source = load_state_dict_compat(path_or_dict, map_location)
     target = network.state_dict()  # shares storage with the parameters: copies below are in place
     report: dict[str, list[str]] = {"copied": [], "widened": [], "kept": [], "ignored": []}
     wrong = []
