@@ -1,5 +1,5 @@
 """Rigid-body geometry: SE(3) maps and depth-augmented pinhole projection."""
-from .projection import pixel_grid, project, project_jacobian, unproject, unproject_jacobian
+from .projection import inverse_depth, lift, pixel_grid, project, project_jacobian, unproject, unproject_jacobian
 from .se3 import (
     hat,
     pose_from_Rt,
@@ -16,5 +16,5 @@ from .se3 import (
 __all__ = [
     "hat", "vee", "so3_exp", "so3_log", "se3_exp", "se3_log", "se3_inv", "pose_from_Rt",
     "transform_points", "rotation_angle", "project", "project_jacobian", "unproject",
-    "unproject_jacobian", "pixel_grid",
+    "unproject_jacobian", "pixel_grid", "inverse_depth", "lift",
 ]

@@ -64,4 +64,24 @@ def pixel_grid(height: int, width: int, dtype: torch.dtype = torch.float32, devi
     return torch.stack([xs, ys], dim=-1)
 
 
-__all__ = ["project", "project_jacobian", "unproject", "unproject_jacobian", "pixel_grid"]
+def inverse_depth(depth: torch.Tensor) -> torch.Tensor:
+    """1 / depth where depth > 0, else 0 (missing)."""
+    valid = depth > 0
+    return torch.where(valid, 1.0 / torch.where(valid, depth, torch.ones_like(depth)), torch.zeros_like(depth))
+
+
+def lift(invd: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Back-project every pixel of a (..., H, W) inverse-depth map (0 = missing).
+
+    Returns points X (..., H, W, 3), validity (invd > 0), the safe inverse depth (1 where
+    missing, so X stays finite) and the pixel coordinates (..., H, W, 2). K broadcasts
+    against (..., H, W).
+    """
+    H, W = invd.shape[-2:]
+    valid = invd > 0
+    d = torch.where(valid, invd, torch.ones_like(invd))
+    uv = pixel_grid(H, W, dtype=invd.dtype, device=invd.device).expand(*invd.shape, 2)
+    return unproject(torch.cat([uv, d[..., None]], dim=-1), K), valid, d, uv
+
+
+__all__ = ["project", "project_jacobian", "unproject", "unproject_jacobian", "pixel_grid", "inverse_depth", "lift"]

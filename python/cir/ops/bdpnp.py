@@ -26,7 +26,7 @@ from typing import Optional
 import torch
 from torch.autograd.function import once_differentiable
 
-from ..geometry import hat, pixel_grid, project, project_jacobian, se3_exp, se3_inv, transform_points, unproject
+from ..geometry import hat, lift, project, project_jacobian, se3_exp, se3_inv, transform_points
 from ._backend import as_numpy, check_finite, check_same, check_tensor, native_module, num_threads, resolve_backend
 
 DEFAULT_LM = 1e-4
@@ -49,16 +49,6 @@ class _Options:
 # ---------------------------------------------------------------- torch twin
 
 
-def _lift(invd: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Points X (..., H, W, 3), validity and safe inverse depth of a (..., H, W) inverse-depth map."""
-    H, W = invd.shape[-2:]
-    valid = invd > 0
-    d = torch.where(valid, invd, torch.ones_like(invd))
-    uv = pixel_grid(H, W, dtype=invd.dtype, device=invd.device).expand(*invd.shape, 2)
-    X = unproject(torch.cat([uv, d[..., None]], dim=-1), K)
-    return X, valid, d
-
-
 def _safe_points(Y: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     safe = torch.zeros_like(Y)
     safe[..., 2] = 1
@@ -73,9 +63,9 @@ def _bdpnp_torch(G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r, dept
     eye3 = torch.eye(3, dtype=dtype, device=device)
     eye6 = torch.eye(6, dtype=dtype, device=device).expand(B, 6, 6)
     if o.use_r2i:
-        X_r, src_r, _ = _lift(invd_r.detach(), Kp)
+        X_r, src_r, _ = lift(invd_r.detach(), Kp)[:3]
     if o.use_i2r:
-        X_i, src_i, d_i = _lift(invd_i.detach()[:, None], Kp)  # (B, 1, H, W, ...)
+        X_i, src_i, d_i = lift(invd_i.detach()[:, None], Kp)[:3]  # (B, 1, H, W, ...)
         C_i = torch.cat([eye3.expand(*X_i.shape[:-1], 3, 3), -hat(X_i)], dim=-1)  # [I, -[X]x]
     Gr_inv = se3_inv(Gr)
     G = G0

@@ -8,17 +8,9 @@ from __future__ import annotations
 
 import torch
 
-from ..geometry import pixel_grid, project, se3_inv, transform_points, unproject
+from ..geometry import lift, project, se3_inv, transform_points
 
 MIN_DEPTH = 1e-3
-
-
-def _lift(invd: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    H, W = invd.shape[-2:]
-    valid = invd > 0
-    d = torch.where(valid, invd, torch.ones_like(invd))
-    uv = pixel_grid(H, W, dtype=invd.dtype, device=invd.device).expand(*invd.shape, 2)
-    return unproject(torch.cat([uv, d[..., None]], -1), K), valid, uv
 
 
 def _project_safe(Y: torch.Tensor, valid: torch.Tensor, uv: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
@@ -32,7 +24,7 @@ def _project_safe(Y: torch.Tensor, valid: torch.Tensor, uv: torch.Tensor, K: tor
 def induced_r2i(G: torch.Tensor, Gr: torch.Tensor, K: torch.Tensor, invd_r: torch.Tensor) -> torch.Tensor:
     """(B, N, H, W, 3) image coordinates of render pixels under pose G (B, 4, 4)."""
     Kp = K[:, None, None, None]
-    X, valid, uv = _lift(invd_r, Kp)
+    X, valid, _, uv = lift(invd_r, Kp)
     A = G[:, None] @ se3_inv(Gr)
     return _project_safe(transform_points(A[:, :, None, None], X), valid, uv, Kp)
 
@@ -41,7 +33,7 @@ def induced_i2r(G: torch.Tensor, Gr: torch.Tensor, K: torch.Tensor, invd_i: torc
     """(B, N, H, W, 3) render coordinates of crop pixels (inverse depth invd_i (B, H, W)) under G."""
     Kp = K[:, None, None, None]
     N = Gr.shape[1]
-    X, valid, uv = _lift(invd_i[:, None].expand(-1, N, -1, -1), Kp)
+    X, valid, _, uv = lift(invd_i[:, None].expand(-1, N, -1, -1), Kp)
     A = Gr @ se3_inv(G)[:, None]
     return _project_safe(transform_points(A[:, :, None, None], X), valid, uv, Kp)
 

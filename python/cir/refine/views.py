@@ -14,7 +14,7 @@ from typing import Hashable, Sequence
 import numpy as np
 import torch
 
-from ..geometry import so3_exp
+from ..geometry import inverse_depth, so3_exp  # noqa: F401  (inverse_depth: re-exported for the loop)
 from ..ops.problems import view_offsets
 
 GRID_OFFSET = 1
@@ -41,12 +41,6 @@ def grid_intrinsics(K: torch.Tensor, stride: int, offset: int = GRID_OFFSET) -> 
 def to_grid(x: torch.Tensor, stride: int, offset: int = GRID_OFFSET) -> torch.Tensor:
     """Subsample the last two (H, W) dimensions onto the grid."""
     return x[..., offset::stride, offset::stride]
-
-
-def inverse_depth(depth: torch.Tensor) -> torch.Tensor:
-    """1 / depth where depth > 0, else 0 (missing)."""
-    valid = depth > 0
-    return torch.where(valid, 1.0 / torch.where(valid, depth, torch.ones_like(depth)), torch.zeros_like(depth))
 
 
 @dataclass
