@@ -26,7 +26,7 @@ import torch
 
 import cir
 from cir.ops import CorrPyramid, bdpnp, bilinear_sample
-from cir.ops.problems import bdpnp_problem
+from cir.testing import bdpnp_problem
 
 TARGETS = {  # native speed-up over torch required by the issue
     "corr_all_pairs_fwd_bwd": 4.0,

@@ -43,7 +43,7 @@ import torch
 
 from cir.model import CIRNetwork, NetworkConfig, NetworkEstimator
 from cir.ops import backends
-from cir.refine.estimator import PairBatch
+from cir.correspondence import PairBatch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from _model_scene import induced  # noqa: E402  (the loop's induced correspondences, as in the tests)

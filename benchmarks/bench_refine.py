@@ -29,7 +29,6 @@ import os
 import platform
 import tempfile
 import time
-from dataclasses import replace
 
 import torch
 from _report import write_report
@@ -76,8 +75,7 @@ def main() -> None:
             refiner = (make_refiner(objects, flow="dis", preset=preset) if method == "dis"
                        else make_refiner(objects, weights=method, preset=preset))
             if args.views is not None:
-                for r in {id(r): r for r in (refiner, refiner.for_mode(True))}.values():
-                    r.config = replace(r.config, num_views=args.views).validate()
+                refiner.configure(num_views=args.views)
             load0 = os.getloadavg()[0]
             start = time.perf_counter()
             run = refine_estimates(ds, init, refiner, mode=mode, progress=False, report=lambda m: None)
@@ -85,9 +83,9 @@ def main() -> None:
             load1 = os.getloadavg()[0]
             after = score_estimates(ds, run.estimates)
             n = max(run.objects, 1)
-            used = refiner.for_mode(mode == "rgb")  # a shipped RGB-D model hands RGB images to DIS
+            used = refiner.setup(mode == "rgb")  # a shipped RGB-D model hands RGB images to DIS
             row = {
-                "method": os.path.basename(method) + ("" if used is refiner else " (-> dis)"), "mode": mode, "preset": preset, "objects": run.objects, "images": run.images, "skipped": run.skipped,
+                "method": os.path.basename(method) + (" (-> dis)" if used.fallback else ""), "mode": mode, "preset": preset, "objects": run.objects, "images": run.images, "skipped": run.skipped,
                 "config": {k: getattr(used.config, k) for k in ("outer_loops", "inner_loops", "solver_steps")}
                 | {"views": used.config.views_for(mode == "rgb")},
                 "ar_before": before.average_recall, "ar_after": after.average_recall,

@@ -5,7 +5,7 @@ import torch
 
 from cir.geometry import pixel_grid, project, se3_exp, se3_inv, transform_points, unproject
 from cir.model import NetworkConfig
-from cir.refine.estimator import PairBatch
+from cir.correspondence import PairBatch
 
 TINY = NetworkConfig(
     feature_dim=8, hidden_dim=8, context_dim=8, encoder_dim=4, corr_levels=2, corr_radius=1, corr_hidden=8,

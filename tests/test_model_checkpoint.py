@@ -122,11 +122,11 @@ def _released(table, prefix="module."):
     return {prefix + k: torch.randn(s, generator=g) for k, s in table.items()}
 
 
-def test_table_sizes():
-    # the authors' parameter counts: 3,868,006 (RGB-D) and 4,164,583 (RGB)
-    count = lambda t: sum(torch.Size(s).numel() for s in t.values())  # noqa: E731
-    assert (len(AUTHORS_RGBD), count(AUTHORS_RGBD)) == (90, 3868006)
-    assert (len(AUTHORS_RGB), count(AUTHORS_RGB)) == (96, 4164583)
+@pytest.mark.parametrize("rgb_only,entries,numel", [(False, 90, 3868006), (True, 96, 4164583)])
+def test_paper_network_has_the_authors_size(rgb_only, entries, numel):
+    # the authors' released checkpoints: 90 entries, 3,868,006 numbers (RGB-D); 96, 4,164,583 (RGB)
+    sd = CIRNetwork(NetworkConfig.paper(rgb_only=rgb_only)).state_dict()
+    assert (len(sd), sum(v.numel() for v in sd.values())) == (entries, numel)
 
 
 @pytest.mark.parametrize("rgb_only,table", [(False, AUTHORS_RGBD), (True, AUTHORS_RGB)])

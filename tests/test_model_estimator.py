@@ -5,10 +5,10 @@ import pytest
 import torch
 
 from _model_scene import TINY, scene
+from cir.correspondence import Revision
 from cir.model import CIRNetwork, NetworkConfig, NetworkEstimator
 from cir.model.estimator import DZ_LIMIT, MISSING_INVD
 from cir.ops import bdpnp
-from cir.refine.estimator import CorrespondenceEstimator, Revision
 from conftest import requires_native
 
 
@@ -47,12 +47,8 @@ def test_output_shapes_presets(preset, rgb_only):
         assert "depth_damping" not in rev.extras
 
 
-def test_protocol_and_network_shapes():
-    est = _estimator()
-    assert isinstance(est, NetworkEstimator)
-    assert all(callable(getattr(est, m)) for m in ("begin", "revise"))
-    _ = CorrespondenceEstimator  # the seam this class implements
-    net = est.network
+def test_network_shapes():
+    net = _estimator().network
     x = torch.rand(2, 3, 3, 32, 48, dtype=torch.float64)
     assert net.features(x).shape == (2, 3, TINY.feature_dim, 8, 12)
     h, c = net.context(x, x.flip(1))

@@ -5,7 +5,7 @@ import torch
 
 from cir.geometry import se3_inv, se3_log
 from cir.ops import bdpnp
-from cir.ops.problems import bdpnp_problem
+from cir.testing import bdpnp_problem
 from conftest import requires_native
 
 f64 = torch.float64

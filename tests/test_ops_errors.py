@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 import cir
 from cir.ops import CorrPyramid, backends, bdpnp, bilinear_sample
-from cir.ops.problems import bdpnp_problem
+from cir.testing import bdpnp_problem
 from conftest import requires_native
 
 f64 = torch.float64

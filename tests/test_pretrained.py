@@ -27,27 +27,29 @@ def test_weights_ship_in_the_package_and_are_small():
 def test_from_pretrained_small_synth():
     ref = cir.Refiner.from_pretrained("small-synth")
     model = PRETRAINED["small-synth"]
-    assert ref.flow == "small-synth"
-    assert isinstance(ref.estimator, NetworkEstimator) and not ref.estimator.config.rgb_only
-    assert isinstance(ref.rgb_estimator, NetworkEstimator) and ref.rgb_estimator.config.rgb_only
-    assert ref.for_mode(rgb_only=True) is ref and ref.for_mode(rgb_only=False) is ref
-    dis = cir.Refiner(flow="dis")
-    assert dis.for_mode(rgb_only=True) is dis
-    assert ref.config.crop_size == (model.crop_size or (ref.estimator.config.crop_width, ref.estimator.config.crop_height))
+    rgbd, rgb = ref.setup(rgb_only=False), ref.setup(rgb_only=True)
+    assert ref.name == rgbd.name == rgb.name == "small-synth" and not rgb.fallback
+    assert isinstance(rgbd.estimator, NetworkEstimator) and not rgbd.estimator.config.rgb_only
+    assert isinstance(rgb.estimator, NetworkEstimator) and rgb.estimator.config.rgb_only
+    assert rgbd.config.crop_size == rgb.config.crop_size == model.crop_size
+    assert rgbd.config.views_for(False) == 7 and rgb.config.views_for(True) == 13
     for preset, (outer, inner) in model.schedules.items():
         cfg = cir.Refiner.from_pretrained("small-synth", preset=preset).config
         assert (cfg.outer_loops, cfg.inner_loops) == (outer, inner)
 
 
-def test_default_refiner_follows_the_registry():
-    from cir.model.pretrained import DEFAULT_MODEL
+def test_the_default_refiner_is_the_shipped_model_and_dis_is_training_free():
     from cir.refine.dis import DisEstimator
 
     ref = cir.Refiner()
-    if DEFAULT_MODEL is None:  # no shipped model beats DIS yet
-        assert ref.flow == "dis" and isinstance(ref.estimator, DisEstimator)
-    else:
-        assert ref.flow == DEFAULT_MODEL and isinstance(ref.estimator, NetworkEstimator)
+    # the shipped networks, loaded from the package's own files
+    assert ref.name == "small-synth"
+    shipped = NetworkEstimator.from_checkpoint(PRETRAINED["small-synth"].path(True)).network.state_dict()
+    got = ref.setup(rgb_only=True).estimator.network.state_dict()
+    assert all((got[k] == v).all() for k, v in shipped.items())
+    dis = cir.Refiner(model="dis")
+    assert isinstance(dis.setup(False).estimator, DisEstimator) and dis.setup(True) is dis.setup(False)
+    assert dis.config.crop_size == (320, 240)  # the authors' crop when no network names one
 
 
 @pytest.fixture(scope="module")
@@ -76,8 +78,9 @@ def test_a_shipped_model_without_rgb_network_hands_rgb_images_to_dis(held_out, m
 
     monkeypatch.setitem(pretrained.PRETRAINED, "small-synth", replace(PRETRAINED["small-synth"], rgb_file=None))
     ref = cir.Refiner.from_pretrained("small-synth", objects=cir.Objects(held_out.load_objects()), preset="fast")
-    assert ref.rgb_estimator is None and ref.for_mode(rgb_only=True).flow == "dis"
-    assert ref.for_mode(rgb_only=False) is ref
+    rgb = ref.setup(rgb_only=True)
+    assert rgb.fallback and rgb.name == "dis" and ref.setup(rgb_only=False).name == "small-synth"
+    assert rgb.config.crop_size == (320, 240) and ref.config.crop_size == PRETRAINED["small-synth"].crop_size
     init = perturbed_ground_truth(held_out, seed=0)
     with pytest.warns(UserWarning, match="no RGB network; refining images without depth with DIS flow"):
         run = refine_estimates(held_out, init, ref, mode="rgb", progress=False, report=lambda m: None)

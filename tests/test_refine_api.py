@@ -75,7 +75,7 @@ def test_image_checks():
 
 
 def test_refine_rejects_bad_inputs(objects):
-    ref = cir.Refiner(flow="dis", objects=objects, preset="fast")
+    ref = cir.Refiner(model="dis", objects=objects, preset="fast")
     rgb = np.zeros((480, 640, 3), np.uint8)
     depth = np.full((480, 640), 0.6)
     with pytest.raises(ValueError, match=r"init_poses\[0\] \(obj_id 3\).*millimetres"):
@@ -91,9 +91,19 @@ def test_refine_rejects_bad_inputs(objects):
     with pytest.raises(ValueError, match=r"expected \(2, 4, 4\)"):
         ref.refine(rgb, depth, K, [3, 3], np.stack([_pose()]))
     with pytest.raises(ValueError, match="no objects"):
-        cir.Refiner(flow="dis").refine(rgb, depth, K, [3], np.stack([_pose()]))
-    with pytest.raises(ValueError, match="unknown flow"):
-        cir.Refiner(flow="raft")
+        cir.Refiner(model="dis").refine(rgb, depth, K, [3], np.stack([_pose()]))
+    with pytest.raises(ValueError, match="'raft' is neither 'dis', a shipped model"):
+        cir.Refiner(model="raft")
+    with pytest.raises(TypeError, match="model must be a name or a path"):
+        cir.Refiner(model=3)
+
+
+def test_old_flow_spelling_warns_and_still_works():
+    with pytest.warns(DeprecationWarning, match=r"Refiner\(flow=...\) is deprecated"):
+        ref = cir.Refiner(flow="dis")
+    assert ref.name == "dis"
+    with pytest.raises(ValueError, match="disagree"), pytest.warns(DeprecationWarning):
+        cir.Refiner(model="small-synth", flow="dis")
 
 
 def test_refine_runs_and_keeps_a_good_pose(objects):
@@ -103,7 +113,7 @@ def test_refine_runs_and_keeps_a_good_pose(objects):
     gt = _pose((0.02, -0.01, 0.5))
     gt[:3, :3] = trimesh.transformations.rotation_matrix(0.6, [1, 1, 0])[:3, :3]
     view = r.render(3, gt, K)
-    ref = cir.Refiner(flow="dis", preset="fast")
+    ref = cir.Refiner(model="dis", preset="fast")
     out = ref.refine(view.rgb[0], view.depth[0], K, [3], gt[None], objects=objects)
     assert out.poses.shape == (1, 4, 4) and out.scores.shape == (1,)
     assert np.linalg.norm(out.poses[0, :3, 3] - gt[:3, 3]) < 0.003
@@ -111,7 +121,7 @@ def test_refine_runs_and_keeps_a_good_pose(objects):
 
 
 def test_from_pretrained_errors(tmp_path):
-    with pytest.raises(FileNotFoundError, match="missing.pth.* neither a checkpoint file nor a shipped model"):
+    with pytest.raises(FileNotFoundError, match="missing.pth.* neither 'dis', a shipped model .*checkpoint file"):
         cir.Refiner.from_pretrained(tmp_path / "missing.pth")
-    with pytest.raises(FileNotFoundError, match="small-synth"):
+    with pytest.raises(ValueError, match="small-synth"):
         cir.Refiner.from_pretrained("small-synthh")

@@ -29,7 +29,7 @@ def test_dis_improves_mssd(dataset, mode):
     image = dataset.image(init[0].scene_id, init[0].im_id)
     gt = {i.obj_id: i.pose for i in image.instances}
     assert len(init) >= 3
-    ref = cir.Refiner(flow="dis", objects=objects, preset="fast" if mode == "rgbd" else "default")
+    ref = cir.Refiner(model="dis", objects=objects, preset="fast" if mode == "rgbd" else "default")
     out = ref.refine(image.rgb(), image.depth() if mode == "rgbd" else None, image.K,
                      [e.obj_id for e in init], np.stack([e.pose for e in init]))
     before = np.array([_mssd_rel(objects[e.obj_id], e.pose, gt[e.obj_id]) for e in init])
@@ -51,6 +51,6 @@ def test_dis_scores_rank_failures_low(dataset):
     good = inst.pose.copy()
     far = inst.pose.copy()
     far[0, 3] += 0.08
-    ref = cir.Refiner(flow="dis", objects=objects, preset="fast")
+    ref = cir.Refiner(model="dis", objects=objects, preset="fast")
     out = ref.refine(image.rgb(), image.depth(), image.K, [inst.obj_id, inst.obj_id], np.stack([good, far]))
     assert out.scores[0] > out.scores[1]

@@ -77,7 +77,7 @@ def test_small_network_crops_at_its_size_and_keeps_confidence(small_weights, sce
 
 def test_dis_keeps_320x240_and_has_no_confidence(scene):
     objects, K, pose, view = scene
-    ref = cir.Refiner(flow="dis", objects=objects, config=RefineConfig(**TINY))
+    ref = cir.Refiner(model="dis", objects=objects, config=RefineConfig(**TINY))
     assert ref.config.crop_size == (320, 240)
     seen = []
     _spy_begin(ref.estimator, seen)

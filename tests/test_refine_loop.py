@@ -9,7 +9,7 @@ from cir.data.procedural import procedural_objects
 from cir.geometry import se3_inv, so3_log
 from cir.refine.loop import refine_objects
 from cir.refine.noise import perturb_poses
-from cir.refine.oracle import OracleEstimator
+from cir.testing import OracleEstimator
 from cir.refine.presets import RefineConfig, preset
 from cir.refine.views import grid_intrinsics, render_poses, to_grid
 
@@ -18,6 +18,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 W, H = 320, 240
 K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
+CROP = (320, 240)  # the authors' crop size (what the Refiner picks for the oracle)
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +55,7 @@ def test_oracle_reaches_ground_truth(scene, mode):
     assert (t0 > 5).all() or (r0 > 5).all()  # the start is really off
     est = OracleEstimator(s["gt"], s["renderer"], s["ids"])
     res = refine_objects(s["rgb"], s["depth"] if mode == "rgbd" else None, torch.from_numpy(K), s["ids"],
-                         s["points"], s["init"], s["renderer"], est, RefineConfig(outer_loops=2, inner_loops=2))
+                         s["points"], s["init"], s["renderer"], est, RefineConfig(outer_loops=2, inner_loops=2, crop_size=CROP))
     t_mm, deg = _errors(res.poses, s["gt"])
     assert (t_mm < 1.0).all(), t_mm
     assert (deg < 0.1).all(), deg
@@ -69,7 +70,7 @@ def test_wrong_oracle_is_followed(scene):
     shifted[:, 0, 3] += 0.01
     est = OracleEstimator(shifted, s["renderer"], s["ids"])
     res = refine_objects(s["rgb"], s["depth"], torch.from_numpy(K), s["ids"], s["points"], s["init"],
-                         s["renderer"], est, RefineConfig(outer_loops=2, inner_loops=1))
+                         s["renderer"], est, RefineConfig(outer_loops=2, inner_loops=1, crop_size=CROP))
     t_mm, _ = _errors(res.poses, shifted)
     assert (t_mm < 1.0).all()
     t_gt, _ = _errors(res.poses, s["gt"])

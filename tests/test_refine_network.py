@@ -21,7 +21,7 @@ def test_from_pretrained_runs_the_loop(tmp_path):
     objects = cir.Objects.from_meshes({1: trimesh.creation.box((0.08, 0.06, 0.04))})
     ref = cir.Refiner.from_pretrained(path, objects=objects,
                                       config=RefineConfig(outer_loops=1, inner_loops=1, num_views=1))
-    assert ref.flow == "learned"
+    assert ref.name == "checkpoint"
     K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
     pose = np.eye(4)
     pose[:3, 3] = [0.0, 0.0, 0.5]

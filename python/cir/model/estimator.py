@@ -18,8 +18,8 @@ from typing import Any, Optional, Union
 
 import torch
 
+from ..correspondence import PairBatch, Revision
 from ..ops import CorrPyramid, bilinear_sample
-from ..refine.estimator import PairBatch, Revision
 from .config import NetworkConfig
 from .network import CIRNetwork
 
@@ -68,7 +68,7 @@ def _both(render: torch.Tensor, crop: torch.Tensor, n: int) -> tuple[torch.Tenso
 
 
 class NetworkEstimator:
-    """A :class:`~cir.refine.estimator.CorrespondenceEstimator` driven by a :class:`CIRNetwork`.
+    """A :class:`~cir.correspondence.CorrespondenceEstimator` driven by a :class:`CIRNetwork`.
 
     Args:
         network: the network; its parameters' dtype and device are used for all its inputs.

@@ -154,9 +154,8 @@ def make_refiner(objects: Any, *, weights: str | None = None, flow: str | None =
                  threads: int | None = None):
     from .refiner import Refiner
 
-    if weights:
-        return Refiner.from_pretrained(weights, preset=preset, objects=objects, threads=threads)
-    return Refiner(flow=flow, preset=preset, objects=objects, threads=threads)  # flow None: small-synth
+    # neither: the shipped default model
+    return Refiner(model=weights or flow, preset=preset, objects=objects, threads=threads)
 
 
 def run(args: argparse.Namespace) -> int:

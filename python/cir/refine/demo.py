@@ -74,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
     except (OSError, RuntimeError, ValueError) as err:
         print(f"cir demo: error: {err}")
         return 2
-    what = "DIS flow" if args.flow == "dis" else f"learned model {args.weights or refiner.flow}"
+    what = "DIS flow" if args.flow == "dis" else f"learned model {args.weights or refiner.name}"
     print(f"cir demo: refining with {what}, {args.mode.upper()}, preset {args.preset!r}")
     result = refine_estimates(ds, init, refiner, mode=args.mode, progress=False)
     write_results(os.path.join(out, "refined.csv"), result.estimates)

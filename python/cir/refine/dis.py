@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 import torch
 
-from .estimator import PairBatch, Revision
+from ..correspondence import PairBatch, Revision
 from .views import GRID_OFFSET
 
 _PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
@@ -64,7 +64,7 @@ class _State:
 
 
 class DisEstimator:
-    """DIS optical flow as the correspondence proposer (``cir.Refiner(flow="dis")``).
+    """DIS optical flow as the correspondence proposer (``cir.Refiner(model="dis")``).
 
     Args:
         preset: OpenCV DIS preset, ``"ultrafast"``, ``"fast"`` or ``"medium"``.

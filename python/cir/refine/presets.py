@@ -86,7 +86,7 @@ _PRESETS = {
 
 PRESET_NAMES = ("fast", "default", "accurate")
 
-# DisEstimator keyword arguments per preset (``Refiner(flow="dis", preset=...)``)
+# DisEstimator keyword arguments per preset (``Refiner(model="dis", preset=...)``)
 DIS_OPTIONS: dict[str, dict] = {"fast": {}, "default": {}, "accurate": {"finest_scale": 0}}
 
 

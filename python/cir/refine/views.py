@@ -8,16 +8,30 @@ those pixels and the grid intrinsics follow without approximation::
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Hashable, Sequence
 
 import numpy as np
 import torch
 
-from ..geometry import inverse_depth, so3_exp  # noqa: F401  (inverse_depth: re-exported for the loop)
-from ..ops.problems import view_offsets
+from ..geometry import so3_exp
 
 GRID_OFFSET = 1
+
+
+def view_offsets(num_views: int, dtype=torch.float64) -> torch.Tensor:
+    """Rotation vectors of the refiner's views: identity, then +-22.5 deg (and +-45 deg) about x, y, z."""
+    vecs = [torch.zeros(3, dtype=dtype)]
+    for angle in (22.5, 45.0):
+        for axis in range(3):
+            for sign in (1, -1):
+                v = torch.zeros(3, dtype=dtype)
+                v[axis] = sign * math.radians(angle)
+                vecs.append(v)
+    if num_views > len(vecs):
+        raise ValueError(f"view_offsets: at most {len(vecs)} views, got {num_views}")
+    return torch.stack(vecs[:num_views])
 
 
 def render_poses(G: torch.Tensor, num_views: int) -> torch.Tensor:

@@ -1,8 +1,8 @@
 """One training step: crop and render around the perturbed pose, unroll the inner loop, score it.
 
-The crop and render code is the refinement loop's own (``cir.data.crops``,
-``cir.refine.views``); the unrolled inner loop keeps the graph through the
-network's revisions and BD-PnP's Gauss-Newton steps.
+Pairs and inner steps are the refinement loop's own (:mod:`cir.refine.step`);
+training keeps the graph through the network's revisions and BD-PnP's
+Gauss-Newton steps and collects every step's pose and targets for the loss.
 """
 from __future__ import annotations
 
@@ -12,11 +12,10 @@ from typing import Any, Sequence
 
 import torch
 
-from ..data.crops import crop_inputs
-from ..refine.estimator import PairBatch
-from ..refine.induced import induced
-from ..refine.loop import solve_pose
-from ..refine.views import grid_intrinsics, inverse_depth, render_depth_on_grid, render_poses, render_views, to_grid
+from ..correspondence import PairBatch
+from ..geometry import inverse_depth
+from ..refine.step import begin, inner_step, make_pairs, solver_settings
+from ..refine.views import render_depth_on_grid
 from .losses import ground_truth_flow, pose_metrics, sequence_loss, stack_symmetries
 
 BACKENDS = ("auto", "native", "torch")
@@ -79,29 +78,21 @@ class Batch:
 
 
 def prepare_pairs(batch: Batch, renderer: Any, points: torch.Tensor, crop_size: tuple[int, int], num_views: int):
-    """Crops at the initial pose, renders around it, the GT object depth on the grid: as the loop does."""
-    rgb_only = batch.depth is None
-    G = batch.init
-    crops = crop_inputs(batch.rgb, batch.K, G, points, depth=batch.depth, size=crop_size)
-    K4 = grid_intrinsics(crops.K, STRIDE)
-    Gr = render_poses(G, num_views)
-    renders = render_views(renderer, batch.obj_ids, Gr, crops.K, crop_size)
-    render_invd = inverse_depth(to_grid(renders.depth, STRIDE))
-    render_mask = render_invd > 0
+    """The loop's pairs at the initial pose, and the ground truth's object depth on the grid."""
+    pairs = make_pairs(batch.rgb, batch.depth, batch.K, batch.init, points, batch.obj_ids, renderer,
+                       crop_size=crop_size, num_views=num_views, stride=STRIDE).pairs
     grid = (crop_size[0] // STRIDE, crop_size[1] // STRIDE)
-    gt_invd = inverse_depth(render_depth_on_grid(renderer, batch.obj_ids, batch.gt, K4, grid))
-    if rgb_only:
-        crop_invd, crop_mask = render_invd[:, 0].clone(), render_mask[:, 0].clone()
-        visible = gt_invd > 0
-    else:
-        crop_invd = inverse_depth(to_grid(crops.depth.to(torch.float64), STRIDE))
-        crop_mask = torch.ones_like(crop_invd, dtype=torch.bool)
-        both = (crop_invd > 0) & (gt_invd > 0)
-        safe = lambda d: torch.where(both, d, torch.ones_like(d))  # noqa: E731
-        visible = both & ((1 / safe(crop_invd) - 1 / safe(gt_invd)).abs() < VISIBLE_DEPTH_TOLERANCE_M)
-    pairs = PairBatch(crop_rgb=crops.rgb, crop_invd=crop_invd, crop_mask=crop_mask, render_rgb=renders.rgb,
-                      render_invd=render_invd, render_mask=render_mask, K=K4, Gr=Gr, rgb_only=rgb_only)
-    return pairs, gt_invd, visible
+    gt_invd = inverse_depth(render_depth_on_grid(renderer, batch.obj_ids, batch.gt, pairs.K, grid))
+    return pairs, gt_invd, _visible(pairs, gt_invd)
+
+
+def _visible(pairs: PairBatch, gt_invd: torch.Tensor) -> torch.Tensor:
+    """(B, H4, W4) crop pixels that show the object: where the sensor agrees with the GT render."""
+    if pairs.rgb_only:
+        return gt_invd > 0
+    both = (pairs.crop_invd > 0) & (gt_invd > 0)
+    safe = lambda d: torch.where(both, d, torch.ones_like(d))  # noqa: E731
+    return both & ((1 / safe(pairs.crop_invd) - 1 / safe(gt_invd)).abs() < VISIBLE_DEPTH_TOLERANCE_M)
 
 
 def _degrees(x: torch.Tensor) -> float:
@@ -126,26 +117,20 @@ def train_step(estimator: Any, batch: Batch, renderer: Any, points: torch.Tensor
         raise ValueError(f"train_step: the batch is {'RGB' if rgb_only else 'RGB-D'} but the network config "
                          f"has rgb_only={estimator.config.rgb_only}")
     sym = None if symmetries is None else stack_symmetries(symmetries)
-    solver = estimator.solver_settings(rgb_only)
+    solver = solver_settings(estimator, rgb_only) | {"backend": config.backend}
     gt_r2i, gt_i2r = ground_truth_flow(batch.gt, sym, pairs.Gr, pairs.K, pairs.render_invd, gt_invd)
     mask_r2i = pairs.render_mask
     mask_i2r = visible[:, None].expand_as(pairs.render_mask)
-    state = estimator.begin(pairs)
+    state = begin(estimator, pairs)
     G = batch.init.clone()
-    crop_invd, crop_mask = pairs.crop_invd, pairs.crop_mask
     poses, revisions = [], []
-    grid = (size[0] // STRIDE, size[1] // STRIDE)
     for it in range(config.inner_loops):
-        Gin = G.detach() if config.detach_pose else G
-        ind_r2i, ind_i2r = induced(Gin, pairs.Gr, pairs.K, pairs.render_invd, crop_invd)
-        rev = estimator.revise(state, Gin, ind_r2i, ind_i2r)
-        G, _ = solve_pose(Gin, pairs.Gr, pairs.K, pairs.render_invd, pairs.render_mask, crop_invd, crop_mask, rev,
-                          iters=config.solver_steps, rgb_only=rgb_only, backend=config.backend, **solver)
+        out = inner_step(estimator, state, G.detach() if config.detach_pose else G, solver_steps=config.solver_steps,
+                         solver=solver, renderer=renderer, obj_ids=batch.obj_ids,
+                         refresh_depth=it + 1 < config.inner_loops)
+        G = out.G
         poses.append(G)
-        revisions.append((rev.tgt_r2i, rev.tgt_i2r))
-        if rgb_only and it + 1 < config.inner_loops:
-            crop_invd = inverse_depth(render_depth_on_grid(renderer, batch.obj_ids, G.detach(), pairs.K, grid))
-            crop_mask = crop_invd > 0
+        revisions.append((out.revision.tgt_r2i, out.revision.tgt_i2r))
     loss, metrics = sequence_loss(poses, revisions, batch.gt, sym, gt_r2i, gt_i2r, mask_r2i, mask_i2r,
                                   gamma=config.gamma, pose_weight=config.pose_weight, flow_weight=config.flow_weight)
     with torch.no_grad():

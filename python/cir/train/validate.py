@@ -71,7 +71,7 @@ class Validator:
         was_training = network.training
         network.eval()
         try:
-            refiner = Refiner(flow="learned", estimator=NetworkEstimator(network, backend=backend), objects=self.objects,
+            refiner = Refiner(estimator=NetworkEstimator(network, backend=backend), objects=self.objects,
                               config=RefineConfig(outer_loops=c.outer_loops, inner_loops=c.inner_loops,
                                                   num_views=c.num_views))
             run = refine_estimates(self.dataset, self.init, refiner, mode="rgb" if self.rgb_only else "rgbd",

@@ -1,4 +1,4 @@
-"""An oracle estimator for tests: correspondences induced by the ground-truth pose.
+"""An oracle estimator (tests and benchmarks): correspondences induced by the ground-truth pose.
 
 Its targets are exactly what a perfect correspondence proposer would return,
 so the loop (crops, renders, grids, BD-PnP) must then reach the ground truth.
@@ -12,9 +12,10 @@ from typing import Any, Hashable, Sequence
 
 import torch
 
-from .estimator import PairBatch, Revision
-from . import induced as _induced
-from .views import inverse_depth, render_depth_on_grid
+from ..correspondence import PairBatch, Revision
+from ..geometry import inverse_depth
+from ..refine import induced as _induced
+from ..refine.views import render_depth_on_grid
 
 
 @dataclass

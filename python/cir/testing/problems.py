@@ -1,4 +1,4 @@
-"""Synthetic inputs for the ops, shared by the tests and the benchmarks.
+"""Synthetic BD-PnP problems, shared by the tests and the benchmarks.
 
 :func:`bdpnp_problem` builds a BD-PnP instance whose targets are made exactly
 from a known pose, so a correct solver must recover that pose.
@@ -11,7 +11,8 @@ from typing import Optional
 
 import torch
 
-from ..geometry import pixel_grid, project, se3_exp, se3_inv, so3_exp, transform_points, unproject
+from ..geometry import lift, pixel_grid, project, se3_exp, se3_inv, so3_exp, transform_points
+from ..refine.views import render_poses
 
 
 @dataclass
@@ -30,20 +31,6 @@ class BdpnpProblem:
     def args(self) -> tuple:
         return (self.G0, self.Gr, self.K, self.invd_r, self.tgt_r2i, self.w_r2i,
                 self.invd_i, self.tgt_i2r, self.w_i2r)
-
-
-def view_offsets(num_views: int, dtype=torch.float64) -> torch.Tensor:
-    """Rotation vectors of the refiner's views: identity, then +-22.5 deg (and +-45 deg) about x, y, z."""
-    vecs = [torch.zeros(3, dtype=dtype)]
-    for angle in (22.5, 45.0):
-        for axis in range(3):
-            for sign in (1, -1):
-                v = torch.zeros(3, dtype=dtype)
-                v[axis] = sign * math.radians(angle)
-                vecs.append(v)
-    if num_views > len(vecs):
-        raise ValueError(f"view_offsets: at most {len(vecs)} views, got {num_views}")
-    return torch.stack(vecs[:num_views])
 
 
 def _blob_inverse_depth(B, n, H, W, gen, dtype) -> torch.Tensor:
@@ -92,24 +79,17 @@ def bdpnp_problem(
     G0 = se3_exp(random_twist(math.radians(rot_deg), trans_m)) @ G_true
     # renders around a previous estimate, as in the refiner: views rotate about the object's axes
     G_est = se3_exp(random_twist(math.radians(rot_deg) / 2, trans_m / 2)) @ G_true
-    offsets = torch.eye(4, dtype=dtype).repeat(N, 1, 1)
-    offsets[:, :3, :3] = so3_exp(view_offsets(N, dtype))
-    Gr = G_est[:, None] @ offsets[None]
+    Gr = render_poses(G_est, N)
 
     Kp = K[:, None, None, None]
-    uv = pixel_grid(H, W, dtype=dtype)
     invd_r = _blob_inverse_depth(B, N, H, W, gen, dtype)
     invd_i = _blob_inverse_depth(B, 1, H, W, gen, dtype)[:, 0]
     if holes > 0:
         invd_i = torch.where(torch.rand(B, H, W, generator=gen, dtype=dtype) < holes, torch.zeros_like(invd_i), invd_i)
 
-    def lift(invd):
-        d = torch.where(invd > 0, invd, torch.ones_like(invd))
-        return unproject(torch.cat([uv.expand(*invd.shape, 2), d[..., None]], -1), Kp)
-
-    X_r = lift(invd_r)
+    X_r = lift(invd_r, Kp)[0]
     tgt_r2i = project(transform_points((G_true[:, None] @ se3_inv(Gr))[:, :, None, None], X_r), Kp)
-    X_i = lift(invd_i[:, None])
+    X_i = lift(invd_i[:, None], Kp)[0]
     tgt_i2r = project(transform_points((Gr @ se3_inv(G_true)[:, None])[:, :, None, None], X_i), Kp)
     if noise > 0:
         tgt_r2i = tgt_r2i + noise * torch.randn(tgt_r2i.shape, generator=gen, dtype=dtype) * torch.tensor([1, 1, 1e-3], dtype=dtype)

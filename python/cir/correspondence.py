@@ -1,10 +1,10 @@
 """The seam between the refinement loop and whatever proposes correspondences.
 
-The loop (``cir.refine.loop``) owns crops, renders, induced correspondences
+The refinement step (``cir.refine.step``) owns crops, renders, induced correspondences
 and BD-PnP. A correspondence estimator owns how the targets and weights that
 BD-PnP fits are obtained: the learned GRU update (``cir.model``), OpenCV DIS
 optical flow (``cir.refine.dis``), or an oracle built from the ground truth
-(tests). All tensors live on the 1/4-resolution correspondence grid
+(``cir.testing``). All tensors live on the 1/4-resolution correspondence grid
 (H4 x W4 = 60 x 80 for 240 x 320 crops) unless named otherwise.
 
 An estimator may also define ``solver_settings(rgb_only) -> dict`` of

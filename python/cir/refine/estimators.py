@@ -1,0 +1,104 @@
+"""Correspondence estimators by name, and the one place that decides what a Refiner runs.
+
+The registry maps a name to a factory: ``"dis"`` (OpenCV DIS flow, training-free),
+``"network"`` (a learned checkpoint, ``path=...``); ``cir.testing`` adds
+``"oracle"`` (ground truth) when imported. :func:`resolve_model` turns the
+Refiner's ``model`` / ``preset`` / ``config`` into one :class:`ModeSetup` per
+mode (RGB-D and RGB): an estimator and a schedule whose crop size is final.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, replace
+from typing import Any, Callable
+
+from ..model import NetworkEstimator
+from ..model.pretrained import DEFAULT_MODEL, PRETRAINED, PretrainedModel
+from .dis import DisEstimator
+from .presets import DIS_OPTIONS, RefineConfig, preset as named_preset
+
+_FACTORIES: dict[str, Callable[..., Any]] = {}
+
+
+def register_estimator(name: str, factory: Callable[..., Any]) -> None:
+    """Make ``make_estimator(name, **kwargs)`` call ``factory(**kwargs)``."""
+    _FACTORIES[name] = factory
+
+
+def make_estimator(name: str, **kwargs: Any) -> Any:
+    if name not in _FACTORIES:
+        raise ValueError(f"unknown estimator {name!r}; registered: {', '.join(sorted(_FACTORIES))}")
+    return _FACTORIES[name](**kwargs)
+
+
+register_estimator("dis", lambda preset="default", **kw: DisEstimator(**(DIS_OPTIONS.get(preset, {}) | kw)))
+register_estimator("network", lambda path, **kw: NetworkEstimator.from_checkpoint(path, **kw))
+
+
+@dataclass
+class ModeSetup:
+    """What refines the images of one mode (with or without depth)."""
+
+    name: str  # "dis", a shipped model's name, "checkpoint" or "custom"
+    estimator: Any
+    config: RefineConfig  # crop_size resolved for this estimator
+    fallback: bool = False  # a shipped RGB-D-only model's DIS stand-in for RGB images
+
+
+def _final(config: RefineConfig, estimator: Any) -> RefineConfig:
+    # the crop size is decided here, once: explicit, the network's, or the authors' 320 x 240
+    return replace(config, crop_size=config.crop_size_for(estimator)).validate()
+
+
+def _dis(preset: str, config: RefineConfig | None) -> ModeSetup:
+    est = make_estimator("dis", preset=preset)
+    return ModeSetup("dis", est, _final(config or named_preset(preset), est))
+
+
+def _shipped_schedule(model: PretrainedModel, preset: str) -> RefineConfig:
+    if preset not in model.schedules:
+        return named_preset(preset, learned=True)  # names the valid presets in its error
+    outer, inner = model.schedules[preset]
+    return named_preset(preset, learned=True, outer_loops=outer, inner_loops=inner, crop_size=model.crop_size)
+
+
+def resolve_model(model: str | os.PathLike | None = None, *, preset: str = "default", config: RefineConfig | None = None,
+                  estimator: Any = None, rgb_estimator: Any = None) -> dict[bool, ModeSetup]:
+    """``{False: RGB-D setup, True: RGB setup}`` for a Refiner.
+
+    Args:
+        model: None (the shipped default), ``"dis"``, a shipped model's name or a checkpoint path.
+        preset: ``fast`` / ``default`` / ``accurate``; a shipped model names its own loops for each.
+        config: a full schedule, overriding the preset (not for a shipped model's DIS stand-in).
+        estimator, rgb_estimator: custom estimators (override ``model``); RGB images go to
+            ``rgb_estimator`` when given, else to ``estimator``.
+    """
+    if estimator is not None:
+        learned = not isinstance(estimator, DisEstimator)
+        cfg = config or named_preset(preset, learned=learned)
+        rgbd = ModeSetup("custom", estimator, _final(cfg, estimator))
+        rgb_est = rgb_estimator if rgb_estimator is not None else estimator
+        return {False: rgbd, True: ModeSetup("custom", rgb_est, _final(cfg, rgb_est))}
+    if model is None:
+        model = DEFAULT_MODEL or "dis"
+    if model == "dis":
+        setup = _dis(preset, config)
+        return {False: setup, True: setup}
+    if isinstance(model, str) and model in PRETRAINED:
+        shipped = PRETRAINED[model]
+        cfg = config or _shipped_schedule(shipped, preset)
+        rgbd_est = make_estimator("network", path=shipped.path(False))
+        rgbd = ModeSetup(model, rgbd_est, _final(cfg, rgbd_est))
+        if shipped.rgb_file is None:
+            return {False: rgbd, True: replace(_dis(preset, None), fallback=True)}
+        rgb_est = make_estimator("network", path=shipped.path(True))
+        return {False: rgbd, True: ModeSetup(model, rgb_est, _final(cfg, rgb_est))}
+    path = os.fspath(model)
+    if not os.path.exists(path):
+        what = f"Refiner: model {path!r} is neither 'dis', a shipped model ({', '.join(sorted(PRETRAINED))}) nor"
+        if os.sep in path or path.endswith((".pth", ".pt")):
+            raise FileNotFoundError(f"{what} an existing checkpoint file")
+        raise ValueError(f"{what} a checkpoint file")
+    est = make_estimator("network", path=path)
+    setup = ModeSetup("checkpoint", est, _final(config or named_preset(preset, learned=True), est))
+    return {False: setup, True: setup}
