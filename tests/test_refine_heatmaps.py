@@ -1,7 +1,6 @@
 """Last-iteration confidence maps of a learned model: kept by the Refiner, saved by `cir refine
 --save-heatmaps`, drawn by `cir viz --heatmaps`; and the crop size taken from the network's config."""
 import os
-from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -115,9 +114,7 @@ def test_refine_saves_and_viz_draws_heatmaps(dataset, small_weights, tmp_path, m
     make = cli_refine.make_refiner
 
     def tiny(*args, **kwargs):  # the real CLI path, with a one-iteration schedule
-        ref = make(*args, **kwargs)
-        ref.config = replace(ref.config, **TINY)
-        return ref
+        return make(*args, **kwargs).configure(**TINY)
 
     monkeypatch.setattr(cli_refine, "make_refiner", tiny)
     init_csv, out_csv, heat_dir, viz_dir = (tmp_path / n for n in ("init.csv", "out.csv", "heat", "viz"))

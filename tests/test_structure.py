@@ -1,0 +1,98 @@
+"""The package's layering: no module imports from a layer above its own; fixtures stay out of `import cir`."""
+import ast
+import os
+import subprocess
+import sys
+
+import pytest
+
+import cir
+
+ROOT = os.path.dirname(cir.__file__)
+# lower number = lower layer; a module may import from its own layer or below
+LAYERS = {
+    "geometry": 0, "render": 0, "_native": 0,
+    "ops": 1, "data": 1, "correspondence": 1,
+    "model": 2, "eval": 2,
+    "refine": 3,
+    "train": 4, "testing": 4,
+    "cli": 5, "__init__": 5,
+}
+
+
+def _top(module_file: str) -> str:
+    rel = os.path.relpath(module_file, ROOT)
+    return rel.split(os.sep)[0].removesuffix(".py")
+
+
+def _imports(path: str):
+    """(line, top-level cir package imported) of every import in the file, function-local ones included."""
+    tree = ast.parse(open(path, encoding="utf-8").read(), path)
+    package = os.path.relpath(os.path.dirname(path), os.path.dirname(ROOT)).split(os.sep)  # e.g. ["cir", "refine"]
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package[: len(package) - node.level + 1]
+                parts = base + (node.module.split(".") if node.module else [])
+                names = [parts + [a.name] for a in node.names] if len(parts) == 1 else [parts]
+            else:
+                names = [node.module.split(".")] if node.module else []
+            for parts in names:
+                if parts[0] == "cir" and len(parts) > 1:
+                    yield node.lineno, parts[1]
+        elif isinstance(node, ast.Import):
+            for a in node.names:
+                parts = a.name.split(".")
+                if parts[0] == "cir" and len(parts) > 1:
+                    yield node.lineno, parts[1]
+
+
+def _modules():
+    for folder, _, files in os.walk(ROOT):
+        for f in files:
+            if f.endswith(".py"):
+                yield os.path.join(folder, f)
+
+
+def test_every_top_level_part_has_a_layer():
+    tops = {_top(p) for p in _modules()}
+    assert tops <= set(LAYERS), tops - set(LAYERS)
+
+
+def test_no_module_imports_from_a_layer_above_it():
+    upward = []
+    for path in _modules():
+        own = LAYERS[_top(path)]
+        for line, imported in _imports(path):
+            if LAYERS.get(imported, -1) > own:
+                upward.append(f"{os.path.relpath(path, ROOT)}:{line} imports cir.{imported}")
+    assert not upward, "\n".join(upward)
+
+
+def test_the_layer_check_sees_an_upward_import(tmp_path, monkeypatch):
+    # a check that can fail: a model module importing the refine layer is caught
+    bad = tmp_path / "cir" / "model"
+    bad.mkdir(parents=True)
+    (bad / "x.py").write_text("def f():\n    from ..refine import loop\n")
+    monkeypatch.setattr(sys.modules[__name__], "ROOT", str(tmp_path / "cir"))
+    assert list(_imports(str(bad / "x.py"))) == [(2, "refine")]
+
+
+def test_import_cir_loads_no_fixtures_and_the_oracle_registers_with_cir_testing():
+    code = ("import sys, cir; cir.Refiner; cir.Objects\n"
+            "assert not [m for m in sys.modules if m.startswith('cir.testing')], 'fixtures imported'\n"
+            "from cir.refine.estimators import make_estimator\n"
+            "try:\n    make_estimator('oracle', true_poses=[[[1.0]]])\nexcept ValueError as e:\n"
+            "    assert 'unknown estimator' in str(e)\nelse:\n    raise AssertionError('oracle without cir.testing')\n"
+            "import cir.testing, torch\n"
+            "est = make_estimator('oracle', true_poses=torch.eye(4)[None])\n"
+            "assert type(est).__name__ == 'OracleEstimator'\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+
+
+def test_make_estimator_names_the_registered_ones():
+    from cir.refine.estimators import make_estimator
+
+    with pytest.raises(ValueError, match="unknown estimator 'raft'; registered: .*dis.*network"):
+        make_estimator("raft")
