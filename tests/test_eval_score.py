@@ -218,5 +218,5 @@ def test_cli_reports_bad_input_without_a_traceback(dataset, tmp_path, capsys):
     from cir.cli import main
 
     rc = main(["eval", "--dataset", str(dataset), "--results", str(_write(tmp_path, ["1,2,3"])), "--no-progress"])
-    assert rc == 1
+    assert rc == 2  # an input error: nothing done
     assert ":2:" in capsys.readouterr().err

@@ -40,7 +40,7 @@ def test_refine_cli_end_to_end(dataset, tmp_path, capsys):
     rc = main(["refine", "--dataset", dataset.root, "--init", str(init_csv), "--out", str(out_csv),
                "--preset", "fast", "--quiet"])
     err = capsys.readouterr().err
-    assert rc == 0
+    assert rc == 1  # finished, some rows skipped
     assert "obj_id 99 is not in" in err
     assert "image 999 is not in" in err
     assert "behind the camera" in err

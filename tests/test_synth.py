@@ -130,10 +130,10 @@ def test_objects_from_a_models_folder(tmp_path, synth_root):
 
 
 def test_bad_arguments(tmp_path, capsys):
-    assert main(["synth", str(tmp_path / "x"), "--scenes", "0", "--quiet"]) == 1
-    assert "scenes must be at least 1" in capsys.readouterr().out
-    assert main(["synth", str(tmp_path / "y"), "--objects", str(tmp_path / "nowhere"), "--quiet"]) == 1
-    assert "models_info.json" in capsys.readouterr().out
+    assert main(["synth", str(tmp_path / "x"), "--scenes", "0", "--quiet"]) == 2  # usage error: exit 2, as every command
+    assert "scenes must be at least 1" in capsys.readouterr().err
+    assert main(["synth", str(tmp_path / "y"), "--objects", str(tmp_path / "nowhere"), "--quiet"]) == 2
+    assert "models_info.json" in capsys.readouterr().err
 
 
 def test_sensor_depth_model():

@@ -50,7 +50,14 @@ def main(argv: list[str] | None = None) -> int:
     full = argparse.ArgumentParser(prog=f"cir {name}", description=COMMANDS[name][1])
     module.configure_parser(full)
     args = full.parse_args(argv[1:])
-    return int(module.run(args) or 0)
+    from .io import Interrupts
+
+    try:
+        with Interrupts():  # SIGTERM too ends in KeyboardInterrupt, which commands catch to keep their work
+            return int(module.run(args) or 0)
+    except KeyboardInterrupt:  # commands keep their finished work themselves; here: no traceback
+        print(f"cir {name}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ import argparse
 import json
 import os
 import shutil
+import sys
 import time
 from dataclasses import dataclass
 
@@ -307,8 +308,8 @@ def run(args: argparse.Namespace) -> int:
             objects_per_image=(args.min_per_image, args.max_per_image), progress=not args.quiet,
         )
     except (ValueError, KeyError, OSError, RuntimeError) as err:
-        print(f"cir synth: error: {err}")
-        return 1
+        print(f"cir synth: error: {err}", file=sys.stderr)
+        return 2  # the exit code of every command's usage / input errors (cir.io.EXIT_FAILED)
     print(f"wrote {summary.images} images ({summary.instances} object instances) in {summary.scenes} scene(s) "
           f"to {summary.root} in {summary.seconds:.1f} s")
     return 0

@@ -28,10 +28,41 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+def _usage_problem(args: argparse.Namespace) -> str | None:
+    """What is wrong with the options (output paths, device), found before any work; None if nothing."""
+    from cir.io import OutputPathError, check_output_file
+
+    try:
+        if args.out:
+            check_output_file(args.out, "--out")
+        if args.plot:
+            check_output_file(args.plot, "--plot")
+    except OutputPathError as err:
+        return str(err)
+    if args.device is not None:
+        import torch
+
+        from cir.train.distributed import NO_CUDA
+
+        try:
+            device = torch.device(args.device)
+        except (RuntimeError, ValueError) as err:
+            return f"--device {args.device!r}: {err}"
+        if device.type == "cuda" and not torch.cuda.is_available():
+            return f"--device {args.device}: {NO_CUDA}"
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
+    from cir.io import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_PARTIAL, atomic_write, describe_error
+
     from .score import score_results
     from .settings import EvalSettings
 
+    problem = _usage_problem(args)
+    if problem:
+        print(f"cir eval: error: {problem}", file=sys.stderr)
+        return EXIT_FAILED
     metrics = tuple(m.strip().lower() for m in args.metrics.split(",") if m.strip())
     delta = args.vsd_delta
     if delta is None:
@@ -40,23 +71,34 @@ def run(args: argparse.Namespace) -> int:
         settings = EvalSettings(vsd_delta=delta, metrics=metrics)
         scores = score_results(args.dataset, args.results, args.split, settings=settings, models=args.models,
                                progress=not args.no_progress, device=args.device)
-    except (ValueError, FileNotFoundError, KeyError) as err:
-        print(f"cir eval: error: {err}", file=sys.stderr)
-        return 1
+    except (ValueError, OSError, KeyError) as err:
+        print(f"cir eval: error: {describe_error(err)}", file=sys.stderr)
+        return EXIT_FAILED
+    except KeyboardInterrupt:
+        print("cir eval: interrupted; nothing written", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    for message in scores.skipped:
+        print(f"cir eval: {message}", file=sys.stderr)
     print(format_table(scores))
-    if args.out:
-        parent = os.path.dirname(args.out)
-        if parent:
-            os.makedirs(parent, exist_ok=True)
-        with open(args.out, "w") as f:
-            json.dump(scores.to_json(), f, indent=2)
-        print(f"scores written to {args.out}")
-    if args.plot:
-        from .plot import plot_recall
+    try:  # a full disk or an I/O error leaves any previous file whole
+        if args.out:
+            with atomic_write(args.out) as f:
+                json.dump(scores.to_json(), f, indent=2)
+            print(f"scores written to {args.out}")
+        if args.plot:
+            from .plot import plot_recall
 
-        plot_recall(scores, args.plot)
-        print(f"recall plot written to {args.plot}")
-    return 0
+            plot_recall(scores, args.plot)
+            print(f"recall plot written to {args.plot}")
+    except OSError as err:
+        print(f"cir eval: error: could not write {err.filename or 'the output'}: {err.strerror or err}",
+              file=sys.stderr)
+        return EXIT_FAILED
+    if scores.skipped:
+        print(f"cir eval: {scores.estimates_scored} estimate(s) scored, {len(scores.skipped)} row(s) or image(s) "
+              "skipped (above)", file=sys.stderr)
+        return EXIT_PARTIAL
+    return EXIT_OK
 
 
 def format_table(scores) -> str:

@@ -22,11 +22,13 @@ __all__ = ["compute_errors"]
 
 
 def compute_errors(dataset: Any, estimates: list, jobs: list, settings: EvalSettings, *,
-                   progress: bool = False, device: Any = None, renderer: Any = None) -> dict:
+                   progress: bool = False, device: Any = None, renderer: Any = None,
+                   skipped: list | None = None) -> dict:
     """``{(scene_id, im_id, obj_id): {metric: (E, G, T) normalised errors}}`` for every target.
 
     ``jobs`` lists, per target image, ``(image, [(obj_id, valid, gt_ids, estimate indices)])``
-    as built by :func:`cir.eval.score.score_estimates`.
+    as built by :func:`cir.eval.score.score_estimates`. An image whose VSD fails (a bad depth PNG)
+    gets VSD 1 (a miss) for its estimates and a message in ``skipped``; the other images go on.
     """
     from cir.data.results import metres_to_mm
 
@@ -84,7 +86,8 @@ def compute_errors(dataset: Any, estimates: list, jobs: list, settings: EvalSett
             _fill(out, obj_pairs, "mspd", (settings.mspd_reference_width / width) * vals[:, None])
 
     if "vsd" in settings.metrics:
-        _vsd_errors(dataset, jobs, out, est_pose, gt_pose, settings, progress, renderer)
+        _vsd_errors(dataset, jobs, out, est_pose, gt_pose, settings, progress, renderer,
+                    skipped if skipped is not None else [])
     return out
 
 
@@ -119,7 +122,7 @@ def _image_width(dataset, jobs) -> float:
     return 640.0
 
 
-def _vsd_errors(dataset, jobs, out, est_pose, gt_pose, settings, progress, renderer):
+def _vsd_errors(dataset, jobs, out, est_pose, gt_pose, settings, progress, renderer, skipped):
     from tqdm import tqdm
 
     info = dataset.models_info
@@ -133,28 +136,41 @@ def _vsd_errors(dataset, jobs, out, est_pose, gt_pose, settings, progress, rende
         if not image.has_depth():
             raise FileNotFoundError(f"VSD needs depth images: scene {image.scene_id}, image {image.im_id} has none "
                                     "(score without VSD with --metrics mssd,mspd)")
-        depth = image.depth_mm()
-        if hasattr(renderer, "resize"):
-            renderer.resize(depth.shape[1], depth.shape[0])
-        K = np.asarray(image.K, dtype=np.float64)
-        fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-        gt_depth: dict[int, np.ndarray] = {}
-        for obj_id, _, gt_ids, chosen in groups:
-            key = (image.scene_id, image.im_id, obj_id)
-            diameter = float(info[obj_id]["diameter"])
-            for e_k, i in enumerate(chosen):
-                pose = est_pose[i]
-                est_depth = None
-                for g_k, gt_id in enumerate(gt_ids):
-                    R_g, t_g = gt_pose(image, gt_id)
-                    # Toolkit shortcut: bounding spheres' projections apart -> VSD = 1.
-                    if pose is None or not sphere_projections_overlap(0.5 * diameter, pose[1], t_g):
-                        out[key]["vsd"][e_k, g_k, :] = 1.0
-                        continue
-                    if est_depth is None:
-                        est_depth = renderer.render_object(obj_id, pose[0], pose[1], fx, fy, cx, cy)["depth"]
-                    if gt_id not in gt_depth:
-                        gt_depth[gt_id] = renderer.render_object(obj_id, R_g, t_g, fx, fy, cx, cy)["depth"]
-                    out[key]["vsd"][e_k, g_k, :] = vsd_from_depths(
-                        est_depth, gt_depth[gt_id], depth, K, settings.vsd_delta, settings.vsd_taus,
-                        settings.vsd_normalized_by_diameter, diameter, "step")
+        try:  # one bad depth image never costs the others
+            _vsd_image(image, groups, out, est_pose, gt_pose, settings, renderer, info)
+        except Exception as err:
+            from cir.io import describe_error
+
+            for obj_id, *_ in groups:
+                out[(image.scene_id, image.im_id, obj_id)]["vsd"][:] = 1.0
+            skipped.append(f"scene {image.scene_id} image {image.im_id}: {describe_error(err)}; "
+                           "its estimates count as VSD misses")
+
+
+def _vsd_image(image, groups, out, est_pose, gt_pose, settings, renderer, info):
+    """VSD of one image's scored estimates, into ``out``."""
+    depth = image.depth_mm()
+    if hasattr(renderer, "resize"):
+        renderer.resize(depth.shape[1], depth.shape[0])
+    K = np.asarray(image.K, dtype=np.float64)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    gt_depth: dict[int, np.ndarray] = {}
+    for obj_id, _, gt_ids, chosen in groups:
+        key = (image.scene_id, image.im_id, obj_id)
+        diameter = float(info[obj_id]["diameter"])
+        for e_k, i in enumerate(chosen):
+            pose = est_pose[i]
+            est_depth = None
+            for g_k, gt_id in enumerate(gt_ids):
+                R_g, t_g = gt_pose(image, gt_id)
+                # Toolkit shortcut: bounding spheres' projections apart -> VSD = 1.
+                if pose is None or not sphere_projections_overlap(0.5 * diameter, pose[1], t_g):
+                    out[key]["vsd"][e_k, g_k, :] = 1.0
+                    continue
+                if est_depth is None:
+                    est_depth = renderer.render_object(obj_id, pose[0], pose[1], fx, fy, cx, cy)["depth"]
+                if gt_id not in gt_depth:
+                    gt_depth[gt_id] = renderer.render_object(obj_id, R_g, t_g, fx, fy, cx, cy)["depth"]
+                out[key]["vsd"][e_k, g_k, :] = vsd_from_depths(
+                    est_depth, gt_depth[gt_id], depth, K, settings.vsd_delta, settings.vsd_taus,
+                    settings.vsd_normalized_by_diameter, diameter, "step")

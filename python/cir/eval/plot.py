@@ -38,8 +38,9 @@ def plot_recall(scores, path: str | os.PathLike) -> None:
         ax.legend(loc="lower right")
     fig.suptitle(f"BOP19 average recall {scores.average_recall:.3f}")
     fig.tight_layout()
-    parent = os.path.dirname(os.fspath(path))
-    if parent:
-        os.makedirs(parent, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    from cir.io import save_figure
+
+    try:
+        save_figure(fig, path, dpi=100)
+    finally:
+        plt.close(fig)

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import os
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Iterable
 
 import numpy as np
@@ -43,12 +43,15 @@ class Scores:
         tables: per metric, recall for every (tau, threshold) and per object.
         average_time_per_image: mean of the per-image times in seconds, -1 when unknown.
         estimates_scored: how many estimates took part (the top ones of each target).
+        skipped: what was left out and why: rows naming an image the split lacks, images whose
+            VSD could not be computed (their estimates count as misses).
     """
 
     average_recall: float
     tables: dict[str, RecallTable]
     average_time_per_image: float
     estimates_scored: int
+    skipped: list[str] = field(default_factory=list)  # rows and images left out, each with its reason
 
     def average_recall_of(self, metric: str) -> float:
         return self.tables[metric].average_recall
@@ -76,6 +79,7 @@ class Scores:
         out["metrics"] = list(self.tables)  # bop19_average_recall is the mean over these
         out["targets_count"] = self.targets_count
         out["estimates_scored"] = self.estimates_scored
+        out["skipped"] = list(self.skipped)
         out["recall_curves"] = {m: {"thresholds": list(t.thresholds), "recall": t.recall.tolist()}
                                 for m, t in self.tables.items()}
         return out
@@ -167,6 +171,7 @@ def score_estimates(
             raise ValueError(f"{describe_estimate(e, i)}: obj_id {e.obj_id} is not an object of the dataset "
                              f"(models_info.json has {sorted(models_info)})")
 
+    skipped = _unknown_images(dataset, estimates)
     targets = _targets(dataset)
     by_target: dict[tuple[int, int, int], list[int]] = {}
     for i, e in enumerate(estimates):
@@ -191,7 +196,8 @@ def score_estimates(
             groups.append((obj_id, valid[gt_ids], gt_ids, chosen))
         jobs.append((image, groups))
 
-    errors = compute_errors(dataset, estimates, jobs, settings, progress=progress, device=device, renderer=renderer)
+    errors = compute_errors(dataset, estimates, jobs, settings, progress=progress, device=device, renderer=renderer,
+                            skipped=skipped)
     target_errors = [
         TargetErrors(image.scene_id, image.im_id, obj_id, valid, errors[(image.scene_id, image.im_id, obj_id)])
         for image, groups in jobs for obj_id, valid, _, _ in groups
@@ -199,7 +205,14 @@ def score_estimates(
     tables = recall_tables(target_errors, settings)
     n_scored = sum(len(chosen) for _, groups in jobs for *_, chosen in groups)
     ar = float(np.mean([t.average_recall for t in tables.values()]))
-    return Scores(ar, tables, avg_time, n_scored)
+    return Scores(ar, tables, avg_time, n_scored, skipped)
+
+
+def _unknown_images(dataset: Any, estimates: list[Any]) -> list[str]:
+    """One message per row whose scene / image is not in the split (such rows score nothing)."""
+    keys = set(dataset.image_keys)
+    return [f"{describe_estimate(e, i)}: scene {e.scene_id} image {e.im_id} is not in {dataset.split_path}; "
+            "row not scored" for i, e in enumerate(estimates) if (e.scene_id, e.im_id) not in keys]
 
 
 def _targets(dataset: Any) -> list[Target]:

@@ -30,8 +30,36 @@ def _read(path_or_dict: PathOrDict, map_location: Any = "cpu") -> Mapping:
         )
     if not os.path.isfile(path_or_dict):
         raise FileNotFoundError(f"load_state_dict_compat: no checkpoint file at {os.fspath(path_or_dict)!r}")
-    # weights_only: a checkpoint is data, never code to run
-    return torch.load(path_or_dict, map_location=map_location, weights_only=True)
+    return read_weights_file(path_or_dict, map_location)
+
+
+def read_weights_file(path: Union[str, "os.PathLike[str]"], map_location: Any = "cpu") -> Mapping:
+    """``torch.load`` of a weights file; ``ValueError`` naming the file and what is wrong with it
+    (empty, text, truncated, not a dict) instead of torch's unpickling errors."""
+    path = os.fspath(path)
+    try:
+        # weights_only: a checkpoint is data, never code to run
+        obj = torch.load(path, map_location=map_location, weights_only=True)
+    except FileNotFoundError:
+        raise
+    except Exception as err:  # torch raises EOFError, UnpicklingError, RuntimeError, ... by how the file is broken
+        raise ValueError(f"{path}: not a readable weights file: {_weights_problem(path, err)}") from None
+    if not isinstance(obj, Mapping):
+        raise ValueError(f"{path}: not a weights file: it holds a {type(obj).__name__}, not a state dict")
+    return obj
+
+
+def _weights_problem(path: str, err: Exception) -> str:
+    size = os.path.getsize(path)
+    if size == 0:
+        return "the file is empty"
+    with open(path, "rb") as f:
+        head = f.read(512)
+    if head.startswith(b"PK"):  # torch.save's zip format whose end is missing or damaged
+        return f"truncated or damaged ({size} bytes; {type(err).__name__}: {str(err).splitlines()[0][:120]})"
+    if head and all(32 <= b < 127 or b in b"\t\r\n" for b in head):
+        return "it is a text file, not a PyTorch (.pth) file"
+    return f"not a PyTorch (.pth) file or damaged ({type(err).__name__}: {str(err).splitlines()[0][:120] if str(err) else ''})"
 
 
 def load_state_dict_compat(path_or_dict: PathOrDict, map_location: Any = "cpu") -> dict[str, torch.Tensor]:

@@ -63,6 +63,12 @@ class NetworkConfig:
         """(H4, W4): the correspondence grid of a crop."""
         return self.crop_height // 4, self.crop_width // 4
 
+    @property
+    def min_crop_side(self) -> int:
+        """Smallest crop width or height (pixels) the network runs on: the correlation pyramid halves
+        the 1/4 grid ``corr_levels - 1`` times and its coarsest level needs 2 cells per side."""
+        return 4 * 2 * 2 ** (self.corr_levels - 1)
+
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 

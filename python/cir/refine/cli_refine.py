@@ -3,21 +3,29 @@
 Images are processed one at a time, in dataset order; all estimates of an image
 refine together as one batch. Rows that cannot be refined (an image or object
 missing from the dataset, a pose behind the camera or outside the image, an
-image whose depth is empty) are reported with their CSV line and left out of
-the output; everything else is still processed. The ``time`` written for an
+image whose depth is empty or in the wrong units) are reported with their CSV
+line and left out of the output; an error in one image (metadata, decoding,
+refinement) skips that image alone. Results are appended to ``OUT.partial`` as
+images finish and the file is renamed to ``OUT`` at the end; Ctrl-C (or SIGTERM)
+keeps the partial file, and ``--resume`` continues from it. Exit codes: 0 all
+done, 1 some rows skipped, 2 nothing done or a usage error, 130 interrupted. The ``time`` written for an
 image is the initial estimate's time (when known) plus the refinement time.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import time
+import warnings
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, ContextManager
 
 import numpy as np
 
+from ..io import (EXIT_FAILED, EXIT_INTERRUPTED, Interrupts, OutputPathError, RunSummary, check_output_file,
+                  check_output_dir, describe_error)
 from .presets import PRESET_NAMES
 
 
@@ -40,6 +48,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--save-heatmaps", metavar="DIR", default=None,
                         help="with a learned model: write the last iteration's confidence maps per image as "
                              "DIR/SCENE_IMAGE.npz, for `cir viz --heatmaps DIR`")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue an interrupted run from OUT.partial, skipping the images it holds")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -56,98 +66,132 @@ class DatasetRun:
     images: int = 0  # images refined
     timings: dict[str, float] = field(default_factory=dict)  # summed seconds per stage
     objects: int = 0
+    summary: RunSummary = field(default_factory=RunSummary)  # images done, skip reasons, stalled objects
 
 
 def refine_estimates(dataset: Any, estimates: list, refiner: Any, *, mode: str = "rgbd", targets_only: bool = False,
                      report: Callable[[str], None] = _stderr, progress: bool = True, source: str = "init",
-                     heatmaps: str | None = None) -> DatasetRun:
+                     heatmaps: str | None = None, done: set | None = None,
+                     sink: Callable[[list], None] | None = None,
+                     critical: Callable[[], ContextManager] = contextlib.nullcontext) -> DatasetRun:
     """Refine ``estimates`` (``PoseEstimate``, metres) on a ``BopDataset``, image by image.
 
     ``refiner.objects`` must hold every object named; rows that cannot be refined are passed to
-    ``report`` and skipped. ``source`` names the estimates' file in the messages. ``heatmaps``: a
+    ``report`` and skipped, and any error in one image (its metadata, decoding, refinement) skips
+    that image alone. ``source`` names the estimates' file in the messages. ``heatmaps``: a
     folder for each image's last confidence maps (:func:`cir.refine.viz.save_heatmaps`); only a
     learned model gives them, for other estimators the images are reported without a file.
+    ``done``: (scene_id, im_id) to leave out (a resumed run's finished images). ``sink`` gets each
+    image's refined estimates as soon as they are ready, inside a ``critical()`` block.
     """
     from tqdm import tqdm
 
-    from ..data.results import PoseEstimate
-    from .validate import check_depth, pose_problem
+    from .validate import depth_units_problem
 
     objects = refiner.objects
     all_images = set(dataset.image_keys)
-    image_set = set(all_images)
+    image_set = set(all_images) - set(done or ())
     if targets_only:
         if dataset.targets is None:
             raise FileNotFoundError(f"targets_only needs {os.path.join(dataset.root, 'test_targets_bop19.json')}")
         image_set &= {(int(t["scene_id"]), int(t["im_id"])) for t in dataset.targets}
     run = DatasetRun([])
+
+    def skip(message: str, rows: int = 1) -> None:
+        report(message)
+        run.skipped += rows
+        run.summary.skip(message)
+
     by_image: dict[tuple[int, int], list] = {}
     for i, e in enumerate(estimates):
         where = f"{source}:{e.line}" if getattr(e, "line", None) else f"{source} entry {i}"
         key = (e.scene_id, e.im_id)
         if key not in all_images:
-            report(f"{where}: scene {e.scene_id} image {e.im_id} is not in {dataset.split_path}; row skipped")
-            run.skipped += 1
+            skip(f"{where}: scene {e.scene_id} image {e.im_id} is not in {dataset.split_path}; row skipped")
         elif e.obj_id not in objects:
-            report(f"{where}: obj_id {e.obj_id} is not in {dataset.models_dir}/models_info.json "
-                   f"(has {dataset.obj_ids}); row skipped")
-            run.skipped += 1
+            skip(f"{where}: obj_id {e.obj_id} is not in {dataset.models_dir}/models_info.json "
+                 f"(has {dataset.obj_ids}); row skipped")
         elif key in image_set:
             by_image.setdefault(key, []).append((where, e))
     order = [k for k in dataset.image_keys if k in by_image]  # dataset order
     bar = tqdm(order, desc="cir refine", unit="img", disable=not progress, file=sys.stderr)
     for scene_id, im_id in bar:
-        start = time.perf_counter()
         rows = by_image[(scene_id, im_id)]
-        image = dataset.image(scene_id, im_id)
         where_im = f"scene {scene_id} image {im_id}"
         try:
-            rgb = image.rgb()
-            depth = None
-            if mode == "rgbd":
-                if not image.has_depth:
-                    raise ValueError("no depth image (use --mode rgb)")
-                depth = check_depth(image.depth(), rgb.shape[:2])
-        except (OSError, ValueError) as err:
-            report(f"{where_im}: {err}; its {len(rows)} row(s) skipped")
-            run.skipped += len(rows)
+            refined = _refine_image(dataset, scene_id, im_id, rows, refiner, mode, skip, report, heatmaps, run,
+                                    depth_units_problem)
+        except Exception as err:  # one bad image never costs the others
+            skip(f"{where_im}: {describe_error(err)}; its {len(rows)} row(s) skipped", len(rows))
             continue
-        K = np.asarray(image.K, dtype=np.float64)
-        good = []
-        for where, e in rows:
-            problem = pose_problem(e.pose, K, rgb.shape[:2], np.asarray(objects[e.obj_id].points, np.float64))
-            if problem:
-                report(f"{where}: {where_im}, obj_id {e.obj_id}: {problem}; row skipped")
-                run.skipped += 1
-            else:
-                good.append(e)
-        if not good:
+        if not refined:
             continue
-        try:
-            res = refiner.refine(rgb, depth, K, [e.obj_id for e in good], np.stack([e.pose for e in good]))
-        except ValueError as err:
-            report(f"{where_im}: {err}; its {len(good)} row(s) skipped")
-            run.skipped += len(good)
-            continue
-        elapsed = time.perf_counter() - start
-        times = {e.time for e in good}
-        init_time = good[0].time if len(times) == 1 and good[0].time >= 0 else 0.0
-        for e, pose, score in zip(good, res.poses, res.scores):
-            run.estimates.append(PoseEstimate(scene_id, im_id, e.obj_id, pose, float(score), float(init_time + elapsed)))
-        if heatmaps is not None:
-            if res.confidence is None:
-                report(f"{where_im}: the estimator gave no confidence maps; no heat map file written")
-            else:
-                from .viz import heatmap_path, save_heatmaps
-
-                save_heatmaps(heatmap_path(heatmaps, scene_id, im_id), [e.obj_id for e in good], res.poses,
-                              res.confidence)
-        for k, v in res.timings.items():
-            run.timings[k] = run.timings.get(k, 0.0) + v
+        if sink is not None:
+            with critical():
+                sink(refined)
+        run.estimates.extend(refined)
         run.images += 1
-        run.objects += len(good)
-        bar.set_postfix(objects=len(good), s_per_img=f"{elapsed:.2f}")
+        run.objects += len(refined)
+        run.summary.done += 1
+        bar.set_postfix(objects=len(refined), s_per_img=f"{refined[0].time:.2f}")
     return run
+
+
+def _refine_image(dataset, scene_id, im_id, rows, refiner, mode, skip, report, heatmaps, run, depth_units_problem):
+    """The refined ``PoseEstimate`` of one image's rows (problem rows reported and left out)."""
+    from ..data.results import PoseEstimate
+    from .validate import check_depth, pose_problem
+
+    objects = refiner.objects
+    start = time.perf_counter()
+    where_im = f"scene {scene_id} image {im_id}"
+    image = dataset.image(scene_id, im_id)
+    rgb = image.rgb()
+    depth = None
+    if mode == "rgbd":
+        if not image.has_depth:
+            raise ValueError("no depth image (use --mode rgb)")
+        depth = check_depth(image.depth(), rgb.shape[:2])
+    K = np.asarray(image.K, dtype=np.float64)
+    good = []
+    for where, e in rows:
+        points = np.asarray(objects[e.obj_id].points, np.float64)
+        problem = pose_problem(e.pose, K, rgb.shape[:2], points)
+        if problem is None and depth is not None:
+            problem = depth_units_problem(depth, e.pose, K, points)
+        if problem:
+            skip(f"{where}: {where_im}, obj_id {e.obj_id}: {problem}; row skipped")
+        else:
+            good.append((where, e))
+    if not good:
+        return []
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = refiner.refine(rgb, depth, K, [e.obj_id for _, e in good], np.stack([e.pose for _, e in good]))
+    for w in caught:
+        report(f"{where_im}: warning: {w.message}")
+    elapsed = time.perf_counter() - start
+    times = {e.time for _, e in good}
+    init_time = good[0][1].time if len(times) == 1 and good[0][1].time >= 0 else 0.0
+    refined = [PoseEstimate(scene_id, im_id, e.obj_id, pose, float(score), float(init_time + elapsed))
+               for (_, e), pose, score in zip(good, res.poses, res.scores)]
+    stalled = getattr(res, "stalled", None)  # a per-object flag of newer refiners
+    if stalled is not None:
+        run.summary.stalled += [f"{where}: {where_im}, obj_id {e.obj_id}" for (where, e), s in zip(good, stalled) if s]
+    if heatmaps is not None:
+        if res.confidence is None:
+            report(f"{where_im}: the estimator gave no confidence maps; no heat map file written")
+        else:
+            from .viz import heatmap_path, save_heatmaps
+
+            try:  # the refined poses stay, whatever happens to their side file
+                save_heatmaps(heatmap_path(heatmaps, scene_id, im_id), [e.obj_id for _, e in good], res.poses,
+                              res.confidence)
+            except OSError as err:
+                report(f"{where_im}: could not write its heat map file ({err}); poses kept")
+    for k, v in res.timings.items():
+        run.timings[k] = run.timings.get(k, 0.0) + v
+    return refined
 
 
 def make_refiner(objects: Any, *, weights: str | None = None, flow: str | None = None, preset: str = "default",
@@ -159,14 +203,32 @@ def make_refiner(objects: Any, *, weights: str | None = None, flow: str | None =
     return Refiner(flow=flow, preset=preset, objects=objects, threads=threads)  # flow None: small-synth
 
 
+def _check_outputs(args: argparse.Namespace) -> str | None:
+    """What is wrong with the output options, before any work; None if nothing."""
+    if args.save_heatmaps and args.flow == "dis":
+        return "--save-heatmaps needs a learned model: DIS flow gives no confidence maps"
+    try:
+        check_output_file(args.out, "--out")
+        if args.save_heatmaps:
+            check_output_dir(args.save_heatmaps, "--save-heatmaps")
+    except OutputPathError as err:
+        return str(err)
+    partial = args.out + ".partial"
+    if os.path.exists(partial) and not args.resume:
+        return (f"{partial} holds the finished images of an interrupted run: continue it with --resume, "
+                "or delete it to start again")
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
     from ..data.bop import BopDataset
     from ..data.objects import Objects
-    from ..data.results import read_results, write_results
+    from ..data.results import PartialResults, read_results
 
-    if args.save_heatmaps and args.flow == "dis":
-        _stderr("error: --save-heatmaps needs a learned model: DIS flow gives no confidence maps")
-        return 2
+    problem = _check_outputs(args)
+    if problem:
+        _stderr(f"error: {problem}")
+        return EXIT_FAILED
     try:
         ds = BopDataset(args.dataset, args.split, models=args.models)
         estimates = read_results(args.init)
@@ -174,12 +236,35 @@ def run(args: argparse.Namespace) -> int:
         used = sorted({e.obj_id for e in estimates if e.obj_id in known})
         objects = Objects(ds.load_objects(used))
         refiner = make_refiner(objects, weights=args.weights, flow=args.flow, preset=args.preset, threads=args.threads or None)
-        result = refine_estimates(ds, estimates, refiner, mode=args.mode, targets_only=args.targets_only,
-                                  progress=not args.quiet, source=args.init, heatmaps=args.save_heatmaps)
+        out = PartialResults(args.out, resume=args.resume)
     except (OSError, RuntimeError, ValueError, KeyError) as err:
-        _stderr(f"error: {err}")
-        return 2
-    write_results(args.out, result.estimates)
+        _stderr(f"error: {describe_error(err)}")
+        return EXIT_FAILED
+    if out.kept:
+        _stderr(f"resuming {out.partial}: {len(out.done)} image(s) already done, {len(out.kept)} pose(s)")
+    try:
+        with Interrupts() as interrupts:
+            result = refine_estimates(ds, estimates, refiner, mode=args.mode, targets_only=args.targets_only,
+                                      progress=not args.quiet, source=args.init, heatmaps=args.save_heatmaps,
+                                      done=out.done, sink=out.append, critical=interrupts.critical)
+    except KeyboardInterrupt:
+        out.close()
+        _stderr(f"interrupted: the finished images are in {out.partial} (a valid results CSV); "
+                "continue with the same command and --resume")
+        return EXIT_INTERRUPTED
+    except (OSError, RuntimeError, ValueError, KeyError) as err:  # e.g. --targets-only without the targets file
+        out.close()
+        _stderr(f"error: {describe_error(err)}; the finished images are in {out.partial}")
+        return EXIT_FAILED
+    try:
+        out.finish()
+    except OSError as err:
+        _stderr(f"error: could not move {out.partial} to {args.out} ({err.strerror or err}); the results are in "
+                f"{out.partial}")
+        return EXIT_FAILED
+    summary = result.summary
+    summary.done += len(out.done)
+    result.summary.print("cir refine")
     print(f"cir refine: refined {result.objects} pose(s) in {result.images} image(s), "
           f"{result.skipped} row(s) skipped; wrote {args.out}")
-    return 0 if result.objects else 1
+    return summary.exit_code()

@@ -147,7 +147,7 @@ class Refiner:
         return self._renderers[key][1]
 
     def refine(self, rgb: Any, depth: Any, K: Any, obj_ids: Sequence[int], init_poses: Any, *,
-               objects: Any = None) -> RefineOutput:
+               objects: Any = None, check_depth: bool = True) -> RefineOutput:
         """Refine the poses of M objects seen in one image.
 
         Args:
@@ -157,16 +157,20 @@ class Refiner:
             obj_ids: M object ids, keys of ``objects``.
             init_poses: (M, 4, 4) initial object-to-camera poses, metres.
             objects: the models (default: the refiner's ``objects``).
+            check_depth: refuse depth that disagrees with the initial poses by more than a factor
+                ~3 on most of an object's pixels (depth in the wrong units); False skips the check.
 
-        Raises ``ValueError`` naming the first bad input (and the object index for poses).
+        Raises ``ValueError`` naming the first bad input (and the object index for poses). Warns
+        about objects more than ~100 diameters from the camera.
         """
+        from . import validate as _validate  # the module: the argument check_depth hides its function
         objects = objects if objects is not None else self.objects
         if objects is None:
             raise ValueError("Refiner.refine: no objects; pass objects=cir.Objects.from_bop_models(...) here or to Refiner(...)")
         img = check_rgb(rgb)
         size = img.shape[:2]
         Kn = check_K(K, size)
-        d = None if depth is None else check_depth(depth, size)
+        d = None if depth is None else _validate.check_depth(depth, size)
         obj_ids = [int(o) for o in obj_ids]
         poses = np.asarray(init_poses.detach().cpu().numpy() if hasattr(init_poses, "detach") else init_poses, dtype=np.float64)
         if poses.shape == (4, 4) and len(obj_ids) == 1:
@@ -181,6 +185,13 @@ class Refiner:
             problem = pose_problem(poses[i], Kn, size, np.asarray(objects[o].points, np.float64))
             if problem:
                 raise ValueError(f"init_poses[{i}] (obj_id {o}): {problem}")
+            if d is not None and check_depth:
+                problem = _validate.depth_units_problem(d, poses[i], Kn, np.asarray(objects[o].points, np.float64))
+                if problem:
+                    raise ValueError(f"init_poses[{i}] (obj_id {o}): {problem} (or pass check_depth=False)")
+            far = _validate.far_object_warning(poses[i], float(getattr(objects[o], "diameter", 0.0)))
+            if far:
+                warnings.warn(f"init_poses[{i}] (obj_id {o}): {far}", stacklevel=2)
         if d is None and self._rgb_fallback is not None:
             if not self._warned_rgb:
                 warnings.warn(f"Refiner: {self.flow} has no RGB network; refining images without depth with DIS flow",

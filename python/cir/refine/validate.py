@@ -6,6 +6,9 @@ from typing import Any
 import numpy as np
 
 MAX_TRANSLATION_M = 20.0  # farther than this is almost surely a translation given in millimetres
+DEPTH_RATIO = 3.0  # observed / expected depth beyond this factor (either way) on most pixels: wrong units
+DEPTH_MIN_PIXELS = 20  # fewer valid depth pixels in the object's box than this: no verdict
+FAR_DIAMETERS = 100.0  # an object farther than this many diameters gets a warning
 
 
 def _array(x: Any, name: str) -> np.ndarray:
@@ -73,6 +76,8 @@ def pose_problem(pose: Any, K: np.ndarray, size: tuple[int, int], points: np.nda
         return f"expected a 4x4 pose, got shape {P.shape}"
     if not np.all(np.isfinite(P)):
         return "pose contains NaN or inf"
+    if np.abs(P[3] - [0, 0, 0, 1]).max() > 1e-6:
+        return f"the bottom row is {P[3].tolist()}, not [0, 0, 0, 1]"
     R, t = P[:3, :3], P[:3, 3]
     if np.abs(R @ R.T - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0:
         return "rotation is not orthonormal with det +1"
@@ -90,4 +95,49 @@ def pose_problem(pose: Any, K: np.ndarray, size: tuple[int, int], points: np.nda
     inside = (uv[:, 0] >= -0.5) & (uv[:, 0] <= W - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= H - 0.5)
     if not inside.any():
         return "object projects entirely outside the image"
+    return None
+
+
+def _projected_box(pose: np.ndarray, K: np.ndarray, size: tuple[int, int], points: np.ndarray):
+    """Integer pixel box (x1, y1, x2, y2) of the points in front of the camera, clipped to the image; None if empty."""
+    X = points @ pose[:3, :3].T + pose[:3, 3]
+    X = X[X[:, 2] > 1e-3]
+    if not len(X):
+        return None
+    uv = X[:, :2] / X[:, 2:] * np.array([K[0, 0], K[1, 1]]) + K[:2, 2]
+    H, W = size
+    x1, y1 = np.clip(np.floor(uv.min(axis=0)).astype(int), 0, [W, H])
+    x2, y2 = np.clip(np.ceil(uv.max(axis=0)).astype(int) + 1, 0, [W, H])
+    return (x1, y1, x2, y2) if x2 > x1 and y2 > y1 else None
+
+
+def depth_units_problem(depth: np.ndarray, pose: np.ndarray, K: np.ndarray, points: np.ndarray) -> str | None:
+    """A message when the observed depth inside the object's projected box disagrees with the initial
+    pose's depth by more than ``DEPTH_RATIO`` on most pixels: depth in the wrong units (a wrong
+    ``depth_scale``, an 8-bit image saved as depth). None when they agree or there is too little depth."""
+    P = np.asarray(pose, np.float64)
+    box = _projected_box(P, K, depth.shape, points)
+    if box is None:
+        return None
+    x1, y1, x2, y2 = box
+    patch = depth[y1:y2, x1:x2]
+    observed = patch[patch > 0]
+    if observed.size < DEPTH_MIN_PIXELS:
+        return None
+    expected = float(P[2, 3])
+    ratio = observed / expected
+    off = np.mean((ratio > DEPTH_RATIO) | (ratio < 1.0 / DEPTH_RATIO))
+    if off <= 0.5:
+        return None
+    return (f"the depth inside the object's box (median {np.median(observed):.4g} m) disagrees with the initial pose's "
+            f"depth ({expected:.4g} m) by more than a factor {DEPTH_RATIO:g} on {100 * off:.0f}% of its pixels: depth "
+            "in the wrong units? Check depth_scale (depth PNG value x depth_scale = mm) and that depth is in metres")
+
+
+def far_object_warning(pose: np.ndarray, diameter: float) -> str | None:
+    """A message when the object is more than ``FAR_DIAMETERS`` diameters from the camera."""
+    distance = float(np.linalg.norm(np.asarray(pose, np.float64)[:3, 3]))
+    if diameter > 0 and distance > FAR_DIAMETERS * diameter:
+        return (f"the object is {distance:.4g} m from the camera, {distance / diameter:.0f} times its diameter "
+                f"({diameter:.4g} m); it will cover few pixels (wrong units in t or in the model?)")
     return None

@@ -51,9 +51,12 @@ def overlay(rgb: np.ndarray, renderer: Any, K: np.ndarray, obj_ids: Sequence[int
 
 
 def write_png(path: str, rgb: np.ndarray) -> None:
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    if not cv2.imwrite(path, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
-        raise OSError(f"could not write {path}")
+    """Write an RGB image as PNG, atomically (a complete file or the old one)."""
+    from ..io import atomic_path
+
+    with atomic_path(path) as tmp:
+        if not cv2.imwrite(tmp, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
+            raise OSError(f"could not write {path}")
 
 
 HEATMAP_KEYS = ("obj_ids", "poses", "i2r", "r2i", "boxes", "crop_size", "stride", "offset")
@@ -66,7 +69,13 @@ def heatmap_path(folder: str, scene_id: int, im_id: int) -> str:
 
 def save_heatmaps(path: str, obj_ids: Sequence[int], poses: np.ndarray, confidence: Any) -> None:
     """Write one image's ``RefineOutput.confidence`` (a ``ConfidenceMaps``) with its refined poses."""
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    from ..io import atomic_path
+
+    with atomic_path(path) as tmp:  # tmp ends in .npz, so numpy adds nothing to the name
+        _savez(tmp, obj_ids, poses, confidence)
+
+
+def _savez(path: str, obj_ids: Sequence[int], poses: np.ndarray, confidence: Any) -> None:
     np.savez_compressed(path, obj_ids=np.asarray(obj_ids, np.int64), poses=np.asarray(poses, np.float64),
                         i2r=confidence.i2r.astype(np.float32), r2i=confidence.r2i.astype(np.float32),
                         boxes=np.asarray(confidence.boxes, np.float64), crop_size=np.asarray(confidence.crop_size),
@@ -163,57 +172,92 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..data.bop import BopDataset
     from ..data.results import read_results
+    from ..io import EXIT_FAILED, EXIT_INTERRUPTED, OutputPathError, RunSummary, check_output_dir, describe_error
     from ..render import Renderer
 
     try:
+        check_output_dir(args.out, "--out")
         ds = BopDataset(args.dataset, args.split)
         refined = read_results(args.results)
         initial = read_results(args.init) if args.init else []
-    except (OSError, ValueError) as err:
-        print(f"cir viz: error: {err}", file=sys.stderr)
-        return 2
+    except (OSError, ValueError, KeyError) as err:
+        print(f"cir viz: error: {describe_error(err)}", file=sys.stderr)
+        return EXIT_FAILED
     if args.heatmaps is not None and not os.path.isdir(args.heatmaps):
         print(f"cir viz: error: --heatmaps {args.heatmaps}: no such folder (write it with "
               "`cir refine --weights W --save-heatmaps DIR`)", file=sys.stderr)
-        return 2
+        return EXIT_FAILED
+    summary = RunSummary()
     keys = set(ds.image_keys)
     by_image: dict[tuple[int, int], list] = {}
     for e in refined:
         if (e.scene_id, e.im_id) in keys and e.obj_id in ds.models_info:
             by_image.setdefault((e.scene_id, e.im_id), []).append(e)
         else:
-            print(f"cir viz: {args.results}:{e.line}: scene {e.scene_id} image {e.im_id} obj {e.obj_id} "
-                  "is not in the dataset; skipped", file=sys.stderr)
-    init_by_key: dict[tuple[int, int, int], list] = {}
-    for e in initial:
-        init_by_key.setdefault((e.scene_id, e.im_id, e.obj_id), []).append(e)
-    used = sorted({e.obj_id for es in by_image.values() for e in es} | {e.obj_id for e in initial if e.obj_id in ds.models_info})
-    renderer = Renderer(ds.load_objects(used, n_points=10), 640, 480)
-    written = 0
-    for scene_id, im_id in [k for k in ds.image_keys if k in by_image]:
-        if args.max_images is not None and written >= args.max_images:
-            break
-        image = ds.image(scene_id, im_id)
-        es = by_image[(scene_id, im_id)]
-        ids = [e.obj_id for e in es]
-        init = [e.pose for e in initial if (e.scene_id, e.im_id) == (scene_id, im_id) and e.obj_id in ds.models_info]
-        init_ids = [e.obj_id for e in initial if (e.scene_id, e.im_id) == (scene_id, im_id) and e.obj_id in ds.models_info]
-        img = image.rgb()
-        if args.gt:
-            img = draw_contours(img, renderer, image.K, [i.obj_id for i in image.instances],
-                                np.stack([i.pose for i in image.instances]), GT_COLOUR, 1)
-        if init:
-            img = draw_contours(img, renderer, image.K, init_ids, np.stack(init), INIT_COLOUR, 2)
-        img = draw_contours(img, renderer, image.K, ids, np.stack([e.pose for e in es]), REFINED_COLOUR, 2)
-        if args.heatmaps is not None:
-            img = np.concatenate([img, _heat_panel(args.heatmaps, image, es)], axis=1)
-        path = os.path.join(args.out, f"{scene_id:06d}_{im_id:06d}.png")
-        write_png(path, img)
-        written += 1
+            message = (f"{args.results}:{e.line}: scene {e.scene_id} image {e.im_id} obj {e.obj_id} "
+                       "is not in the dataset; skipped")
+            print(f"cir viz: {message}", file=sys.stderr)
+            summary.skip(message)
+    order = [k for k in ds.image_keys if k in by_image][:args.max_images]
+    try:
+        renderer = Renderer(ds.load_objects(_needed_objects(ds, order, by_image, initial, args.gt), n_points=10),
+                            640, 480)
+    except (OSError, ValueError, KeyError) as err:
+        print(f"cir viz: error: {describe_error(err)}", file=sys.stderr)
+        return EXIT_FAILED
+    try:
+        for scene_id, im_id in order:
+            try:  # one bad image (a corrupt RGB, a bad pose) never costs the others
+                img = _overlay_image(ds.image(scene_id, im_id), renderer, by_image[(scene_id, im_id)], initial,
+                                     ds.models_info, args)
+                write_png(os.path.join(args.out, f"{scene_id:06d}_{im_id:06d}.png"), img)
+            except Exception as err:
+                message = f"scene {scene_id} image {im_id}: {describe_error(err)}; no PNG written"
+                print(f"cir viz: {message}", file=sys.stderr)
+                summary.skip(message)
+                continue
+            summary.done += 1
+    except KeyboardInterrupt:
+        print(f"cir viz: interrupted after {summary.done} PNG(s) in {args.out}", file=sys.stderr)
+        return EXIT_INTERRUPTED
     heat = ", right: last-iteration confidence" if args.heatmaps is not None else ""
-    print(f"cir viz: wrote {written} PNG(s) to {args.out} (red: initial, green: refined"
+    summary.print("cir viz")
+    print(f"cir viz: wrote {summary.done} PNG(s) to {args.out} (red: initial, green: refined"
           f"{', blue: ground truth' if args.gt else ''}{heat})")
-    return 0
+    return summary.exit_code()
+
+
+def _needed_objects(ds: Any, order: list, by_image: dict, initial: list, gt: bool) -> list[int]:
+    """Every object drawn: the results', the initial poses' and, with --gt, the ground truth's."""
+    used = {e.obj_id for es in by_image.values() for e in es}
+    used |= {e.obj_id for e in initial if e.obj_id in ds.models_info}
+    if gt:
+        for scene_id, im_id in order:
+            try:
+                used |= {i.obj_id for i in ds.image(scene_id, im_id).instances if i.obj_id in ds.models_info}
+            except (OSError, ValueError, KeyError):
+                pass  # reported when the image is drawn
+    return sorted(used)
+
+
+def _overlay_image(image: Any, renderer: Any, es: list, initial: list, models_info: dict,
+                   args: argparse.Namespace) -> np.ndarray:
+    key = (image.scene_id, image.im_id)
+    init = [e for e in initial if (e.scene_id, e.im_id) == key and e.obj_id in models_info]
+    img = image.rgb()
+    if args.gt:
+        gt = [i for i in image.instances if i.obj_id in models_info]
+        if gt:
+            img = draw_contours(img, renderer, image.K, [i.obj_id for i in gt], np.stack([i.pose for i in gt]),
+                                GT_COLOUR, 1)
+    if init:
+        img = draw_contours(img, renderer, image.K, [e.obj_id for e in init], np.stack([e.pose for e in init]),
+                            INIT_COLOUR, 2)
+    img = draw_contours(img, renderer, image.K, [e.obj_id for e in es], np.stack([e.pose for e in es]),
+                        REFINED_COLOUR, 2)
+    if args.heatmaps is not None:
+        img = np.concatenate([img, _heat_panel(args.heatmaps, image, es)], axis=1)
+    return img
 
 
 def _heat_panel(folder: str, image: Any, estimates: list) -> np.ndarray:

@@ -8,6 +8,8 @@ import argparse
 import os
 import sys
 
+from ..io import (EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_PARTIAL, Interrupts, OutputPathError, RunSummary,
+                  check_output_dir, describe_error)
 from .step import BACKENDS
 
 
@@ -61,7 +63,12 @@ def run(args: argparse.Namespace) -> int:
 
     if args.threads < 0:
         print(f"cir train: error: --threads must be >= 0, got {args.threads}", file=sys.stderr)
-        return 2
+        return EXIT_FAILED
+    try:
+        check_output_dir(args.out, "--out")
+    except OutputPathError as err:
+        print(f"cir train: error: {err}", file=sys.stderr)
+        return EXIT_FAILED
     if args.threads:
         torch.set_num_threads(args.threads)
     try:
@@ -84,14 +91,44 @@ def run(args: argparse.Namespace) -> int:
         if args.resume is not None:
             resume = args.resume or os.path.join(args.out, CHECKPOINT)
         trainer = Trainer(config, resume=resume)
-    except (ValueError, FileNotFoundError) as err:
-        print(f"cir train: error: {err}", file=sys.stderr)
-        return 2
+    except (ValueError, OSError, KeyError) as err:
+        print(f"cir train: error: {describe_error(err)}", file=sys.stderr)
+        return EXIT_FAILED
+    main = trainer.dist.is_main
     try:
-        trainer.fit()
-        main = trainer.dist.is_main
+        code = _fit(trainer)
+    except (ValueError, OSError) as err:  # e.g. no training image can be loaded
+        print(f"cir train: error: {describe_error(err)}", file=sys.stderr)
+        return EXIT_FAILED
     finally:
         trainer.close()
+    bad = trainer.sampler.bad_images
     if main:
+        summary = RunSummary(unit="step", done=trainer.step,
+                             skipped=[f"scene {s} image {i}: {why}" for (s, i), why in bad.items()])
+        if bad:
+            print(f"cir train: {len(bad)} training image(s) could not be loaded and were skipped:", file=sys.stderr)
+            summary.print("cir train")
         print(f"cir train: step {trainer.step}, checkpoint {trainer.checkpoint_path}")
-    return 0
+    if code == EXIT_INTERRUPTED:
+        return code
+    return EXIT_PARTIAL if bad else EXIT_OK
+
+
+def _fit(trainer) -> int:
+    """Train; a Ctrl-C (or SIGTERM) ends the run between two steps with a checkpoint of the last one."""
+    clean = False  # stopped between two steps (a second signal stops at once, maybe mid-step)
+    with Interrupts() as interrupts:
+        try:
+            with interrupts.critical():  # a signal only asks the loop to stop after the current step
+                trainer.fit(stop=lambda: interrupts.pending)
+                clean = interrupts.pending
+        except KeyboardInterrupt:
+            saved = clean and trainer.dist.is_main and trainer.step > 0
+            if saved:
+                trainer.save()
+            state = f"checkpoint of step {trainer.step}" if saved else "the last checkpoint"
+            print(f"cir train: interrupted at step {trainer.step}; {state} is in {trainer.checkpoint_path}; "
+                  "continue with --resume", file=sys.stderr)
+            return EXIT_INTERRUPTED
+    return EXIT_OK

@@ -7,6 +7,7 @@ Depth holes are filled before use.
 """
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
@@ -124,6 +125,10 @@ class Sample:
     key: tuple  # (scene_id, im_id, gt_id)
 
 
+def _log(message: str) -> None:
+    print(f"cir train: {message}", file=sys.stderr, flush=True)
+
+
 class InstanceSampler:
     """Draws training samples from a BOP dataset; checks the inputs before any training.
 
@@ -161,6 +166,8 @@ class InstanceSampler:
                              f"instance with visib_fract >= {min_visib_fract}"
                              + ("" if obj_ids is None else f" of objects {sorted(obj_ids)}"))
         self.obj_ids = sorted({self._inst(k).obj_id for k in self.items}) if obj_ids is None else sorted(obj_ids)
+        self.bad_images: dict[tuple[int, int], str] = {}  # (scene_id, im_id) that failed to load -> why
+        self.log: Callable[[str], None] = _log
 
     def _inst(self, key):
         image = self.dataset.image(key[0], key[1])
@@ -170,11 +177,29 @@ class InstanceSampler:
         return len(self.items)
 
     def sample(self, rng: np.random.Generator) -> Sample:
-        scene_id, im_id, gt_id = self.items[int(rng.integers(len(self.items)))]
+        """A random sample; an image that fails to load is logged, never drawn again, and another is drawn."""
+        while True:
+            key = self.items[int(rng.integers(len(self.items)))]
+            if key[:2] in self.bad_images:
+                continue
+            try:
+                return self._sample(key, rng)
+            except (OSError, ValueError, KeyError) as err:  # a corrupt or missing file of one image
+                from ..io import describe_error
+
+                self.bad_images[key[:2]] = describe_error(err)
+                self.log(f"scene {key[0]} image {key[1]}: {describe_error(err)}; skipped "
+                         f"({len(self.bad_images)} bad image(s) so far)")
+                if len(self.bad_images) >= len({k[:2] for k in self.items}):
+                    raise ValueError("dataset: no training image can be loaded (see the messages above)") from None
+
+    def _sample(self, key: tuple[int, int, int], rng: np.random.Generator) -> Sample:
+        scene_id, im_id, gt_id = key
         image = self.dataset.image(scene_id, im_id)
         inst = next(i for i in image.instances if i.gt_id == gt_id)
-        rgb = augment(image.rgb().astype(np.float32) / 255.0, rng, self.augment, lambda: self._foreground(image))
+        raw = image.rgb()  # both images read before any random draw: a bad one costs the same draws every run
         depth = None if self.rgb_only else fill_depth_holes(image.depth())
+        rgb = augment(raw.astype(np.float32) / 255.0, rng, self.augment, lambda: self._foreground(image))
         init = perturb_poses(inst.pose[None], rng, euler_std_deg=self.euler_std_deg,
                              translation_std_m=self.translation_std_m)[0]
         return Sample(rgb=np.ascontiguousarray(rgb.transpose(2, 0, 1)), depth=depth, K=np.asarray(image.K),

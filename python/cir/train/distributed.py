@@ -51,6 +51,10 @@ def from_environment() -> DistInfo:
 DEVICES = ("auto", "cpu", "cuda")
 
 
+NO_CUDA = ("device='cuda' but this torch build sees no CUDA GPU (torch.cuda.is_available() is False); "
+           "use device='cpu'")
+
+
 def resolve_device(name: str, info: DistInfo) -> torch.device:
     """The device this rank trains on: "cpu", "cuda" (GPU LOCAL_RANK), or "auto" (CUDA when available)."""
     if name not in DEVICES:
@@ -60,8 +64,7 @@ def resolve_device(name: str, info: DistInfo) -> torch.device:
     if name == "cpu":
         return torch.device("cpu")
     if not torch.cuda.is_available():
-        raise ValueError("device='cuda' but this torch build sees no CUDA GPU (torch.cuda.is_available() is "
-                         "False); use device='cpu'")
+        raise ValueError(NO_CUDA)
     index = info.local_rank if info.enabled else 0
     if index >= torch.cuda.device_count():
         raise ValueError(f"device='cuda': LOCAL_RANK={index} but only {torch.cuda.device_count()} GPU(s) are "

@@ -84,9 +84,12 @@ def plot_training(log: str, out: str, *, smooth: int = 50) -> str:
     ax.set_xlabel("step")
     ax.set_title("validation average recall")
     fig.tight_layout()
-    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
+    from ..io import save_figure
+
+    try:
+        save_figure(fig, out, dpi=110)
+    finally:
+        plt.close(fig)
     return out
 
 

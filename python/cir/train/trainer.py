@@ -13,13 +13,14 @@ import json
 import os
 import time
 from dataclasses import asdict, dataclass, field
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
 
 from ..model import CIRNetwork, NetworkEstimator, get_config
-from ..model.checkpoint import FORMAT, load_into, load_state_dict_compat, saved_config, warm_start
+from ..model.checkpoint import (FORMAT, load_into, load_state_dict_compat, read_weights_file, saved_config,
+                                warm_start)
 from . import distributed
 from .data import AugmentConfig, InstanceSampler
 from .schedule import learning_rate
@@ -80,11 +81,24 @@ class TrainerConfig:
             raise ValueError(f"TrainerConfig: device must be one of {distributed.DEVICES}, got {self.device!r}")
         if not 0 < self.decay_factor <= 1:
             raise ValueError(f"TrainerConfig: decay_factor must be in (0, 1], got {self.decay_factor!r}")
+        self._check_crop()
         self.step.validate()
         self.augment.validate()
         if self.validation is not None:
             self.validation.validate()
         return self
+
+    def _check_crop(self) -> None:
+        """An override of the crop size must fit the network (CorrPyramid would fail on the first step)."""
+        if self.crop_width is None and self.crop_height is None:
+            return
+        overrides = {k: getattr(self, k) for k in ("crop_width", "crop_height") if getattr(self, k) is not None}
+        net = get_config(self.network, rgb_only=self.rgb_only, **overrides)  # multiples of 4 checked here
+        low = net.min_crop_side
+        if net.crop_width < low or net.crop_height < low:
+            raise ValueError(f"TrainerConfig: crop {net.crop_width}x{net.crop_height} is too small for the "
+                             f"{self.network!r} network: its {net.corr_levels}-level correlation pyramid needs "
+                             f"at least {low}x{low} (width and height >= {low})")
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -136,7 +150,7 @@ class Trainer:
         if resume is not None:
             if not os.path.isfile(resume):
                 raise FileNotFoundError(f"resume: no checkpoint at {os.fspath(resume)!r}")
-            checkpoint = torch.load(resume, map_location="cpu", weights_only=True)
+            checkpoint = read_weights_file(resume)
             if "optimizer" not in checkpoint or "step" not in checkpoint:
                 raise ValueError(f"resume: {os.fspath(resume)!r} is not a training checkpoint (no optimiser state)")
             net_config = saved_config(checkpoint)
@@ -265,9 +279,10 @@ class Trainer:
             return None
         return SummaryWriter(os.path.join(self.config.out, TENSORBOARD))
 
-    def fit(self, steps: int | None = None) -> list[dict[str, float]]:
+    def fit(self, steps: int | None = None, stop: Callable[[], bool] | None = None) -> list[dict[str, float]]:
         """Train up to step ``steps`` (default: the config's), logging every step to log.csv
-        (validation to val.csv) on rank 0."""
+        (validation to val.csv) on rank 0. ``stop``: asked before each step; True ends the run
+        there (a Ctrl-C between steps), without a checkpoint: :meth:`save` one."""
         from contextlib import ExitStack
 
         from tqdm import tqdm
@@ -289,7 +304,7 @@ class Trainer:
             bar = stack.enter_context(tqdm(total=end, initial=self.step, disable=not (self.config.progress and main),
                                            desc="train", unit="step"))
             every = self.config.validation.every if self.config.validation is not None else 0
-            while self.step < end:
+            while self.step < end and not (stop is not None and stop()):
                 start = time.perf_counter()
                 torch.manual_seed(self.config.seed * 1_000_003 + self.step)
                 batch, points, syms = self.batch_at(self.step)
