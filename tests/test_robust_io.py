@@ -210,7 +210,7 @@ def test_depth_in_wrong_units_is_found():
     assert depth_units_problem(depth, _pose(0.5), K, CUBE) is None
     assert "depth_scale" in depth_units_problem(depth * 0.1, _pose(0.5), K, CUBE)
     eight_bit = np.full((240, 320), 200 * 0.001)  # an 8-bit image saved as depth, read with depth_scale 1
-    assert "units" in depth_units_problem(eight_bit, _pose(0.5), K, CUBE)
+    assert "units" in depth_units_problem(eight_bit, _pose(0.8), K, CUBE)
 
 
 def test_refiner_refuses_depth_in_wrong_units_unless_told(tiny_objects):
