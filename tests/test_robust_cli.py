@@ -15,7 +15,7 @@ import torch
 
 from cir.cli import main
 from cir.data.bop import BopDataset
-from cir.data.results import read_results, write_results
+from cir.data.results import PoseEstimate, read_results, write_results
 from cir.refine.noise import perturbed_ground_truth
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -152,15 +152,16 @@ def test_sigint_keeps_a_valid_partial_file(pristine, tmp_path):
     kept = read_results(partial)
     assert kept and len(_keys(kept)) < len(_keys(init))
     assert not out.exists()
-    # and the run goes on from there
-    assert main(cmd[3:] + ["--resume"]) == 0
+    # and the run goes on from there (faster: the preset may change, the finished images stay as they are)
+    rest = [a if a != "accurate" else "fast" for a in cmd[4:]]
+    assert main(["refine", *rest, "--resume"]) == 0
     assert _keys(read_results(out)) == _keys(init)
 
 
 # --- cir viz ------------------------------------------------------------------------------------------------
 
 def test_viz_gt_objects_missing_from_results_and_a_corrupt_rgb(dataset, tmp_path, capsys):
-    gt = [type(e)(im.scene_id, im.im_id, i.obj_id, i.pose) for im in dataset.images() for i in im.instances]
+    gt = [PoseEstimate(im.scene_id, im.im_id, i.obj_id, i.pose) for im in dataset.images() for i in im.instances]
     results = [e for e in gt if e.obj_id == gt[0].obj_id]  # one object only: --gt needs the others too
     write_results(tmp_path / "res.csv", results)
     keys = _keys(results)
@@ -200,7 +201,7 @@ def test_write_png_is_atomic(tmp_path, monkeypatch):
 # --- cir eval -----------------------------------------------------------------------------------------------
 
 def _gt_results(dataset, path):
-    gt = [type(e)(im.scene_id, im.im_id, i.obj_id, i.pose) for im in dataset.images() for i in im.instances]
+    gt = [PoseEstimate(im.scene_id, im.im_id, i.obj_id, i.pose) for im in dataset.images() for i in im.instances]
     write_results(path, gt)
     return gt
 
