@@ -237,8 +237,8 @@ def test_eval_cuda_without_cuda_and_bad_outputs(pristine, tmp_path, capsys, monk
     assert "is a folder" in capsys.readouterr().err
     empty = tmp_path / "empty.csv"
     empty.write_text("")
-    assert main(["eval", "--dataset", pristine, "--results", str(empty), "--no-progress"]) == 2
-    assert "no rows" in capsys.readouterr().err
+    assert main(["eval", "--dataset", pristine, "--results", str(empty), "--no-progress", "--metrics", "mssd"]) == 0
+    assert "no rows; every target counts as a miss" in capsys.readouterr().err  # scores 0, and says why
 
 
 # --- cir train ----------------------------------------------------------------------------------------------

@@ -56,7 +56,10 @@ def _usage_problem(args: argparse.Namespace) -> str | None:
 def run(args: argparse.Namespace) -> int:
     from cir.io import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_PARTIAL, atomic_write, describe_error
 
-    from .score import score_results
+    from cir.data.bop import BopDataset
+    from cir.data.results import read_results
+
+    from .score import default_models_folder, score_estimates
     from .settings import EvalSettings
 
     problem = _usage_problem(args)
@@ -69,8 +72,12 @@ def run(args: argparse.Namespace) -> int:
         delta = 5.0 if os.path.basename(os.path.normpath(args.dataset)).lower().startswith("itodd") else 15.0
     try:
         settings = EvalSettings(vsd_delta=delta, metrics=metrics)
-        scores = score_results(args.dataset, args.results, args.split, settings=settings, models=args.models,
-                               progress=not args.no_progress, device=args.device)
+        estimates = read_results(args.results, allow_empty=True)
+        if not estimates:
+            print(f"cir eval: {args.results}: no rows; every target counts as a miss", file=sys.stderr)
+        dataset = BopDataset(args.dataset, args.split, models=args.models or default_models_folder(args.dataset))
+        scores = score_estimates(dataset, estimates, settings=settings, progress=not args.no_progress,
+                                 device=args.device)
     except (ValueError, OSError, KeyError) as err:
         print(f"cir eval: error: {describe_error(err)}", file=sys.stderr)
         return EXIT_FAILED

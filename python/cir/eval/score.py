@@ -140,7 +140,7 @@ def score_results(
     from cir.data.bop import BopDataset
     from cir.data.results import read_results
 
-    estimates = read_results(results_path)
+    estimates = read_results(results_path, allow_empty=True)  # no rows: every target is a miss
     dataset = BopDataset(dataset_root, split, models=models or default_models_folder(dataset_root))
     return score_estimates(dataset, estimates, settings=settings, progress=progress, device=device)
 
