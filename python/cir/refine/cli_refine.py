@@ -168,8 +168,9 @@ def _refine_image(dataset, scene_id, im_id, rows, refiner, mode, skip, report, h
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         res = refiner.refine(rgb, depth, K, [e.obj_id for _, e in good], np.stack([e.pose for _, e in good]))
-    for w in caught:
+    for w in caught:  # reported with the image, and passed on to the caller's filters (the CLI ignores them)
         report(f"{where_im}: warning: {w.message}")
+        warnings.warn(f"{where_im}: {w.message}", w.category, stacklevel=3)
     elapsed = time.perf_counter() - start
     times = {e.time for _, e in good}
     init_time = good[0][1].time if len(times) == 1 and good[0][1].time >= 0 else 0.0
@@ -243,7 +244,8 @@ def run(args: argparse.Namespace) -> int:
     if out.kept:
         _stderr(f"resuming {out.partial}: {len(out.done)} image(s) already done, {len(out.kept)} pose(s)")
     try:
-        with Interrupts() as interrupts:
+        with Interrupts() as interrupts, warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # each warning is reported already, with its image
             result = refine_estimates(ds, estimates, refiner, mode=args.mode, targets_only=args.targets_only,
                                       progress=not args.quiet, source=args.init, heatmaps=args.save_heatmaps,
                                       done=out.done, sink=out.append, critical=interrupts.critical)
