@@ -7,7 +7,8 @@ import pytest
 import torch
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from cir.data.results import HEADER, PartialResults, PoseEstimate, read_results, write_results
+from cir.data import results
+from cir.data.results import HEADER, PoseEstimate, read_results, write_results
 from cir.io import (EXIT_FAILED, EXIT_OK, EXIT_PARTIAL, Interrupts, OutputPathError, RunSummary, atomic_path,
                     atomic_write, check_output_dir, check_output_file)
 
@@ -40,8 +41,6 @@ def test_write_results_is_atomic(tmp_path, monkeypatch):
     write_results(path, _estimates())
     before = path.read_bytes()
     # a failure in the middle of the write (an I/O error, a file-size limit) leaves the old file whole
-    import cir.data.results as results
-
     real = results.format_rows
     monkeypatch.setattr(results, "format_rows", lambda es: real(es)[:1] + [1 / 0])
     with pytest.raises(ZeroDivisionError):
@@ -79,13 +78,13 @@ def test_output_file_checks(tmp_path):
 
 def test_partial_results_append_resume_and_finish(tmp_path):
     out = tmp_path / "out.csv"
-    part = PartialResults(out)
+    part = results.PartialResults(out)
     part.append(_estimates(2)[:1])
     part.close()
     # a crash in the middle of a line: resume drops it and keeps the finished rows
     with open(part.partial, "a") as f:
         f.write("1,7,2,0.5,1 0 0")
-    resumed = PartialResults(out, resume=True)
+    resumed = results.PartialResults(out, resume=True)
     assert resumed.done == {(1, 0)}
     resumed.append(_estimates(2)[1:])
     resumed.finish()
