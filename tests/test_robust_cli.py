@@ -310,3 +310,27 @@ def test_train_interrupt_saves_the_last_step(capsys):
     assert _fit(trainer) == 130
     assert trainer.saved == 3  # stopped after the step it was in, and saved it
     assert "interrupted at step 3" in capsys.readouterr().err
+
+
+def test_refine_summary_names_objects_whose_solver_stalled(pristine):
+    """A refiner whose output has a per-object ``stalled`` flag gets those objects in the summary."""
+    import cir
+    from cir.refine.cli_refine import refine_estimates
+
+    dataset = BopDataset(pristine)
+    key = dataset.image_keys[0]
+    init = [e for e in perturbed_ground_truth(dataset, seed=0) if (e.scene_id, e.im_id) == key]
+    inner = cir.Refiner(flow="dis", preset="fast", objects=cir.Objects(dataset.load_objects()))
+
+    class Flagging:
+        objects = inner.objects
+
+        def refine(self, *args, **kwargs):
+            out = inner.refine(*args, **kwargs)
+            out.stalled = np.arange(len(out.poses)) == 0  # the first object stalled
+            return out
+
+    run = refine_estimates(dataset, init, Flagging(), progress=False, report=lambda m: None)
+    assert run.summary.done == 1
+    assert len(run.summary.stalled) == 1 and f"obj_id {init[0].obj_id}" in run.summary.stalled[0]
+    assert "1 object(s) whose solver stalled" in run.summary.lines()[0]

@@ -174,6 +174,7 @@ def test_summary_exit_codes():
     lines = RunSummary(done=1, skipped=["scene 1 image 2: bad"], stalled=["obj 3"]).lines()
     assert lines[0] == "1 image(s) done, 1 skipped, 1 object(s) whose solver stalled"
     assert any("scene 1 image 2: bad" in line for line in lines)
+    assert RunSummary(done=1).lines() == ["1 image(s) done, 0 skipped"]  # no stall flag: nothing said about it
 
 
 def test_interrupt_waits_for_a_critical_block():

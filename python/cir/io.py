@@ -173,7 +173,7 @@ class RunSummary:
     unit: str = "image"  # what ``done`` counts
     done: int = 0
     skipped: list[str] = field(default_factory=list)  # one reason each
-    stalled: list[str] = field(default_factory=list)  # where an object's solver stalled
+    stalled: list[str] | None = None  # where an object's solver stalled; None: the refiner does not say
 
     def skip(self, reason: str) -> None:
         self.skipped.append(reason)
@@ -185,9 +185,9 @@ class RunSummary:
 
     def lines(self, limit: int = 10) -> list[str]:
         """The summary: a count line, then the first ``limit`` skip reasons and stalled objects."""
-        out = [f"{self.done} {self.unit}(s) done, {len(self.skipped)} skipped, "
-               f"{len(self.stalled)} object(s) whose solver stalled"]
-        for title, items in (("skipped", self.skipped), ("solver stalled", self.stalled)):
+        stalled = "" if self.stalled is None else f", {len(self.stalled)} object(s) whose solver stalled"
+        out = [f"{self.done} {self.unit}(s) done, {len(self.skipped)} skipped{stalled}"]
+        for title, items in (("skipped", self.skipped), ("solver stalled", self.stalled or [])):
             for item in items[:limit]:
                 out.append(f"  {title}: {item}")
             if len(items) > limit:

@@ -178,7 +178,8 @@ def _refine_image(dataset, scene_id, im_id, rows, refiner, mode, skip, report, h
                for (_, e), pose, score in zip(good, res.poses, res.scores)]
     stalled = getattr(res, "stalled", None)  # a per-object flag of newer refiners
     if stalled is not None:
-        run.summary.stalled += [f"{where}: {where_im}, obj_id {e.obj_id}" for (where, e), s in zip(good, stalled) if s]
+        run.summary.stalled = (run.summary.stalled or []) + [
+            f"{where}: {where_im}, obj_id {e.obj_id}" for (where, e), s in zip(good, stalled) if s]
     if heatmaps is not None:
         if res.confidence is None:
             report(f"{where_im}: the estimator gave no confidence maps; no heat map file written")
