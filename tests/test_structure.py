@@ -11,7 +11,7 @@ import cir
 ROOT = os.path.dirname(cir.__file__)
 # lower number = lower layer; a module may import from its own layer or below
 LAYERS = {
-    "geometry": 0, "render": 0, "_native": 0,
+    "geometry": 0, "render": 0, "_native": 0, "io": 0,
     "ops": 1, "data": 1, "correspondence": 1,
     "model": 2, "eval": 2,
     "refine": 3,
