@@ -20,6 +20,9 @@ from dataclasses import dataclass, field
 from typing import IO, Callable, Iterator
 
 EXIT_OK, EXIT_PARTIAL, EXIT_FAILED, EXIT_INTERRUPTED = 0, 1, 2, 130
+# what every command says to --device cuda on a machine without CUDA
+NO_CUDA = ("device='cuda' but this torch build sees no CUDA GPU (torch.cuda.is_available() is False); "
+           "use device='cpu'")
 
 
 class OutputPathError(ValueError):

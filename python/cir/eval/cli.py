@@ -42,7 +42,7 @@ def _usage_problem(args: argparse.Namespace) -> str | None:
     if args.device is not None:
         import torch
 
-        from cir.train.distributed import NO_CUDA
+        from ..io import NO_CUDA
 
         try:
             device = torch.device(args.device)

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import torch
 import torch.distributed as dist
 
+from ..io import NO_CUDA
+
 
 @dataclass(frozen=True)
 class DistInfo:
@@ -51,8 +53,6 @@ def from_environment() -> DistInfo:
 DEVICES = ("auto", "cpu", "cuda")
 
 
-NO_CUDA = ("device='cuda' but this torch build sees no CUDA GPU (torch.cuda.is_available() is False); "
-           "use device='cpu'")
 
 
 def resolve_device(name: str, info: DistInfo) -> torch.device:
