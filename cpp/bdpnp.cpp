@@ -7,17 +7,22 @@
 // equations (no per-pixel Jacobian is stored), then a damped Cholesky solve
 // and G <- exp(delta) G. Backward: the steps are replayed in reverse; each
 // replay pass recomputes the per-pixel Jacobians at the saved pose and
-// applies the adjoint of the assembly by hand. The formulas mirror the torch
-// twin (cir/ops/bdpnp.py) term by term so that the gradients match autograd.
+// applies the adjoint of the assembly by hand. The residual and its Jacobian
+// are written once in bdpnp_residual.h. The formulas mirror the torch twin
+// (cir/ops/bdpnp.py) term by term so that the gradients match autograd.
 #include <Eigen/Cholesky>
 #include <Eigen/Core>
 #include <Eigen/Geometry>
 
+#include <algorithm>
 #include <cmath>
+#include <optional>
+#include <string>
 #include <vector>
 
 #include "kernels.h"
 
+#include "bdpnp_residual.h"
 #include "buffer.h"
 #include "parallel.h"
 #include "se3.h"
@@ -27,11 +32,17 @@ namespace cir {
 
 namespace {
 
-using Vec3 = Eigen::Vector3d;
-using Mat3 = Eigen::Matrix3d;
+namespace bm = bdpnp_math;
+using Vec3 = bm::Vec3<double>;
+using Mat3 = bm::Mat3<double>;
+using Vec6 = bm::Vec6<double>;
 using Mat4 = Eigen::Matrix4d;
-using Vec6 = Eigen::Matrix<double, 6, 1>;
 using Mat6 = Eigen::Matrix<double, 6, 6>;
+using Affine = bm::Affine<double>;
+using Camera = bm::Camera<double>;
+using Point = bm::Point<double>;
+using Component = bm::Component<double>;
+using SchurSums = bm::SchurSums<double>;
 
 constexpr int64_t kChunk = 256;
 
@@ -39,45 +50,68 @@ template <typename T>
 struct Problem {
   View<T> G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r;
   View<T> depth_damping;  // (B, H, W) added to each crop pixel's Schur denominator; empty = none
+  bool use_r2i = false, use_i2r = false;
   int64_t B = 0, N = 0, H = 0, W = 0;
   int64_t HW() const { return H * W; }
 };
 
+// Checks one direction's inputs: targets, weights and source inverse depth come together.
+void check_direction(const std::optional<py::array>& invd, const std::optional<py::array>& tgt,
+                     const std::optional<py::array>& w, const char* what) {
+  if (tgt.has_value() != w.has_value() || (tgt && !invd))
+    throw std::invalid_argument(std::string("bdpnp: the ") + what + " direction needs its inverse depth, targets "
+                                "and weights together");
+}
+
 template <typename T>
-Problem<T> parse(const py::list& in, const BdpnpOptions& o) {
-  if (in.size() != 10) throw std::invalid_argument("bdpnp: expected 10 input arrays");
+Problem<T> parse(const BdpnpInputs& in, const BdpnpOptions& o) {
+  check_direction(in.invd_r, in.tgt_r2i, in.w_r2i, "render->image");
+  check_direction(in.invd_i, in.tgt_i2r, in.w_i2r, "image->render");
   Problem<T> p;
-  p.G0 = view<T>(in[0].cast<py::array>(), "G0", 3);
-  p.Gr = view<T>(in[1].cast<py::array>(), "Gr", 4);
-  p.K = view<T>(in[2].cast<py::array>(), "K", 3);
-  p.invd_r = view<T>(in[3].cast<py::array>(), "invd_r", 4);
-  p.invd_i = view<T>(in[6].cast<py::array>(), "invd_i", 3);
+  p.use_r2i = in.tgt_r2i.has_value();
+  p.use_i2r = in.tgt_i2r.has_value();
+  if (!p.use_r2i && !p.use_i2r) throw std::invalid_argument("bdpnp: give targets for at least one direction");
+  if (o.iters < 0) throw std::invalid_argument("bdpnp: iters must be >= 0");
+  p.G0 = view<T>(in.G0, "G0", 3);
+  p.Gr = view<T>(in.Gr, "Gr", 4);
+  p.K = view<T>(in.K, "K", 3);
+  if (p.use_r2i) p.invd_r = view<T>(*in.invd_r, "invd_r", 4);
+  if (p.use_i2r) p.invd_i = view<T>(*in.invd_i, "invd_i", 3);
   p.B = p.G0.dim(0);
   p.N = p.Gr.dim(1);
-  p.H = p.invd_i.dim(1);
-  p.W = p.invd_i.dim(2);
+  p.H = p.use_i2r ? p.invd_i.dim(1) : p.invd_r.dim(2);
+  p.W = p.use_i2r ? p.invd_i.dim(2) : p.invd_r.dim(3);
   const int64_t B = p.B, N = p.N, H = p.H, W = p.W;
   expect_shape(p.G0, "G0", {B, 4, 4});
   expect_shape(p.Gr, "Gr", {B, N, 4, 4});
   expect_shape(p.K, "K", {B, 3, 3});
-  expect_shape(p.invd_r, "invd_r", {B, N, H, W});
-  expect_shape(p.invd_i, "invd_i", {B, H, W});
-  if (o.use_r2i) {
-    p.tgt_r2i = view<T>(in[4].cast<py::array>(), "tgt_r2i", 5);
-    p.w_r2i = view<T>(in[5].cast<py::array>(), "w_r2i", 5);
+  if (p.use_r2i) {
+    expect_shape(p.invd_r, "invd_r", {B, N, H, W});
+    p.tgt_r2i = view<T>(*in.tgt_r2i, "tgt_r2i", 5);
+    p.w_r2i = view<T>(*in.w_r2i, "w_r2i", 5);
     expect_shape(p.tgt_r2i, "tgt_r2i", {B, N, H, W, 3});
     expect_shape(p.w_r2i, "w_r2i", {B, N, H, W, 3});
   }
-  if (o.use_i2r) {
-    p.tgt_i2r = view<T>(in[7].cast<py::array>(), "tgt_i2r", 5);
-    p.w_i2r = view<T>(in[8].cast<py::array>(), "w_i2r", 5);
+  if (p.use_i2r) {
+    expect_shape(p.invd_i, "invd_i", {B, H, W});
+    p.tgt_i2r = view<T>(*in.tgt_i2r, "tgt_i2r", 5);
+    p.w_i2r = view<T>(*in.w_i2r, "w_i2r", 5);
     expect_shape(p.tgt_i2r, "tgt_i2r", {B, N, H, W, 3});
     expect_shape(p.w_i2r, "w_i2r", {B, N, H, W, 3});
   }
-  p.depth_damping = view<T>(in[9].cast<py::array>(), "depth_damping", 3);
-  if (p.depth_damping.size() > 0) expect_shape(p.depth_damping, "depth_damping", {B, H, W});
-  if (o.iters < 0) throw std::invalid_argument("bdpnp: iters must be >= 0");
+  if (in.depth_damping) {
+    p.depth_damping = view<T>(*in.depth_damping, "depth_damping", 3);
+    expect_shape(p.depth_damping, "depth_damping", {B, H, W});
+  }
   return p;
+}
+
+// A new (shape) array of T, zero-filled when asked.
+template <typename T>
+py::array_t<T> new_array(const std::vector<py::ssize_t>& shape, bool zero = false) {
+  py::array_t<T> a(shape);
+  if (zero) std::fill(a.mutable_data(), a.mutable_data() + a.size(), T(0));
+  return a;
 }
 
 template <typename T>
@@ -94,62 +128,17 @@ void store4(const Mat4& m, T* p) {
     for (int j = 0; j < 4; ++j) p[4 * i + j] = static_cast<T>(m(i, j));
 }
 
-struct Affine {
-  Mat3 R;
-  Vec3 t;
-};
+inline Mat3 rotation(const Mat4& G) { return G.topLeftCorner<3, 3>(); }
+inline Vec3 translation(const Mat4& G) { return G.topRightCorner<3, 1>(); }
 
-// [R^T, -R^T t], the inverse used by cir.geometry.se3_inv.
-inline Affine inverse(const Mat4& G) {
-  Affine a;
-  a.R = G.topLeftCorner<3, 3>().transpose();
-  a.t = -a.R * G.topRightCorner<3, 1>();
-  return a;
-}
-
-inline Affine compose(const Mat3& R1, const Vec3& t1, const Affine& b) { return {R1 * b.R, R1 * b.t + t1}; }
-
-struct Camera {
-  double fx, fy, cx, cy;
-  Vec3 unproject(int64_t pix, int64_t W, double d) const {
-    const double u = double(pix % W), v = double(pix / W);
-    const double z = 1.0 / d;
-    return {(u - cx) / fx * z, (v - cy) / fy * z, z};
-  }
-};
-
-template <typename T>
-Camera camera(const Problem<T>& p, int64_t b) {
-  const T* k = p.K.data + 9 * b;
-  return {double(k[0]), double(k[4]), double(k[2]), double(k[5])};
-}
-
-// Projection of a camera-frame point Y and its Jacobian rows a[c] = d pi_c / d Y.
-struct Projection {
-  Vec3 pi;
-  Vec3 a[3];
-  double iz;
-  Projection(const Vec3& Y, const Camera& c) {
-    iz = 1.0 / Y.z();
-    const double iz2 = iz * iz;
-    pi = {c.fx * Y.x() * iz + c.cx, c.fy * Y.y() * iz + c.cy, iz};
-    a[0] = {c.fx * iz, 0.0, -c.fx * Y.x() * iz2};
-    a[1] = {0.0, c.fy * iz, -c.fy * Y.y() * iz2};
-    a[2] = {0.0, 0.0, -iz2};
-  }
-  // Adjoint of Y -> a[.]: gradient on Y from gradients ga[c] on the rows.
-  Vec3 rows_adjoint(const Vec3 ga[3], const Vec3& Y, const Camera& c) const {
-    const double iz2 = iz * iz, iz3 = iz2 * iz;
-    return {-c.fx * iz2 * ga[0].z(), -c.fy * iz2 * ga[1].z(),
-            -c.fx * iz2 * ga[0].x() + 2 * c.fx * Y.x() * iz3 * ga[0].z() - c.fy * iz2 * ga[1].y() +
-                2 * c.fy * Y.y() * iz3 * ga[1].z() + 2 * iz3 * ga[2].z()};
-  }
-};
-
-inline Vec6 join(const Vec3& a, const Vec3& b) {
-  Vec6 j;
-  j << a, b;
-  return j;
+// exp(delta) as a 4x4 matrix.
+inline Mat4 exp_matrix(const Vec6& delta) {
+  double xi[6], E[16];
+  for (int i = 0; i < 6; ++i) xi[i] = delta[i];
+  se3_exp(xi, E);
+  Mat4 Em;
+  for (int i = 0; i < 16; ++i) Em(i / 4, i % 4) = E[i];
+  return Em;
 }
 
 // Normal equations of a chunk of pixels. Residual rows are buffered by
@@ -201,9 +190,10 @@ struct RowBlock {
 // Items of one batch element: N*HW render pixels (r2i), then HW crop pixels (i2r).
 struct ItemSpace {
   int64_t n_r2i, n_i2r, per_b, chunks_per_b;
-  ItemSpace(int64_t N, int64_t HW, const BdpnpOptions& o) {
-    n_r2i = o.use_r2i ? N * HW : 0;
-    n_i2r = o.use_i2r ? HW : 0;
+  template <typename T>
+  explicit ItemSpace(const Problem<T>& p) {
+    n_r2i = p.use_r2i ? p.N * p.HW() : 0;
+    n_i2r = p.use_i2r ? p.HW() : 0;
     per_b = n_r2i + n_i2r;
     chunks_per_b = std::max<int64_t>(1, (per_b + kChunk - 1) / kChunk);
   }
@@ -217,147 +207,118 @@ struct ViewTransforms {
 template <typename T>
 ViewTransforms transforms(const Problem<T>& p, int64_t b, const Mat4& G) {
   ViewTransforms v;
-  const Affine Ginv = inverse(G);
-  const Mat3 RG = G.topLeftCorner<3, 3>();
-  const Vec3 tG = G.topRightCorner<3, 1>();
+  const Affine Ginv = bm::inverse(rotation(G), translation(G));
   for (int64_t n = 0; n < p.N; ++n) {
     const Mat4 Gr = load4(p.Gr.data + 16 * (b * p.N + n));
-    v.r2i.push_back(compose(RG, tG, inverse(Gr)));
-    v.i2r.push_back(compose(Gr.topLeftCorner<3, 3>(), Gr.topRightCorner<3, 1>(), Ginv));
+    v.r2i.push_back(bm::compose(rotation(G), translation(G), bm::inverse(rotation(Gr), translation(Gr))));
+    v.i2r.push_back(bm::compose(rotation(Gr), translation(Gr), Ginv));
   }
   return v;
 }
 
-// One image->render residual component's Jacobians: J (w.r.t. the twist) and Jd
-// (w.r.t. the crop pixel's inverse depth).
-struct I2RTerm {
-  Vec3 b;
-  Vec6 J;
-  double Jd;
-};
-inline I2RTerm i2r_term(const Vec3& a, const Mat3& RA, const Vec3& X, double d) {
-  I2RTerm t;
-  t.b = -RA.transpose() * a;
-  t.J = join(t.b, X.cross(t.b));
-  t.Jd = t.b.dot(X) / d;
-  return t;
-}
-
-// A residual source pixel lifted to 3D: X in its own camera from inverse depth d.
-struct Lifted {
-  Vec3 X;
-  double d;
-};
-
-// Render pixel `it` (< n_r2i) of batch element b. False where the render is empty.
+// One batch element at one pose: the traversal of its residuals, shared by
+// the assembly, the Schur sums and the backward replay.
 template <typename T>
-inline bool lift_render_pixel(const Problem<T>& p, const Camera& cam, int64_t b, int64_t it, int64_t& n,
-                              int64_t& idx, Lifted& px) {
-  const int64_t HW = p.HW();
-  n = it / HW;
-  const int64_t pix = it % HW;
-  idx = (b * p.N + n) * HW + pix;
-  px.d = p.invd_r.data[idx];
-  if (!(px.d > 0)) return false;
-  px.X = cam.unproject(pix, p.W, px.d);
-  return true;
-}
+struct Element {
+  const Problem<T>& p;
+  const BdpnpOptions& o;
+  const ViewTransforms& vt;
+  int64_t b;
+  Camera cam;
 
-// Crop pixel `pix` of batch element b. False where the crop has no depth.
-template <typename T>
-inline bool lift_crop_pixel(const Problem<T>& p, const Camera& cam, int64_t b, int64_t pix, Lifted& px) {
-  px.d = p.invd_i.data[b * p.HW() + pix];
-  if (!(px.d > 0)) return false;
-  px.X = cam.unproject(pix, p.W, px.d);
-  return true;
-}
-
-// Y = A X; false when Y is closer to the camera than min_depth.
-inline bool transform_valid(const Affine& A, const Vec3& X, double min_depth, Vec3& Y) {
-  Y = A.R * X + A.t;
-  return Y.z() > min_depth;
-}
-
-// The crop pixel's sums over its image->render residuals that the Schur
-// complement of its inverse depth needs: e = sum w Jd J, gd = sum w Jd r, Hdd = sum w Jd^2.
-struct SchurSums {
-  Vec6 e = Vec6::Zero();
-  double gd = 0, Hdd = 0;
-};
-
-template <typename T>
-SchurSums schur_sums(const Problem<T>& p, const BdpnpOptions& o, const Camera& cam, const ViewTransforms& vt,
-                     int64_t b, int64_t pix, const Lifted& px) {
-  SchurSums s;
-  for (int64_t n = 0; n < p.N; ++n) {
-    Vec3 Y;
-    if (!transform_valid(vt.i2r[n], px.X, o.min_depth, Y)) continue;
-    const Projection pr(Y, cam);
-    const int64_t idx = (b * p.N + n) * p.HW() + pix;
-    for (int c = 0; c < 3; ++c) {
-      const double wc = double(p.w_i2r.data[3 * idx + c]);
-      if (wc == 0) continue;
-      const I2RTerm t = i2r_term(pr.a[c], vt.i2r[n].R, px.X, px.d);
-      const double r = double(p.tgt_i2r.data[3 * idx + c]) - pr.pi[c];
-      s.e += wc * t.Jd * t.J;
-      s.gd += wc * t.Jd * r;
-      s.Hdd += wc * t.Jd * t.Jd;
-    }
+  Element(const Problem<T>& p_, const BdpnpOptions& o_, const ViewTransforms& vt_, int64_t b_)
+      : p(p_), o(o_), vt(vt_), b(b_) {
+    const T* k = p.K.data + 9 * b;
+    cam = {double(k[0]), double(k[4]), double(k[2]), double(k[5])};
   }
-  return s;
-}
 
-// D of a crop pixel's Schur complement: its damped depth-depth entry.
-template <typename T>
-inline double schur_denominator(const Problem<T>& p, const BdpnpOptions& o, const SchurSums& sc, int64_t b,
-                                int64_t pix) {
-  const double eta = p.depth_damping.size() > 0 ? double(p.depth_damping.data[b * p.HW() + pix]) : 0.0;
-  return sc.Hdd * (1 + o.lm) + o.depth_ep + eta;
-}
+  // Render item `it` (< N*HW): fn(point, n, idx) where the render has depth and the crop camera sees it.
+  template <typename Fn>
+  void render_point(int64_t it, Fn&& fn) const {
+    const int64_t HW = p.HW(), n = it / HW, pix = it % HW, idx = (b * p.N + n) * HW + pix;
+    Point pt;
+    pt.d = p.invd_r.data[idx];
+    if (!(pt.d > 0)) return;
+    pt.X = cam.lift(pix, p.W, pt.d);
+    if (bm::observe(vt.r2i[n], cam, o.min_depth, pt)) fn(pt, n, idx);
+  }
+
+  // Crop pixel `pix` lifted; false where the crop has no depth.
+  bool crop_point(int64_t pix, Point& pt) const {
+    pt.d = p.invd_i.data[b * p.HW() + pix];
+    if (!(pt.d > 0)) return false;
+    pt.X = cam.lift(pix, p.W, pt.d);
+    return true;
+  }
+
+  // fn(point, n, idx) for each render n that sees the lifted crop point.
+  template <typename Fn>
+  void crop_views(int64_t pix, const Point& lifted, Fn&& fn) const {
+    Point pt = lifted;
+    for (int64_t n = 0; n < p.N; ++n)
+      if (bm::observe(vt.i2r[n], cam, o.min_depth, pt)) fn(pt, n, (b * p.N + n) * p.HW() + pix);
+  }
+
+  // fn(c, w_c, tgt_c) for the components of element idx: the weighted ones, or all
+  // (the backward needs the weight gradient of zero weights too).
+  template <typename Fn>
+  static void components(const View<T>& tgt, const View<T>& w, int64_t idx, bool weighted_only, Fn&& fn) {
+    const T* tg = tgt.data + 3 * idx;
+    const T* wc = w.data + 3 * idx;
+    for (int c = 0; c < 3; ++c)
+      if (!weighted_only || wc[c] != T(0)) fn(c, double(wc[c]), double(tg[c]));
+  }
+
+  SchurSums schur_sums(int64_t pix, const Point& lifted) const {
+    SchurSums s;
+    crop_views(pix, lifted, [&](const Point& pt, int64_t n, int64_t idx) {
+      components(p.tgt_i2r, p.w_i2r, idx, true, [&](int c, double w, double tgt) {
+        s.add(bm::i2r_component(pt, vt.i2r[n].R, c, w, tgt), pt.X);
+      });
+    });
+    return s;
+  }
+
+  // D of a crop pixel's Schur complement: its damped depth-depth entry.
+  double schur_denominator(const SchurSums& sc, int64_t pix) const {
+    const double eta = p.depth_damping.size() > 0 ? double(p.depth_damping.data[b * p.HW() + pix]) : 0.0;
+    return sc.Hdd * (1 + o.lm) + o.depth_ep + eta;
+  }
+};
 
 template <typename T>
-void assemble(const Problem<T>& p, const BdpnpOptions& o, const ItemSpace& items, int64_t b, int64_t begin,
-              int64_t end, const ViewTransforms& vt, Accumulator& acc) {
+void assemble(const Element<T>& E, const ItemSpace& items, int64_t begin, int64_t end, Accumulator& acc) {
   RowBlock& rows = RowBlock::for_thread(acc);
-  const Camera cam = camera(p, b);
-  const int64_t HW = p.HW(), N = p.N;
+  const Problem<T>& p = E.p;
+  const bool dav = E.o.depth_as_variable;
   for (int64_t it = begin; it < end; ++it) {
-    Lifted px;
-    Vec3 Y;
     if (it < items.n_r2i) {
-      int64_t n, idx;
-      if (!lift_render_pixel(p, cam, b, it, n, idx, px) || !transform_valid(vt.r2i[n], px.X, o.min_depth, Y))
-        continue;
-      const Projection pr(Y, cam);
-      const T* tg = p.tgt_r2i.data + 3 * idx;
-      const T* w = p.w_r2i.data + 3 * idx;
-      for (int c = 0; c < 3; ++c) {
-        if (w[c] == T(0)) continue;
-        rows.add(join(pr.a[c], Y.cross(pr.a[c])), double(w[c]), double(tg[c]) - pr.pi[c]);
-      }
-    } else {
-      const int64_t pix = it - items.n_r2i;
-      if (!lift_crop_pixel(p, cam, b, pix, px)) continue;
-      for (int64_t n = 0; n < N; ++n) {
-        if (!transform_valid(vt.i2r[n], px.X, o.min_depth, Y)) continue;
-        const Projection pr(Y, cam);
-        const int64_t idx = (b * N + n) * HW + pix;
-        const T* tg = p.tgt_i2r.data + 3 * idx;
-        const T* w = p.w_i2r.data + 3 * idx;
-        for (int c = 0; c < 3; ++c) {
-          if (w[c] == T(0)) continue;
-          rows.add(i2r_term(pr.a[c], vt.i2r[n].R, px.X, px.d).J, double(w[c]), double(tg[c]) - pr.pi[c]);
-        }
-      }
-      if (o.depth_as_variable) {  // eliminate the pixel's inverse depth: H -= e e^T / D, g -= e gd / D
-        const SchurSums sc = schur_sums(p, o, cam, vt, b, pix, px);
-        const double D = schur_denominator(p, o, sc, b, pix);
-        if (D > 0) {
-          for (int i = 0; i < 6; ++i)
-            for (int j = i; j < 6; ++j) acc.H(i, j) -= sc.e[i] * sc.e[j] / D;
-          acc.g -= sc.e * (sc.gd / D);
-        }
-      }
+      E.render_point(it, [&](const Point& pt, int64_t, int64_t idx) {
+        E.components(p.tgt_r2i, p.w_r2i, idx, true, [&](int c, double w, double tgt) {
+          const Component k = bm::r2i_component(pt, c, w, tgt);
+          rows.add(k.J(pt.Y), k.w, k.r);
+        });
+      });
+      continue;
+    }
+    const int64_t pix = it - items.n_r2i;
+    Point lifted;
+    if (!E.crop_point(pix, lifted)) continue;
+    SchurSums sc;  // with depth_as_variable, summed in the same pass as the rows
+    E.crop_views(pix, lifted, [&](const Point& pt, int64_t n, int64_t idx) {
+      E.components(p.tgt_i2r, p.w_i2r, idx, true, [&](int c, double w, double tgt) {
+        const Component k = bm::i2r_component(pt, E.vt.i2r[n].R, c, w, tgt);
+        rows.add(k.J(pt.X), k.w, k.r);
+        if (dav) sc.add(k, pt.X);
+      });
+    });
+    if (!dav) continue;
+    // eliminate the pixel's inverse depth: H -= e e^T / D, g -= e gd / D
+    const double D = E.schur_denominator(sc, pix);
+    if (D > 0) {
+      for (int i = 0; i < 6; ++i)
+        for (int j = i; j < 6; ++j) acc.H(i, j) -= sc.e[i] * sc.e[j] / D;
+      acc.g -= sc.e * (sc.gd / D);
     }
   }
   rows.flush();
@@ -370,30 +331,41 @@ inline Mat6 damped(const Mat6& H, const BdpnpOptions& o) {
   return Hd;
 }
 
+// The trace's arrays, checked against the problem.
+template <typename T>
+struct TraceViews {
+  View<T> states, systems, steps;
+  View<bool> ok;
+  TraceViews(const BdpnpTrace& t, int64_t B, int iters, bool writable) {
+    states = view<T>(t.states, "states", 4, writable);
+    systems = view<T>(t.systems, "systems", 4, writable);
+    steps = view<T>(t.steps, "steps", 3, writable);
+    ok = view<bool>(t.ok, "ok", 2, writable);
+    expect_shape(states, "states", {B, int64_t(iters) + 1, 4, 4});
+    expect_shape(systems, "systems", {B, int64_t(iters), 6, 6});
+    expect_shape(steps, "steps", {B, int64_t(iters), 6});
+    expect_shape(ok, "ok", {B, int64_t(iters)});
+  }
+};
+
 }  // namespace
 
 template <typename T>
-void bdpnp_forward(py::list inputs, py::array G_a, py::array states_a, py::array systems_a, py::array steps_a,
-                   py::array ok_a, const BdpnpOptions& o) {
+BdpnpTrace bdpnp_forward(const BdpnpInputs& inputs, const BdpnpOptions& o) {
   const Problem<T> p = parse<T>(inputs, o);
-  auto Gout = view<T>(G_a, "G", 3, true);
-  auto states = view<T>(states_a, "states", 4, true);
-  auto systems = view<T>(systems_a, "systems", 4, true);
-  auto steps = view<T>(steps_a, "steps", 3, true);
-  auto ok = view<T>(ok_a, "ok", 2, true);
   const int64_t B = p.B;
-  expect_shape(Gout, "G", {B, 4, 4});
-  expect_shape(states, "states", {B, int64_t(o.iters) + 1, 4, 4});
-  expect_shape(systems, "systems", {B, int64_t(o.iters), 6, 6});
-  expect_shape(steps, "steps", {B, int64_t(o.iters), 6});
-  expect_shape(ok, "ok", {B, int64_t(o.iters)});
-  const ItemSpace items(p.N, p.HW(), o);
+  const py::ssize_t iters = o.iters;
+  BdpnpTrace trace{new_array<T>({B, 4, 4}), new_array<T>({B, iters + 1, 4, 4}), new_array<T>({B, iters, 6, 6}),
+                   new_array<T>({B, iters, 6}), py::array_t<bool>(std::vector<py::ssize_t>{B, iters})};
+  auto Gout = view<T>(trace.G, "G", 3, true);
+  TraceViews<T> t(trace, B, o.iters, true);
+  const ItemSpace items(p);
   py::gil_scoped_release release;
 
   std::vector<Mat4> G(B);
   for (int64_t b = 0; b < B; ++b) {
     G[b] = load4(p.G0.data + 16 * b);
-    store4(G[b], states.data + 16 * (b * (o.iters + 1)));
+    store4(G[b], t.states.data + 16 * (b * (o.iters + 1)));
   }
   std::vector<Accumulator> acc(B * items.chunks_per_b);
   std::vector<ViewTransforms> vt(B);
@@ -403,7 +375,7 @@ void bdpnp_forward(py::list inputs, py::array G_a, py::array states_a, py::array
       for (int64_t c = begin; c < end; ++c) {
         const int64_t b = c / items.chunks_per_b, j = c % items.chunks_per_b;
         acc[c] = Accumulator();
-        assemble(p, o, items, b, j * kChunk, std::min(items.per_b, (j + 1) * kChunk), vt[b], acc[c]);
+        assemble(Element<T>(p, o, vt[b], b), items, j * kChunk, std::min(items.per_b, (j + 1) * kChunk), acc[c]);
       }
     });
     for (int64_t b = 0; b < B; ++b) {
@@ -426,19 +398,15 @@ void bdpnp_forward(py::list inputs, py::array G_a, py::array states_a, py::array
       }
       const int64_t s = b * o.iters + k;
       for (int i = 0; i < 6; ++i)
-        for (int j = 0; j < 6; ++j) systems.data[36 * s + 6 * i + j] = static_cast<T>(Hd(i, j));
-      for (int i = 0; i < 6; ++i) steps.data[6 * s + i] = static_cast<T>(delta[i]);
-      ok.data[s] = good ? T(1) : T(0);
-      double xi[6], E[16];
-      for (int i = 0; i < 6; ++i) xi[i] = delta[i];
-      se3_exp(xi, E);
-      Mat4 Em;
-      for (int i = 0; i < 16; ++i) Em(i / 4, i % 4) = E[i];
-      G[b] = Em * G[b];
-      store4(G[b], states.data + 16 * (b * (o.iters + 1) + k + 1));
+        for (int j = 0; j < 6; ++j) t.systems.data[36 * s + 6 * i + j] = static_cast<T>(Hd(i, j));
+      for (int i = 0; i < 6; ++i) t.steps.data[6 * s + i] = static_cast<T>(delta[i]);
+      t.ok.data[s] = good;
+      G[b] = exp_matrix(delta) * G[b];
+      store4(G[b], t.states.data + 16 * (b * (o.iters + 1) + k + 1));
     }
   }
   for (int64_t b = 0; b < B; ++b) store4(G[b], Gout.data + 16 * b);
+  return trace;
 }
 
 namespace {
@@ -476,112 +444,113 @@ struct Grads {
   View<T> tgt_r2i, w_r2i, tgt_i2r, w_i2r, depth_damping;
 };
 
+// Adjoint of assemble() for items [begin, end) of one element, dL/d(H, g) given by adj.
 template <typename T>
-void replay(const Problem<T>& p, const BdpnpOptions& o, const ItemSpace& items, int64_t b, int64_t begin,
-            int64_t end, const ViewTransforms& vt, const StepAdjoint& adj, Grads<T>& g, BackwardAcc& acc) {
-  const Camera cam = camera(p, b);
-  const int64_t HW = p.HW(), N = p.N;
+void replay(const Element<T>& E, const ItemSpace& items, int64_t begin, int64_t end, const StepAdjoint& adj,
+            Grads<T>& g, BackwardAcc& acc) {
+  const Problem<T>& p = E.p;
+  const BdpnpOptions& o = E.o;
+  const Camera& cam = E.cam;
+  const int64_t HW = p.HW();
   const Vec6& y = adj.y;
   const Vec3 yv = y.head<3>(), yw = y.tail<3>(), dv = adj.delta.head<3>(), dw = adj.delta.tail<3>();
   const Vec3 dlv = adj.dl.head<3>(), dlw = adj.dl.tail<3>();
   const bool has_lm = o.lm != 0;
   for (int64_t it = begin; it < end; ++it) {
-    Lifted px;
-    Vec3 Y;
     if (it < items.n_r2i) {
-      int64_t n, idx;
-      if (!lift_render_pixel(p, cam, b, it, n, idx, px) || !transform_valid(vt.r2i[n], px.X, o.min_depth, Y))
-        continue;
-      const Vec3& X = px.X;
-      const Projection pr(Y, cam);
-      const T* tg = p.tgt_r2i.data + 3 * idx;
-      const T* w = p.w_r2i.data + 3 * idx;
-      // y.J = a.(y_v + y_w x Y) for J = [a, Y x a]: 3-vectors shared by the three rows
-      const Vec3 yt = yv + yw.cross(Y), dt = dv + dw.cross(Y);
-      Vec3 gY = Vec3::Zero(), P = Vec3::Zero(), Q = Vec3::Zero(), ga[3];
-      for (int c = 0; c < 3; ++c) {
-        const Vec3& a = pr.a[c];
-        const double wc = double(w[c]), r = double(tg[c]) - pr.pi[c];
-        const double yJ = a.dot(yt), dJ = a.dot(dt);
-        double quad = -yJ * dJ;  // J^T M J
-        ga[c].setZero();
-        if (has_lm) {
-          const Vec3 b = Y.cross(a), sb = dlw.cwiseProduct(b);
-          quad -= dlv.dot(a.cwiseProduct(a)) + dlw.dot(b.cwiseProduct(b));
-          ga[c] = -2 * wc * (dlv.cwiseProduct(a) + sb.cross(Y));
-          gY -= 2 * wc * a.cross(sb);
-        }
-        g.w_r2i.data[3 * idx + c] += static_cast<T>(quad + yJ * r);
-        const double gr = wc * yJ, c1 = wc * (r - dJ);
-        g.tgt_r2i.data[3 * idx + c] += static_cast<T>(gr);
-        gY -= gr * a;  // r = tgt - pi(Y)
-        ga[c] += c1 * yt - gr * dt;
-        P += c1 * a;
-        Q += gr * a;
-      }
-      gY += P.cross(yw) - Q.cross(dw);
-      gY += pr.rows_adjoint(ga, Y, cam);
-      acc.r2i[n].R += gY * X.transpose();
-      acc.r2i[n].t += gY;
-    } else {
-      const int64_t pix = it - items.n_r2i;
-      if (!lift_crop_pixel(p, cam, b, pix, px)) continue;
-      const Vec3& X = px.X;
-      const double d = px.d;
-      // adjoint coefficients of the Schur elimination, from the pixel's forward sums
-      double ggd = 0, gHdd = 0;
-      Vec6 ge = Vec6::Zero();
-      if (o.depth_as_variable) {
-        const SchurSums sc = schur_sums(p, o, cam, vt, b, pix, px);
-        const double D = schur_denominator(p, o, sc, b, pix);
-        if (D > 0) {
-          const double eMe = adj.quad(sc.e), ye = y.dot(sc.e);
-          ge = -(adj.sym(sc.e) + y * sc.gd) / D;
-          ggd = -ye / D;
-          const double gD = (eMe + ye * sc.gd) / (D * D);
-          gHdd = gD * (1 + o.lm);
-          if (g.depth_damping.size() > 0) g.depth_damping.data[b * HW + pix] += static_cast<T>(gD);
-        }
-      }
-      // y.J = b.(y_v + y_w x X) for J = [b, X x b]; likewise for delta and ge
-      const Vec3 yh = yv + yw.cross(X), dh = dv + dw.cross(X);
-      const Vec3 eh = ge.head<3>() + ge.tail<3>().cross(X);
-      for (int64_t n = 0; n < N; ++n) {
-        const Mat3& RA = vt.i2r[n].R;
-        if (!transform_valid(vt.i2r[n], X, o.min_depth, Y)) continue;
-        const Projection pr(Y, cam);
-        const int64_t idx = (b * N + n) * HW + pix;
-        const T* tg = p.tgt_i2r.data + 3 * idx;
-        const T* w = p.w_i2r.data + 3 * idx;
-        Vec3 gY = Vec3::Zero(), ga[3];
-        Mat3 gRA = Mat3::Zero();
-        for (int c = 0; c < 3; ++c) {
-          const Vec3& a = pr.a[c];
-          const Vec3 bv = -RA.transpose() * a;  // J = [b, X x b], Jd = b.X / d
-          const double wc = double(w[c]), r = double(tg[c]) - pr.pi[c];
-          const double yJ = bv.dot(yh), dJ = bv.dot(dh), geJ = bv.dot(eh), Jd = bv.dot(X) / d;
-          double quad = -yJ * dJ;
-          Vec3 gb = Vec3::Zero();
+      E.render_point(it, [&](const Point& pt, int64_t n, int64_t idx) {
+        const Vec3& X = pt.X;
+        const Vec3& Y = pt.Y;
+        // y.J = a.(y_v + y_w x Y) for J = [a, Y x a]: 3-vectors shared by the three rows
+        const Vec3 yt = yv + yw.cross(Y), dt = dv + dw.cross(Y);
+        Vec3 gY = Vec3::Zero();  // dL/dY, the observed point
+        Vec3 P = Vec3::Zero(), Q = Vec3::Zero();  // sums of a_c that the cross terms of dL/dY need
+        Vec3 ga[3];  // dL/da_c, the projection rows
+        E.components(p.tgt_r2i, p.w_r2i, idx, false, [&](int c, double w, double tgt) {
+          const Component k = bm::r2i_component(pt, c, w, tgt);
+          const Vec3& a = k.u;
+          const double wc = k.w, r = k.r;
+          const double yJ = a.dot(yt), dJ = a.dot(dt);
+          double quad = -yJ * dJ;  // J^T M J
+          ga[c].setZero();
           if (has_lm) {
-            const Vec3 xb = X.cross(bv);
-            quad -= dlv.dot(bv.cwiseProduct(bv)) + dlw.dot(xb.cwiseProduct(xb));
-            gb = -2 * wc * (dlv.cwiseProduct(bv) + dlw.cwiseProduct(xb).cross(X));
+            const Vec3 b = Y.cross(a), sb = dlw.cwiseProduct(b);
+            quad -= dlv.dot(a.cwiseProduct(a)) + dlw.dot(b.cwiseProduct(b));
+            ga[c] = -2 * wc * (dlv.cwiseProduct(a) + sb.cross(Y));  // of a in the lm diagonal
+            gY -= 2 * wc * a.cross(sb);                               // of Y in the lm diagonal
           }
-          g.w_i2r.data[3 * idx + c] +=
-              static_cast<T>(quad + yJ * r + geJ * Jd + ggd * Jd * r + gHdd * Jd * Jd);
-          const double gr = wc * (yJ + ggd * Jd);
-          g.tgt_i2r.data[3 * idx + c] += static_cast<T>(gr);
-          gY -= gr * a;
-          const double gJd = wc * (geJ + ggd * r + 2 * gHdd * Jd);
-          gb += wc * ((r - dJ) * yh - yJ * dh + Jd * eh) + (gJd / d) * X;
-          ga[c] = -(RA * gb);
-          gRA -= a * gb.transpose();
-        }
-        gY += pr.rows_adjoint(ga, Y, cam);
-        acc.i2r[n].R += gRA + gY * X.transpose();
-        acc.i2r[n].t += gY;
+          g.w_r2i.data[3 * idx + c] += static_cast<T>(quad + yJ * r);  // of w_c in H and g
+          const double gr = wc * yJ;  // dL/dr_c
+          const double c1 = wc * (r - dJ);
+          g.tgt_r2i.data[3 * idx + c] += static_cast<T>(gr);  // of tgt_c through r_c
+          gY -= gr * a;                                         // of Y through r_c = tgt_c - pi_c(Y)
+          ga[c] += c1 * yt - gr * dt;                           // of a in J = [a, Y x a]
+          P += c1 * a;
+          Q += gr * a;
+        });
+        gY += P.cross(yw) - Q.cross(dw);  // of Y in J = [a, Y x a]
+        gY += pt.pr.rows_adjoint(ga, Y, cam);  // of Y through a_c = d pi_c / dY
+        acc.r2i[n].R += gY * X.transpose();  // of R_A in Y = R_A X + t_A
+        acc.r2i[n].t += gY;                  // of t_A
+      });
+      continue;
+    }
+    const int64_t pix = it - items.n_r2i;
+    Point lifted;
+    if (!E.crop_point(pix, lifted)) continue;
+    const Vec3& X = lifted.X;
+    const double d = lifted.d;
+    // adjoint coefficients of the Schur elimination, from the pixel's forward sums
+    double ggd = 0;   // dL/dgd
+    double gHdd = 0;  // dL/dHdd
+    Vec6 ge = Vec6::Zero();  // dL/de
+    if (o.depth_as_variable) {
+      const SchurSums sc = E.schur_sums(pix, lifted);
+      const double D = E.schur_denominator(sc, pix);
+      if (D > 0) {
+        const double eMe = adj.quad(sc.e), ye = y.dot(sc.e);
+        ge = -(adj.sym(sc.e) + y * sc.gd) / D;  // of e in H -= e e^T / D, g -= e gd / D
+        ggd = -ye / D;                          // of gd in g -= e gd / D
+        const double gD = (eMe + ye * sc.gd) / (D * D);  // of D in both
+        gHdd = gD * (1 + o.lm);                          // of Hdd in D = Hdd (1 + lm) + ...
+        if (g.depth_damping.size() > 0) g.depth_damping.data[E.b * HW + pix] += static_cast<T>(gD);  // of eta in D
       }
     }
+    // y.J = b.(y_v + y_w x X) for J = [b, X x b]; likewise for delta and ge
+    const Vec3 yh = yv + yw.cross(X), dh = dv + dw.cross(X);
+    const Vec3 eh = ge.head<3>() + ge.tail<3>().cross(X);
+    E.crop_views(pix, lifted, [&](const Point& pt, int64_t n, int64_t idx) {
+      const Mat3& RA = E.vt.i2r[n].R;
+      Vec3 gY = Vec3::Zero();  // dL/dY, the observed point
+      Vec3 ga[3];              // dL/da_c, the projection rows
+      Mat3 gRA = Mat3::Zero();  // dL/dR_A through b = -R_A^T a
+      E.components(p.tgt_i2r, p.w_i2r, idx, false, [&](int c, double w, double tgt) {
+        const Component k = bm::i2r_component(pt, RA, c, w, tgt);
+        const Vec3& a = pt.pr.a[c];
+        const Vec3& bv = k.u;  // J = [b, X x b], Jd = b.X / d
+        const double wc = k.w, r = k.r, Jd = k.Jd;
+        const double yJ = bv.dot(yh), dJ = bv.dot(dh), geJ = bv.dot(eh);
+        double quad = -yJ * dJ;
+        Vec3 gb = Vec3::Zero();  // dL/db
+        if (has_lm) {
+          const Vec3 xb = X.cross(bv);
+          quad -= dlv.dot(bv.cwiseProduct(bv)) + dlw.dot(xb.cwiseProduct(xb));
+          gb = -2 * wc * (dlv.cwiseProduct(bv) + dlw.cwiseProduct(xb).cross(X));  // of b in the lm diagonal
+        }
+        // of w_c in H, g and the Schur sums e, gd, Hdd
+        g.w_i2r.data[3 * idx + c] += static_cast<T>(quad + yJ * r + geJ * Jd + ggd * Jd * r + gHdd * Jd * Jd);
+        const double gr = wc * (yJ + ggd * Jd);  // dL/dr_c
+        g.tgt_i2r.data[3 * idx + c] += static_cast<T>(gr);  // of tgt_c through r_c
+        gY -= gr * a;                                         // of Y through r_c = tgt_c - pi_c(Y)
+        const double gJd = wc * (geJ + ggd * r + 2 * gHdd * Jd);  // dL/dJd
+        gb += wc * ((r - dJ) * yh - yJ * dh + Jd * eh) + (gJd / d) * X;  // of b in J and in Jd = b.X / d
+        ga[c] = -(RA * gb);        // of a_c through b = -R_A^T a_c
+        gRA -= a * gb.transpose();  // of R_A through b = -R_A^T a_c
+      });
+      gY += pt.pr.rows_adjoint(ga, pt.Y, cam);  // of Y through a_c = d pi_c / dY
+      acc.i2r[n].R += gRA + gY * X.transpose();  // of R_A, also in Y = R_A X + t_A
+      acc.i2r[n].t += gY;                        // of t_A
+    });
   }
 }
 
@@ -602,44 +571,37 @@ inline Vec6 exp_adjoint(const Vec6& delta, const Mat4& gE) {
 }  // namespace
 
 template <typename T>
-void bdpnp_backward(py::list inputs, py::array states_a, py::array systems_a, py::array steps_a, py::array ok_a,
-                    py::array grad_G_a, py::array grad_G0_a, py::array gtr_a, py::array gwr_a, py::array gti_a,
-                    py::array gwi_a, py::array gdamp_a, const BdpnpOptions& o) {
+BdpnpGrads bdpnp_backward(const BdpnpInputs& inputs, const BdpnpOptions& o, const BdpnpTrace& trace,
+                          py::array grad_G_a) {
   const Problem<T> p = parse<T>(inputs, o);
   const int64_t B = p.B, N = p.N, H = p.H, W = p.W;
-  auto states = view<T>(states_a, "states", 4);
-  auto systems = view<T>(systems_a, "systems", 4);
-  auto steps = view<T>(steps_a, "steps", 3);
-  auto ok = view<T>(ok_a, "ok", 2);
+  const TraceViews<T> t(trace, B, o.iters, false);
   auto gG = view<T>(grad_G_a, "grad_G", 3);
-  auto gG0 = view<T>(grad_G0_a, "grad_G0", 3, true);
-  expect_shape(states, "states", {B, int64_t(o.iters) + 1, 4, 4});
-  expect_shape(systems, "systems", {B, int64_t(o.iters), 6, 6});
-  expect_shape(steps, "steps", {B, int64_t(o.iters), 6});
-  expect_shape(ok, "ok", {B, int64_t(o.iters)});
   expect_shape(gG, "grad_G", {B, 4, 4});
-  expect_shape(gG0, "grad_G0", {B, 4, 4});
+  BdpnpGrads out;
+  out.G0 = new_array<T>({B, 4, 4});
   Grads<T> g;
-  if (o.use_r2i) {
-    g.tgt_r2i = view<T>(gtr_a, "grad_tgt_r2i", 5, true);
-    g.w_r2i = view<T>(gwr_a, "grad_w_r2i", 5, true);
-    expect_shape(g.tgt_r2i, "grad_tgt_r2i", {B, N, H, W, 3});
-    expect_shape(g.w_r2i, "grad_w_r2i", {B, N, H, W, 3});
+  if (p.use_r2i) {
+    out.tgt_r2i = new_array<T>({B, N, H, W, 3}, true);
+    out.w_r2i = new_array<T>({B, N, H, W, 3}, true);
+    g.tgt_r2i = view<T>(*out.tgt_r2i, "grad_tgt_r2i", 5, true);
+    g.w_r2i = view<T>(*out.w_r2i, "grad_w_r2i", 5, true);
   }
-  if (o.use_i2r) {
-    g.tgt_i2r = view<T>(gti_a, "grad_tgt_i2r", 5, true);
-    g.w_i2r = view<T>(gwi_a, "grad_w_i2r", 5, true);
-    expect_shape(g.tgt_i2r, "grad_tgt_i2r", {B, N, H, W, 3});
-    expect_shape(g.w_i2r, "grad_w_i2r", {B, N, H, W, 3});
+  if (p.use_i2r) {
+    out.tgt_i2r = new_array<T>({B, N, H, W, 3}, true);
+    out.w_i2r = new_array<T>({B, N, H, W, 3}, true);
+    g.tgt_i2r = view<T>(*out.tgt_i2r, "grad_tgt_i2r", 5, true);
+    g.w_i2r = view<T>(*out.w_i2r, "grad_w_i2r", 5, true);
   }
-  if (p.depth_damping.size() > 0) {
-    g.depth_damping = view<T>(gdamp_a, "grad_depth_damping", 3, true);
-    expect_shape(g.depth_damping, "grad_depth_damping", {B, H, W});
+  if (inputs.depth_damping) {
+    out.depth_damping = new_array<T>({B, H, W}, true);
+    g.depth_damping = view<T>(*out.depth_damping, "grad_depth_damping", 3, true);
   }
-  const ItemSpace items(N, p.HW(), o);
+  auto gG0 = view<T>(out.G0, "grad_G0", 3, true);
+  const ItemSpace items(p);
   py::gil_scoped_release release;
 
-  std::vector<Mat4> gGk(B);
+  std::vector<Mat4> gGk(B);  // dL/dG_{k+1}, then dL/dG_k
   for (int64_t b = 0; b < B; ++b) gGk[b] = load4(gG.data + 16 * b);
   std::vector<BackwardAcc> acc(B * items.chunks_per_b, BackwardAcc(N));
   std::vector<ViewTransforms> vt(B);
@@ -648,23 +610,18 @@ void bdpnp_backward(py::list inputs, py::array states_a, py::array systems_a, py
   for (int k = o.iters - 1; k >= 0; --k) {
     for (int64_t b = 0; b < B; ++b) {
       const int64_t s = b * o.iters + k;
-      const Mat4 Gk = load4(states.data + 16 * (b * (o.iters + 1) + k));
+      const Mat4 Gk = load4(t.states.data + 16 * (b * (o.iters + 1) + k));
       Vec6 delta;
-      for (int i = 0; i < 6; ++i) delta[i] = double(steps.data[6 * s + i]);
-      double xi[6], E[16];
-      for (int i = 0; i < 6; ++i) xi[i] = delta[i];
-      se3_exp(xi, E);
-      Mat4 Em;
-      for (int i = 0; i < 16; ++i) Em(i / 4, i % 4) = E[i];
-      const Mat4 gE = gGk[b] * Gk.transpose();
-      const Vec6 gdelta = exp_adjoint(delta, gE);
-      gGk[b] = Em.transpose() * gGk[b];  // through G_{k+1} = E G_k directly
-      active[b] = ok.data[s] != T(0);
+      for (int i = 0; i < 6; ++i) delta[i] = double(t.steps.data[6 * s + i]);
+      const Mat4 gE = gGk[b] * Gk.transpose();     // of E = exp(delta) in G_{k+1} = E G_k
+      const Vec6 gdelta = exp_adjoint(delta, gE);  // of delta through E
+      gGk[b] = exp_matrix(delta).transpose() * gGk[b];  // of G_k in G_{k+1} = E G_k directly
+      active[b] = t.ok.data[s];
       if (!active[b]) continue;
       Mat6 Hd;
-      for (int i = 0; i < 36; ++i) Hd(i / 6, i % 6) = double(systems.data[36 * s + i]);
+      for (int i = 0; i < 36; ++i) Hd(i / 6, i % 6) = double(t.systems.data[36 * s + i]);
       StepAdjoint& a = adj[b];
-      a.y = Eigen::LLT<Mat6>(Hd).solve(gdelta);
+      a.y = Eigen::LLT<Mat6>(Hd).solve(gdelta);  // of g in delta = Hd^-1 g
       a.delta = delta;
       a.dl = o.lm * a.y.cwiseProduct(delta);
       vt[b] = transforms(p, b, Gk);
@@ -674,16 +631,17 @@ void bdpnp_backward(py::list inputs, py::array states_a, py::array systems_a, py
         const int64_t b = c / items.chunks_per_b, j = c % items.chunks_per_b;
         acc[c].clear();
         if (!active[b]) continue;
-        replay(p, o, items, b, j * kChunk, std::min(items.per_b, (j + 1) * kChunk), vt[b], adj[b], g, acc[c]);
+        replay(Element<T>(p, o, vt[b], b), items, j * kChunk, std::min(items.per_b, (j + 1) * kChunk), adj[b], g,
+               acc[c]);
       }
     });
     for (int64_t b = 0; b < B; ++b) {
       if (!active[b]) continue;
-      const Mat4 Gk = load4(states.data + 16 * (b * (o.iters + 1) + k));
-      const Mat3 RG = Gk.topLeftCorner<3, 3>();
-      const Vec3 tG = Gk.topRightCorner<3, 1>();
-      Mat3 gR = Mat3::Zero();
-      Vec3 gt = Vec3::Zero();
+      const Mat4 Gk = load4(t.states.data + 16 * (b * (o.iters + 1) + k));
+      const Mat3 RG = rotation(Gk);
+      const Vec3 tG = translation(Gk);
+      Mat3 gR = Mat3::Zero();  // of R_G through the view transforms
+      Vec3 gt = Vec3::Zero();  // of t_G through the view transforms
       for (int64_t n = 0; n < N; ++n) {
         ViewGrad r2i, i2r;
         for (int64_t j = 0; j < items.chunks_per_b; ++j) {
@@ -694,8 +652,8 @@ void bdpnp_backward(py::list inputs, py::array states_a, py::array systems_a, py
           i2r.t += a.i2r[n].t;
         }
         const Mat4 Gr = load4(p.Gr.data + 16 * (b * N + n));
-        const Affine Grinv = inverse(Gr);
-        const Mat3 Rr = Gr.topLeftCorner<3, 3>();
+        const Affine Grinv = bm::inverse(rotation(Gr), translation(Gr));
+        const Mat3 Rr = rotation(Gr);
         // render->image: A = G Gr^-1, R_A = R_G R_r^T, t_A = R_G (-R_r^T t_r) + t_G
         gR += r2i.R * Grinv.R.transpose() + r2i.t * Grinv.t.transpose();
         gt += r2i.t;
@@ -708,15 +666,12 @@ void bdpnp_backward(py::list inputs, py::array states_a, py::array systems_a, py
     }
   }
   for (int64_t b = 0; b < B; ++b) store4(gGk[b], gG0.data + 16 * b);
+  return out;
 }
 
-template void bdpnp_forward<float>(py::list, py::array, py::array, py::array, py::array, py::array,
-                                   const BdpnpOptions&);
-template void bdpnp_forward<double>(py::list, py::array, py::array, py::array, py::array, py::array,
-                                    const BdpnpOptions&);
-template void bdpnp_backward<float>(py::list, py::array, py::array, py::array, py::array, py::array, py::array,
-                                    py::array, py::array, py::array, py::array, py::array, const BdpnpOptions&);
-template void bdpnp_backward<double>(py::list, py::array, py::array, py::array, py::array, py::array, py::array,
-                                     py::array, py::array, py::array, py::array, py::array, const BdpnpOptions&);
+template BdpnpTrace bdpnp_forward<float>(const BdpnpInputs&, const BdpnpOptions&);
+template BdpnpTrace bdpnp_forward<double>(const BdpnpInputs&, const BdpnpOptions&);
+template BdpnpGrads bdpnp_backward<float>(const BdpnpInputs&, const BdpnpOptions&, const BdpnpTrace&, py::array);
+template BdpnpGrads bdpnp_backward<double>(const BdpnpInputs&, const BdpnpOptions&, const BdpnpTrace&, py::array);
 
 }  // namespace cir

@@ -1,8 +1,14 @@
 // pybind11 module cir._native: raw-buffer kernels, dispatched on dtype.
 // The torch.autograd.Functions that use them live in python/cir/ops.
+//
+// Every argument is passed by name: the kernels take keyword-only arguments,
+// and BD-PnP's inputs, options, forward trace and gradients are bound structs
+// with named fields, so a misspelt or reordered argument is an error rather
+// than a wrong result.
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>
 
+#include <optional>
 #include <string>
 
 #include "kernels.h"
@@ -21,20 +27,7 @@ auto by_dtype(const py::array& key, const char* name, F32&& f32, F64&& f64) {
                               std::string(py::str(key.dtype())));
 }
 
-BdpnpOptions options(int iters, double lm, double ep, double depth_ep, double min_depth, bool dav, bool use_r2i,
-                     bool use_i2r, int threads) {
-  BdpnpOptions o;
-  o.iters = iters;
-  o.lm = lm;
-  o.ep = ep;
-  o.depth_ep = depth_ep;
-  o.min_depth = min_depth;
-  o.depth_as_variable = dav;
-  o.use_r2i = use_r2i;
-  o.use_i2r = use_i2r;
-  o.threads = threads;
-  return o;
-}
+using OptArray = std::optional<py::array>;
 
 }  // namespace
 
@@ -48,49 +41,148 @@ PYBIND11_MODULE(_native, m) {
     }
   });
 
-  m.def("bilinear_forward", [](py::array image, py::array coords, py::array out, int threads) {
-    return by_dtype(image, "image", [&] { return bilinear_forward<float>(image, coords, out, threads); },
-                    [&] { return bilinear_forward<double>(image, coords, out, threads); });
-  });
-  m.def("bilinear_backward", [](py::array image, py::array coords, py::array gout, py::array gimg, py::array gcrd,
-                                bool need_image, bool need_coords, int threads) {
-    by_dtype(image, "image",
-             [&] { bilinear_backward<float>(image, coords, gout, gimg, gcrd, need_image, need_coords, threads); },
-             [&] { bilinear_backward<double>(image, coords, gout, gimg, gcrd, need_image, need_coords, threads); });
-  });
-  m.def("corr_lookup_forward", [](py::list levels, py::array coords, py::array out, int radius, int threads) {
-    by_dtype(coords, "coords", [&] { corr_lookup_forward<float>(levels, coords, out, radius, threads); },
-             [&] { corr_lookup_forward<double>(levels, coords, out, radius, threads); });
-  });
-  m.def("corr_lookup_backward", [](py::list glevels, py::array coords, py::array gout, int radius, int threads) {
-    by_dtype(coords, "coords", [&] { corr_lookup_backward<float>(glevels, coords, gout, radius, threads); },
-             [&] { corr_lookup_backward<double>(glevels, coords, gout, radius, threads); });
-  });
-  m.def("corr_otf_forward", [](py::array f1, py::list f2, py::array coords, py::array out, int radius, double scale,
-                               int threads) {
-    by_dtype(coords, "coords", [&] { corr_otf_forward<float>(f1, f2, coords, out, radius, scale, threads); },
-             [&] { corr_otf_forward<double>(f1, f2, coords, out, radius, scale, threads); });
-  });
-  m.def("corr_otf_backward", [](py::array f1, py::list f2, py::array coords, py::array gout, py::array gf1,
-                                py::list gf2, int radius, double scale, int threads) {
-    by_dtype(coords, "coords",
-             [&] { corr_otf_backward<float>(f1, f2, coords, gout, gf1, gf2, radius, scale, threads); },
-             [&] { corr_otf_backward<double>(f1, f2, coords, gout, gf1, gf2, radius, scale, threads); });
-  });
-  m.def("bdpnp_forward", [](py::list inputs, py::array G, py::array states, py::array systems, py::array steps,
-                            py::array ok, int iters, double lm, double ep, double depth_ep, double min_depth, bool dav,
-                            bool use_r2i, bool use_i2r, int threads) {
-    const BdpnpOptions o = options(iters, lm, ep, depth_ep, min_depth, dav, use_r2i, use_i2r, threads);
-    by_dtype(G, "G", [&] { bdpnp_forward<float>(inputs, G, states, systems, steps, ok, o); },
-             [&] { bdpnp_forward<double>(inputs, G, states, systems, steps, ok, o); });
-  });
-  m.def("bdpnp_backward", [](py::list inputs, py::array states, py::array systems, py::array steps, py::array ok,
-                             py::array gG, py::array gG0, py::array gtr, py::array gwr, py::array gti, py::array gwi,
-                             py::array gdamp, int iters, double lm, double ep, double depth_ep, double min_depth, bool dav,
-                             bool use_r2i, bool use_i2r, int threads) {
-    const BdpnpOptions o = options(iters, lm, ep, depth_ep, min_depth, dav, use_r2i, use_i2r, threads);
-    by_dtype(gG, "grad_G",
-             [&] { bdpnp_backward<float>(inputs, states, systems, steps, ok, gG, gG0, gtr, gwr, gti, gwi, gdamp, o); },
-             [&] { bdpnp_backward<double>(inputs, states, systems, steps, ok, gG, gG0, gtr, gwr, gti, gwi, gdamp, o); });
-  });
+  m.def(
+      "bilinear_forward",
+      [](py::array image, py::array coords, py::array out, int threads) {
+        return by_dtype(image, "image", [&] { return bilinear_forward<float>(image, coords, out, threads); },
+                        [&] { return bilinear_forward<double>(image, coords, out, threads); });
+      },
+      py::kw_only(), py::arg("image"), py::arg("coords"), py::arg("out"), py::arg("threads"));
+  m.def(
+      "bilinear_backward",
+      [](py::array image, py::array coords, py::array grad_out, OptArray grad_image, OptArray grad_coords,
+         int threads) {
+        by_dtype(image, "image",
+                 [&] { bilinear_backward<float>(image, coords, grad_out, grad_image, grad_coords, threads); },
+                 [&] { bilinear_backward<double>(image, coords, grad_out, grad_image, grad_coords, threads); });
+      },
+      py::kw_only(), py::arg("image"), py::arg("coords"), py::arg("grad_out"), py::arg("grad_image") = py::none(),
+      py::arg("grad_coords") = py::none(), py::arg("threads"));
+  m.def(
+      "corr_lookup_forward",
+      [](py::list levels, py::array coords, py::array out, int radius, int threads) {
+        by_dtype(coords, "coords", [&] { corr_lookup_forward<float>(levels, coords, out, radius, threads); },
+                 [&] { corr_lookup_forward<double>(levels, coords, out, radius, threads); });
+      },
+      py::kw_only(), py::arg("levels"), py::arg("coords"), py::arg("out"), py::arg("radius"), py::arg("threads"));
+  m.def(
+      "corr_lookup_backward",
+      [](py::list grad_levels, py::array coords, py::array grad_out, int radius, int threads) {
+        by_dtype(coords, "coords", [&] { corr_lookup_backward<float>(grad_levels, coords, grad_out, radius, threads); },
+                 [&] { corr_lookup_backward<double>(grad_levels, coords, grad_out, radius, threads); });
+      },
+      py::kw_only(), py::arg("grad_levels"), py::arg("coords"), py::arg("grad_out"), py::arg("radius"),
+      py::arg("threads"));
+  m.def(
+      "corr_otf_forward",
+      [](py::array fmap1, py::list fmap2_levels, py::array coords, py::array out, int radius, double scale,
+         int threads) {
+        by_dtype(coords, "coords",
+                 [&] { corr_otf_forward<float>(fmap1, fmap2_levels, coords, out, radius, scale, threads); },
+                 [&] { corr_otf_forward<double>(fmap1, fmap2_levels, coords, out, radius, scale, threads); });
+      },
+      py::kw_only(), py::arg("fmap1"), py::arg("fmap2_levels"), py::arg("coords"), py::arg("out"), py::arg("radius"),
+      py::arg("scale"), py::arg("threads"));
+  m.def(
+      "corr_otf_backward",
+      [](py::array fmap1, py::list fmap2_levels, py::array coords, py::array grad_out, py::array grad_fmap1,
+         py::list grad_fmap2_levels, int radius, double scale, int threads) {
+        by_dtype(
+            coords, "coords",
+            [&] {
+              corr_otf_backward<float>(fmap1, fmap2_levels, coords, grad_out, grad_fmap1, grad_fmap2_levels, radius,
+                                       scale, threads);
+            },
+            [&] {
+              corr_otf_backward<double>(fmap1, fmap2_levels, coords, grad_out, grad_fmap1, grad_fmap2_levels, radius,
+                                        scale, threads);
+            });
+      },
+      py::kw_only(), py::arg("fmap1"), py::arg("fmap2_levels"), py::arg("coords"), py::arg("grad_out"),
+      py::arg("grad_fmap1"), py::arg("grad_fmap2_levels"), py::arg("radius"), py::arg("scale"), py::arg("threads"));
+
+  // Each lambda parameter below is named as its field and its keyword.
+  py::class_<BdpnpOptions>(m, "BdpnpOptions", "BD-PnP solver options, all required keywords")
+      .def(py::init([](int iters, double lm, double ep, double depth_ep, double min_depth, bool depth_as_variable,
+                       int threads) {
+             BdpnpOptions o;
+             o.iters = iters;
+             o.lm = lm;
+             o.ep = ep;
+             o.depth_ep = depth_ep;
+             o.min_depth = min_depth;
+             o.depth_as_variable = depth_as_variable;
+             o.threads = threads;
+             return o;
+           }),
+           py::kw_only(), py::arg("iters"), py::arg("lm"), py::arg("ep"), py::arg("depth_ep"), py::arg("min_depth"),
+           py::arg("depth_as_variable"), py::arg("threads"))
+      .def_readwrite("iters", &BdpnpOptions::iters)
+      .def_readwrite("lm", &BdpnpOptions::lm)
+      .def_readwrite("ep", &BdpnpOptions::ep)
+      .def_readwrite("depth_ep", &BdpnpOptions::depth_ep)
+      .def_readwrite("min_depth", &BdpnpOptions::min_depth)
+      .def_readwrite("depth_as_variable", &BdpnpOptions::depth_as_variable)
+      .def_readwrite("threads", &BdpnpOptions::threads);
+
+  py::class_<BdpnpInputs>(m, "BdpnpInputs",
+                          "BD-PnP input arrays by keyword; leave a direction's arrays out (None) to drop it")
+      .def(py::init([](py::array G0, py::array Gr, py::array K, OptArray invd_r, OptArray tgt_r2i, OptArray w_r2i,
+                       OptArray invd_i, OptArray tgt_i2r, OptArray w_i2r, OptArray depth_damping) {
+             BdpnpInputs in;
+             in.G0 = G0;
+             in.Gr = Gr;
+             in.K = K;
+             in.invd_r = invd_r;
+             in.tgt_r2i = tgt_r2i;
+             in.w_r2i = w_r2i;
+             in.invd_i = invd_i;
+             in.tgt_i2r = tgt_i2r;
+             in.w_i2r = w_i2r;
+             in.depth_damping = depth_damping;
+             return in;
+           }),
+           py::kw_only(), py::arg("G0"), py::arg("Gr"), py::arg("K"), py::arg("invd_r") = py::none(),
+           py::arg("tgt_r2i") = py::none(), py::arg("w_r2i") = py::none(), py::arg("invd_i") = py::none(),
+           py::arg("tgt_i2r") = py::none(), py::arg("w_i2r") = py::none(), py::arg("depth_damping") = py::none())
+      .def_readwrite("G0", &BdpnpInputs::G0)
+      .def_readwrite("Gr", &BdpnpInputs::Gr)
+      .def_readwrite("K", &BdpnpInputs::K)
+      .def_readwrite("invd_r", &BdpnpInputs::invd_r)
+      .def_readwrite("tgt_r2i", &BdpnpInputs::tgt_r2i)
+      .def_readwrite("w_r2i", &BdpnpInputs::w_r2i)
+      .def_readwrite("invd_i", &BdpnpInputs::invd_i)
+      .def_readwrite("tgt_i2r", &BdpnpInputs::tgt_i2r)
+      .def_readwrite("w_i2r", &BdpnpInputs::w_i2r)
+      .def_readwrite("depth_damping", &BdpnpInputs::depth_damping);
+
+  py::class_<BdpnpTrace>(m, "BdpnpTrace", "BD-PnP forward result: G and what the backward replays")
+      .def_readonly("G", &BdpnpTrace::G)
+      .def_readonly("states", &BdpnpTrace::states)
+      .def_readonly("systems", &BdpnpTrace::systems)
+      .def_readonly("steps", &BdpnpTrace::steps)
+      .def_readonly("ok", &BdpnpTrace::ok);
+
+  py::class_<BdpnpGrads>(m, "BdpnpGrads", "BD-PnP gradients by input name (None for inputs not given)")
+      .def_readonly("G0", &BdpnpGrads::G0)
+      .def_readonly("tgt_r2i", &BdpnpGrads::tgt_r2i)
+      .def_readonly("w_r2i", &BdpnpGrads::w_r2i)
+      .def_readonly("tgt_i2r", &BdpnpGrads::tgt_i2r)
+      .def_readonly("w_i2r", &BdpnpGrads::w_i2r)
+      .def_readonly("depth_damping", &BdpnpGrads::depth_damping);
+
+  m.def(
+      "bdpnp_forward",
+      [](const BdpnpInputs& inputs, const BdpnpOptions& options) {
+        return by_dtype(inputs.G0, "G0", [&] { return bdpnp_forward<float>(inputs, options); },
+                        [&] { return bdpnp_forward<double>(inputs, options); });
+      },
+      py::kw_only(), py::arg("inputs"), py::arg("options"));
+  m.def(
+      "bdpnp_backward",
+      [](const BdpnpInputs& inputs, const BdpnpOptions& options, const BdpnpTrace& trace, py::array grad_G) {
+        return by_dtype(inputs.G0, "G0", [&] { return bdpnp_backward<float>(inputs, options, trace, grad_G); },
+                        [&] { return bdpnp_backward<double>(inputs, options, trace, grad_G); });
+      },
+      py::kw_only(), py::arg("inputs"), py::arg("options"), py::arg("trace"), py::arg("grad_G"));
 }

@@ -10,6 +10,7 @@
 // layer can raise instead of returning garbage.
 #include <algorithm>
 #include <cmath>
+#include <optional>
 #include <vector>
 
 #include "kernels.h"
@@ -176,12 +177,21 @@ void interleave(const T* gx, const T* gy, int64_t n, T* gxy) {
 // elements than threads, over each element's rows, every thread scattering
 // into its own scratch, summed at the end.
 template <typename T>
-void bilinear_backward(py::array image_a, py::array coords_a, py::array grad_out_a, py::array grad_image_a,
-                       py::array grad_coords_a, bool need_image, bool need_coords, int threads) {
+void bilinear_backward(py::array image_a, py::array coords_a, py::array grad_out_a,
+                       std::optional<py::array> grad_image_a, std::optional<py::array> grad_coords_a, int threads) {
   auto image = view<T>(image_a, "image", 4);
-  BackwardArgs<T> a{view<T>(coords_a, "coords", 4), view<T>(grad_out_a, "grad_out", 4),
-                    view<T>(grad_image_a, "grad_image", 4, true), view<T>(grad_coords_a, "grad_coords", 4, true),
-                    image.dim(1), image.dim(2), image.dim(3), 0, 0, need_image, need_coords};
+  const bool need_image = grad_image_a.has_value(), need_coords = grad_coords_a.has_value();
+  BackwardArgs<T> a{view<T>(coords_a, "coords", 4),
+                    view<T>(grad_out_a, "grad_out", 4),
+                    need_image ? view<T>(*grad_image_a, "grad_image", 4, true) : View<T>(),
+                    need_coords ? view<T>(*grad_coords_a, "grad_coords", 4, true) : View<T>(),
+                    image.dim(1),
+                    image.dim(2),
+                    image.dim(3),
+                    0,
+                    0,
+                    need_image,
+                    need_coords};
   const int64_t B = image.dim(0), C = a.C, H = a.H, W = a.W;
   a.Ho = a.coords.dim(1);
   a.Wo = a.coords.dim(2);
@@ -252,7 +262,9 @@ void bilinear_backward(py::array image_a, py::array coords_a, py::array grad_out
 
 template int64_t bilinear_forward<float>(py::array, py::array, py::array, int);
 template int64_t bilinear_forward<double>(py::array, py::array, py::array, int);
-template void bilinear_backward<float>(py::array, py::array, py::array, py::array, py::array, bool, bool, int);
-template void bilinear_backward<double>(py::array, py::array, py::array, py::array, py::array, bool, bool, int);
+template void bilinear_backward<float>(py::array, py::array, py::array, std::optional<py::array>,
+                                       std::optional<py::array>, int);
+template void bilinear_backward<double>(py::array, py::array, py::array, std::optional<py::array>,
+                                        std::optional<py::array>, int);
 
 }  // namespace cir

@@ -17,11 +17,17 @@ it is eliminated per pixel by the Schur complement and its update discarded.
 
 Gradients flow to G0, the targets and the weights through all steps. A step
 whose system is singular or not finite leaves the pose unchanged.
+
+:func:`bdpnp` checks its inputs fully, including full-tensor scans (finite
+values, non-negative weights, positive focal lengths).
+:func:`bdpnp_unchecked` skips those scans, for callers such as the refinement
+loop's inner step whose inputs were checked once already; it also returns
+which steps were solvable.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import NamedTuple, Optional
 
 import torch
 from torch.autograd.function import once_differentiable
@@ -45,6 +51,20 @@ class _Options:
     use_r2i: bool
     use_i2r: bool
 
+    def native(self):
+        """The native module's options struct (every field by name)."""
+        return native_module().BdpnpOptions(
+            iters=self.iters, lm=self.lm, ep=self.ep, depth_ep=self.depth_ep, min_depth=self.min_depth,
+            depth_as_variable=self.depth_as_variable, threads=num_threads(),
+        )
+
+
+class BdpnpSolution(NamedTuple):
+    """What :func:`bdpnp_unchecked` returns."""
+
+    G: torch.Tensor  # (B, 4, 4) refined poses
+    ok: torch.Tensor  # (B, iters) bool: step k's damped system was finite and positive definite (else G stayed)
+
 
 # ---------------------------------------------------------------- torch twin
 
@@ -55,7 +75,7 @@ def _safe_points(Y: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     return torch.where(valid[..., None], Y, safe)
 
 
-def _bdpnp_torch(G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r, depth_damping, o: _Options) -> torch.Tensor:
+def _bdpnp_torch(G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r, depth_damping, o: _Options) -> BdpnpSolution:
     B = G0.shape[0]
     dtype, device = G0.dtype, G0.device
     Gr, K = Gr.detach(), K.detach()
@@ -69,6 +89,7 @@ def _bdpnp_torch(G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r, dept
         C_i = torch.cat([eye3.expand(*X_i.shape[:-1], 3, 3), -hat(X_i)], dim=-1)  # [I, -[X]x]
     Gr_inv = se3_inv(Gr)
     G = G0
+    oks = []
     for _ in range(o.iters):
         Hsys = torch.zeros(B, 6, 6, dtype=dtype, device=device)
         g = torch.zeros(B, 6, dtype=dtype, device=device)
@@ -113,47 +134,41 @@ def _bdpnp_torch(G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r, dept
         L = torch.linalg.cholesky(torch.where(ok[:, None, None], Hd, eye6))
         delta = torch.cholesky_solve(torch.where(ok[:, None], g, torch.zeros_like(g))[..., None], L)[..., 0]
         G = se3_exp(delta) @ G
-    return G
+        oks.append(ok)
+    return BdpnpSolution(G, torch.stack(oks, dim=1) if oks else torch.zeros(B, 0, dtype=torch.bool, device=device))
 
 
 # ---------------------------------------------------------------- native
 
 
+# Inputs the native backward returns gradients for, by name.
+_DIFFERENTIABLE = ("G0", "tgt_r2i", "w_r2i", "tgt_i2r", "w_i2r", "depth_damping")
+
+
 class _BdpnpNative(torch.autograd.Function):
+    """The native solver. Tensors travel by name: ``names[i]`` is the input field of ``tensors[i]``."""
+
     @staticmethod
-    def forward(ctx, G0, tgt_r2i, w_r2i, tgt_i2r, w_i2r, depth_damping, Gr, K, invd_r, invd_i, o: _Options):
-        B = G0.shape[0]
-        inputs = [G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r, depth_damping]
-        inputs = [t.detach().contiguous() for t in inputs]
-        G = G0.new_empty(B, 4, 4)
-        states = G0.new_empty(B, o.iters + 1, 4, 4)
-        systems = G0.new_empty(B, o.iters, 6, 6)
-        steps = G0.new_empty(B, o.iters, 6)
-        ok = G0.new_empty(B, o.iters)
-        native_module().bdpnp_forward(
-            [t.numpy() for t in inputs], G.numpy(), states.numpy(), systems.numpy(), steps.numpy(), ok.numpy(),
-            o.iters, o.lm, o.ep, o.depth_ep, o.min_depth, o.depth_as_variable, o.use_r2i, o.use_i2r, num_threads(),
-        )
-        ctx.save_for_backward(*inputs, states, systems, steps, ok)
-        ctx.options = o
-        return G
+    def forward(ctx, o: _Options, names: tuple, *tensors):
+        tensors = [t.detach().contiguous() for t in tensors]
+        inputs = native_module().BdpnpInputs(**{n: t.numpy() for n, t in zip(names, tensors)})
+        trace = native_module().bdpnp_forward(inputs=inputs, options=o.native())
+        ctx.save_for_backward(*tensors)
+        ctx.names, ctx.options, ctx.trace = names, o, trace
+        ok = torch.from_numpy(trace.ok)
+        ctx.mark_non_differentiable(ok)
+        return torch.from_numpy(trace.G), ok
 
     @staticmethod
     @once_differentiable
-    def backward(ctx, grad_G):
-        *inputs, states, systems, steps, ok = ctx.saved_tensors
-        o: _Options = ctx.options
-        tgt_r2i, tgt_i2r, damping = inputs[4], inputs[7], inputs[9]
-        g_G0 = torch.empty_like(inputs[0])
-        g_tr, g_wr = torch.zeros_like(tgt_r2i), torch.zeros_like(tgt_r2i)
-        g_ti, g_wi = torch.zeros_like(tgt_i2r), torch.zeros_like(tgt_i2r)
-        g_damp = torch.zeros_like(damping)
-        native_module().bdpnp_backward(
-            [t.numpy() for t in inputs], states.numpy(), systems.numpy(), steps.numpy(), ok.numpy(),
-            as_numpy(grad_G), g_G0.numpy(), g_tr.numpy(), g_wr.numpy(), g_ti.numpy(), g_wi.numpy(), g_damp.numpy(),
-            o.iters, o.lm, o.ep, o.depth_ep, o.min_depth, o.depth_as_variable, o.use_r2i, o.use_i2r, num_threads(),
+    def backward(ctx, grad_G, _grad_ok):
+        names = ctx.names
+        inputs = native_module().BdpnpInputs(**{n: t.numpy() for n, t in zip(names, ctx.saved_tensors)})
+        grads = native_module().bdpnp_backward(
+            inputs=inputs, options=ctx.options.native(), trace=ctx.trace, grad_G=as_numpy(grad_G)
         )
-        return g_G0, g_tr, g_wr, g_ti, g_wi, (g_damp if damping.numel() else None), None, None, None, None, None
+        out = [getattr(grads, n) if n in _DIFFERENTIABLE else None for n in names]
+        return (None, None, *[torch.from_numpy(g) if g is not None else None for g in out])
 
 
 # ---------------------------------------------------------------- public API
@@ -201,6 +216,52 @@ def bdpnp(
 
     Pass ``None`` for both target and weight of a direction to leave it out.
     """
+    return _solve(
+        G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r, iters=iters, lm=lm, ep=ep,
+        depth_as_variable=depth_as_variable, min_depth=min_depth, depth_damping=depth_damping, depth_ep=depth_ep,
+        backend=backend, scan=True,
+    ).G
+
+
+def bdpnp_unchecked(
+    G0: torch.Tensor,
+    Gr: torch.Tensor,
+    K: torch.Tensor,
+    invd_r: Optional[torch.Tensor],
+    tgt_r2i: Optional[torch.Tensor],
+    w_r2i: Optional[torch.Tensor],
+    invd_i: Optional[torch.Tensor],
+    tgt_i2r: Optional[torch.Tensor],
+    w_i2r: Optional[torch.Tensor],
+    iters: int = 10,
+    lm: float = DEFAULT_LM,
+    ep: float = DEFAULT_EP,
+    depth_as_variable: bool = False,
+    min_depth: float = DEFAULT_MIN_DEPTH,
+    depth_damping: Optional[torch.Tensor] = None,
+    depth_ep: Optional[float] = None,
+    backend: str = "auto",
+) -> BdpnpSolution:
+    """:func:`bdpnp` without its full-tensor value scans; returns ``BdpnpSolution(G, ok)``.
+
+    Same arguments and result ``G`` as :func:`bdpnp`. The shape, dtype and device checks
+    stay (they read metadata only, and the native kernels check their buffers again); what
+    is skipped is every check that reads the data: finite inputs, weights and depth damping
+    >= 0, positive focal lengths. For callers whose inputs were checked once already, like
+    the refinement loop's inner step. Non-finite or negative inputs then give an undefined
+    (but memory-safe) result. ``ok`` (B, iters) bool is False where a step's damped system
+    was not finite or not positive definite, which left the pose unchanged.
+    """
+    return _solve(
+        G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r, iters=iters, lm=lm, ep=ep,
+        depth_as_variable=depth_as_variable, min_depth=min_depth, depth_damping=depth_damping, depth_ep=depth_ep,
+        backend=backend, scan=False,
+    )
+
+
+def _solve(G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r, *, iters, lm, ep, depth_as_variable, min_depth,
+           depth_damping, depth_ep, backend, scan: bool) -> BdpnpSolution:
+    """Checks the arguments (with the full-tensor scans when ``scan``) and solves."""
     op = "bdpnp"
     use_r2i = tgt_r2i is not None or w_r2i is not None
     use_i2r = tgt_i2r is not None or w_i2r is not None
@@ -231,13 +292,14 @@ def bdpnp(
             named[name] = check_tensor(op, name, t, (B, N, H, W, 3), ("B", "N", "H", "W", "3"))
     check_same(op, named)
     use_native = resolve_backend(backend, op, list(named.values())) == "native"
-    for name, t in named.items():
-        check_finite(op, name, t)
-    for name in ("w_r2i", "w_i2r"):
-        if name in named and bool((named[name] < 0).any()):
-            raise ValueError(f"{op}: {name} must be >= 0")
-    if not bool(((K[:, 0, 0] > 0) & (K[:, 1, 1] > 0)).all()):
-        raise ValueError(f"{op}: K must have positive focal lengths fx = K[:, 0, 0] and fy = K[:, 1, 1]")
+    if scan:
+        for name, t in named.items():
+            check_finite(op, name, t)
+        for name in ("w_r2i", "w_i2r"):
+            if name in named and bool((named[name] < 0).any()):
+                raise ValueError(f"{op}: {name} must be >= 0")
+        if not bool(((K[:, 0, 0] > 0) & (K[:, 1, 1] > 0)).all()):
+            raise ValueError(f"{op}: K must have positive focal lengths fx = K[:, 0, 0] and fy = K[:, 1, 1]")
     if not isinstance(iters, int) or iters < 0:
         raise ValueError(f"{op}: iters must be an int >= 0, got {iters!r}")
     if depth_ep is None:
@@ -251,21 +313,19 @@ def bdpnp(
             raise ValueError(f"{op}: depth_damping is only used with depth_as_variable=True")
         check_tensor(op, "depth_damping", depth_damping, (B, H, W), ("B", "H", "W"))
         check_same(op, {"G0": G0, "depth_damping": depth_damping})
-        check_finite(op, "depth_damping", depth_damping)
-        if bool((depth_damping < 0).any()):
-            raise ValueError(f"{op}: depth_damping must be >= 0")
+        if scan:
+            check_finite(op, "depth_damping", depth_damping)
+            if bool((depth_damping < 0).any()):
+                raise ValueError(f"{op}: depth_damping must be >= 0")
     o = _Options(iters, float(lm), float(ep), float(depth_ep), float(min_depth), bool(depth_as_variable),
                  use_r2i, use_i2r)
-
     if not use_native:
         return _bdpnp_torch(G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r, depth_damping, o)
-    empty5 = G0.new_zeros(B, N, H, W, 3)
-    empty3 = G0.new_zeros(B, H, W)
-    empty4 = G0.new_zeros(B, N, H, W)
-    return _BdpnpNative.apply(
-        G0,
-        tgt_r2i if use_r2i else empty5, w_r2i if use_r2i else empty5,
-        tgt_i2r if use_i2r else empty5, w_i2r if use_i2r else empty5,
-        depth_damping if depth_damping is not None else G0.new_zeros(0, 0, 0),
-        Gr, K, invd_r if invd_r is not None else empty4, invd_i if invd_i is not None else empty3, o,
-    )
+    given = {"G0": G0, "Gr": Gr, "K": K}
+    if use_r2i:
+        given.update(invd_r=invd_r, tgt_r2i=tgt_r2i, w_r2i=w_r2i)
+    if use_i2r:
+        given.update(invd_i=invd_i, tgt_i2r=tgt_i2r, w_i2r=w_i2r)
+    if depth_damping is not None:
+        given["depth_damping"] = depth_damping
+    return BdpnpSolution(*_BdpnpNative.apply(o, tuple(given), *given.values()))

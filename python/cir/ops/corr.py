@@ -62,11 +62,13 @@ class _WindowsNative(torch.autograd.Function):
         out = coords.new_empty(B, len(f2_cl) * K * K, H1, W1)
         if volume_levels:
             arrays = [as_numpy(v.view(v.shape[0], v.shape[-2], v.shape[-1])) for v in volume_levels]
-            native_module().corr_lookup_forward(arrays, as_numpy(coords), out.numpy(), radius, num_threads())
+            native_module().corr_lookup_forward(
+                levels=arrays, coords=as_numpy(coords), out=out.numpy(), radius=radius, threads=num_threads()
+            )
         else:
             native_module().corr_otf_forward(
-                as_numpy(f1_cl), [as_numpy(f) for f in f2_cl], as_numpy(coords), out.numpy(), radius, scale,
-                num_threads(),
+                fmap1=as_numpy(f1_cl), fmap2_levels=[as_numpy(f) for f in f2_cl], coords=as_numpy(coords),
+                out=out.numpy(), radius=radius, scale=scale, threads=num_threads(),
             )
         ctx.save_for_backward(coords, f1_cl, *f2_cl)
         ctx.radius, ctx.scale = radius, scale
@@ -79,8 +81,9 @@ class _WindowsNative(torch.autograd.Function):
         g1 = torch.zeros_like(f1_cl)
         g2 = [torch.zeros_like(f) for f in f2_cl]
         native_module().corr_otf_backward(
-            as_numpy(f1_cl), [as_numpy(f) for f in f2_cl], as_numpy(coords), as_numpy(grad_out), g1.numpy(),
-            [g.numpy() for g in g2], ctx.radius, ctx.scale, num_threads(),
+            fmap1=as_numpy(f1_cl), fmap2_levels=[as_numpy(f) for f in f2_cl], coords=as_numpy(coords),
+            grad_out=as_numpy(grad_out), grad_fmap1=g1.numpy(), grad_fmap2_levels=[g.numpy() for g in g2],
+            radius=ctx.radius, scale=ctx.scale, threads=num_threads(),
         )
         return (None, None, None, None, g1, *g2)
 

@@ -25,7 +25,9 @@ class _BilinearNative(torch.autograd.Function):
         image, coords = image.contiguous(), coords.contiguous()
         B, C = image.shape[:2]
         out = image.new_empty(B, C, coords.shape[1], coords.shape[2])
-        bad = native_module().bilinear_forward(as_numpy(image), as_numpy(coords), out.numpy(), num_threads())
+        bad = native_module().bilinear_forward(
+            image=as_numpy(image), coords=as_numpy(coords), out=out.numpy(), threads=num_threads()
+        )
         if bad:
             raise ValueError(f"bilinear_sample: coords contains {bad} NaN or infinite values")
         ctx.save_for_backward(image, coords)
@@ -36,13 +38,14 @@ class _BilinearNative(torch.autograd.Function):
     def backward(ctx, grad_out: torch.Tensor):
         image, coords = ctx.saved_tensors
         need_image, need_coords = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-        g_image = torch.empty_like(image) if need_image else image.new_empty(0, 0, 0, 0)  # zeroed by the kernel
-        g_coords = torch.empty_like(coords) if need_coords else coords.new_empty(0, 0, 0, 0)
+        g_image = torch.empty_like(image) if need_image else None  # overwritten by the kernel
+        g_coords = torch.empty_like(coords) if need_coords else None
         native_module().bilinear_backward(
-            as_numpy(image), as_numpy(coords), as_numpy(grad_out), g_image.numpy(), g_coords.numpy(),
-            need_image, need_coords, num_threads(),
+            image=as_numpy(image), coords=as_numpy(coords), grad_out=as_numpy(grad_out),
+            grad_image=g_image.numpy() if need_image else None, grad_coords=g_coords.numpy() if need_coords else None,
+            threads=num_threads(),
         )
-        return (g_image if need_image else None), (g_coords if need_coords else None)
+        return g_image, g_coords
 
 
 def bilinear_sample(image: torch.Tensor, coords: torch.Tensor, backend: str = "auto") -> torch.Tensor:
