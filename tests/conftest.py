@@ -1,9 +1,25 @@
+import os
+
 import pytest
 import torch
 
 from cir.ops import backends
 
-requires_native = pytest.mark.skipif(not backends()["native"], reason="native extension not built")
+# Tests of the native kernels. Without the extension they are skipped, except
+# in CI (CI=true), where the extension must have been built: there they error.
+requires_native = pytest.mark.requires_native
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "requires_native: needs cir's native extension (an error in CI without it)")
+
+
+def pytest_runtest_setup(item):
+    if item.get_closest_marker("requires_native") is None or backends()["native"]:
+        return
+    if os.environ.get("CI", "").lower() == "true":
+        pytest.fail("cir's native extension is not built, and CI=true requires it", pytrace=False)
+    pytest.skip("native extension not built")
 
 
 @pytest.fixture(autouse=True)

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from cir.geometry import se3_inv, se3_log
-from cir.ops import bdpnp
+from cir.ops import bdpnp, bdpnp_unchecked
 from cir.testing import bdpnp_problem
 from conftest import requires_native
 
@@ -235,3 +235,32 @@ def test_depth_ep_damps_the_depth_unknowns_apart_from_the_pose(backend):
     for bad in (-1.0, float("nan")):
         with pytest.raises(ValueError, match="depth_ep must be >= 0"):
             bdpnp(*p.args(), depth_ep=bad, depth_as_variable=True, backend=backend)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_unchecked_solves_the_same_and_reports_stalled_steps(backend):
+    p = bdpnp_problem(B=2, N=3, H=8, W=8, noise=0.5, seed=13)
+    for mode in MODES:
+        a, kw = for_mode(p.args(), mode)
+        sol = bdpnp_unchecked(*a, iters=3, backend=backend, **kw)
+        assert torch.equal(sol.G, bdpnp(*a, iters=3, backend=backend, **kw))
+        assert sol.ok.dtype == torch.bool and sol.ok.shape == (2, 3) and bool(sol.ok.all())
+    p.w_r2i[1].zero_()
+    p.w_i2r[1].zero_()
+    sol = bdpnp_unchecked(*p.args(), iters=3, lm=0.0, ep=0.0, backend=backend)
+    assert sol.ok.tolist() == [[True] * 3, [False] * 3]
+    assert torch.equal(sol.G[1], p.G0[1])
+
+
+def test_unchecked_skips_only_the_value_scans():
+    p = bdpnp_problem(B=1, N=2, H=4, W=5)
+    w = p.w_r2i.clone()
+    w[0, 0, 0, 0, 0] = -1.0
+    a = list(p.args())
+    a[5] = w
+    with pytest.raises(ValueError, match="w_r2i must be >= 0"):
+        bdpnp(*a, iters=1)
+    assert bdpnp_unchecked(*a, iters=1).G.shape == (1, 4, 4)
+    a[5] = w[..., :2]
+    with pytest.raises(ValueError, match="w_r2i must have shape"):
+        bdpnp_unchecked(*a, iters=1)

@@ -1,7 +1,9 @@
 """Bad input to the ops: always a clear Python exception, never a crash."""
+import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,11 +17,39 @@ from cir.testing import bdpnp_problem
 from conftest import requires_native
 
 f64 = torch.float64
+TESTS = Path(__file__).resolve().parent
 
 
-def test_backends_report():
-    b = backends()
-    assert b["torch"] is True and isinstance(b["native"], bool)
+def test_backends_report_what_runs():
+    image, coords = torch.rand(1, 1, 4, 4), torch.rand(1, 2, 2, 2) * 3
+    try:
+        bilinear_sample(image, coords, backend="native")
+        ran = True
+    except RuntimeError:
+        ran = False
+    assert backends() == {"native": ran, "torch": True}
+
+
+@pytest.mark.parametrize("ci", ["true", ""])
+def test_requires_native_is_an_error_in_ci(tmp_path, ci):
+    # a native test in a run without the extension: skipped on a developer's machine, an error in CI
+    (tmp_path / "test_probe.py").write_text("from conftest import requires_native\n\n"
+                                            "@requires_native\ndef test_probe():\n    pass\n")
+    code = textwrap.dedent(
+        f"""
+        import sys
+        sys.modules["cir._native"] = None  # make the extension unimportable
+        import pytest
+        sys.exit(pytest.main(["-q", "-p", "no:cacheprovider", "-p", "conftest", "--rootdir", {str(tmp_path)!r},
+                              {str(tmp_path / "test_probe.py")!r}]))
+        """
+    )
+    env = {**os.environ, "CI": ci, "PYTHONPATH": os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")])}
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
+    if ci:
+        assert res.returncode != 0 and "1 error" in res.stdout and "CI=true requires it" in res.stdout, res.stdout
+    else:
+        assert res.returncode == 0 and "1 skipped" in res.stdout, res.stdout
 
 
 def test_unknown_backend():
@@ -148,25 +178,71 @@ def test_raw_native_module_validates_buffers():
     out = np.zeros((1, 1, 2, 2), np.float32)
     image = np.zeros((1, 1, 4, 4), np.float32)
     coords = np.zeros((1, 2, 2, 2), np.float32)
+
+    def bilinear(image=image, coords=coords, out=out):
+        return _native.bilinear_forward(image=image, coords=coords, out=out, threads=1)
+
     with pytest.raises(ValueError, match="C-contiguous"):
-        _native.bilinear_forward(image[:, :, ::2, ::2], coords, out, 1)
+        bilinear(image=image[:, :, ::2, ::2])
     with pytest.raises(ValueError, match="dtype"):
-        _native.bilinear_forward(image, coords.astype(np.float64), out, 1)
+        bilinear(coords=coords.astype(np.float64))
     with pytest.raises(ValueError, match="out: expected shape"):
-        _native.bilinear_forward(image, coords, np.zeros((1, 1, 3, 2), np.float32), 1)
+        bilinear(out=np.zeros((1, 1, 3, 2), np.float32))
     with pytest.raises(ValueError, match="float32 or float64"):
-        _native.bilinear_forward(image.astype(np.int32), coords, out, 1)
+        bilinear(image=image.astype(np.int32))
     with pytest.raises(ValueError, match="writable"):
         ro = out.copy()
         ro.setflags(write=False)
-        _native.bilinear_forward(image, coords, ro, 1)
+        bilinear(out=ro)
+    corr_out = np.zeros((1, 9, 2, 2), np.float32)
     with pytest.raises(ValueError, match="radius"):
-        _native.corr_lookup_forward([np.zeros((4, 2, 2), np.float32)], coords, np.zeros((1, 9, 2, 2), np.float32), 99, 1)
+        _native.corr_lookup_forward(levels=[np.zeros((4, 2, 2), np.float32)], coords=coords, out=corr_out, radius=99,
+                                    threads=1)
     with pytest.raises(ValueError, match="levels\\[0\\]"):
-        _native.corr_lookup_forward([np.zeros((3, 2, 2), np.float32)], coords, np.zeros((1, 9, 2, 2), np.float32), 1, 1)
-    with pytest.raises(ValueError, match="10 input arrays"):
-        _native.bdpnp_forward([], np.zeros((1, 4, 4)), np.zeros((1, 2, 4, 4)), np.zeros((1, 1, 6, 6)),
-                              np.zeros((1, 1, 6)), np.zeros((1, 1)), 1, 1e-4, 1e-4, 1e-4, 0.05, False, True, True, 1)
+        _native.corr_lookup_forward(levels=[np.zeros((3, 2, 2), np.float32)], coords=coords, out=corr_out, radius=1,
+                                    threads=1)
+    G = np.eye(4)[None]
+    inputs = _native.BdpnpInputs(G0=G, Gr=G[:, None], K=np.eye(3)[None])
+    options = _native.BdpnpOptions(iters=1, lm=1e-4, ep=1e-4, depth_ep=1e-4, min_depth=0.05, depth_as_variable=False,
+                                   threads=1)
+    with pytest.raises(ValueError, match="at least one direction"):
+        _native.bdpnp_forward(inputs=inputs, options=options)
+    inputs.tgt_r2i = np.zeros((1, 1, 2, 2, 3))
+    with pytest.raises(ValueError, match="render->image direction needs"):
+        _native.bdpnp_forward(inputs=inputs, options=options)
+
+
+@requires_native
+def test_native_binding_takes_arguments_by_name_only():
+    from cir import _native
+
+    G, K, invd = np.eye(4)[None], np.eye(3)[None], np.ones((1, 1, 2, 2))
+    t = np.zeros((1, 1, 2, 2, 3))
+    with pytest.raises(TypeError):  # misspelt field
+        _native.BdpnpInputs(G0=G, Gr=G[:, None], K=K, invd_r=invd, tgt_r2=t, w_r2i=t)
+    with pytest.raises(TypeError):  # missing field
+        _native.BdpnpInputs(Gr=G[:, None], K=K, invd_r=invd, tgt_r2i=t, w_r2i=t)
+    with pytest.raises(TypeError):  # positional
+        _native.BdpnpInputs(G, G[:, None], K)
+    inputs = _native.BdpnpInputs(G0=G, Gr=G[:, None], K=K, invd_r=invd, tgt_r2i=t, w_r2i=t)
+    with pytest.raises(AttributeError):
+        inputs.tgt_r2 = t
+    assert inputs.tgt_i2r is None and inputs.tgt_r2i is t
+    with pytest.raises(TypeError):  # an option left out
+        _native.BdpnpOptions(iters=1, lm=1e-4, ep=1e-4, depth_ep=1e-4, min_depth=0.05, depth_as_variable=False)
+    options = _native.BdpnpOptions(iters=2, lm=1e-4, ep=1e-4, depth_ep=1e-4, min_depth=0.05, depth_as_variable=False,
+                                   threads=1)
+    with pytest.raises(AttributeError):
+        options.itres = 3
+    with pytest.raises(TypeError):
+        _native.bdpnp_forward(inputs, options)
+    trace = _native.bdpnp_forward(inputs=inputs, options=options)
+    assert trace.G.shape == (1, 4, 4) and trace.ok.dtype == np.bool_ and trace.ok.shape == (1, 2)
+    grads = _native.bdpnp_backward(inputs=inputs, options=options, trace=trace, grad_G=np.ones((1, 4, 4)))
+    assert grads.tgt_r2i.shape == t.shape and grads.tgt_i2r is None and grads.depth_damping is None
+    image, coords = np.zeros((1, 1, 4, 4)), np.zeros((1, 2, 2, 2))
+    with pytest.raises(TypeError):
+        _native.bilinear_forward(image, coords, np.zeros((1, 1, 2, 2)), 1)
 
 
 def test_missing_extension_falls_back_with_one_warning():
