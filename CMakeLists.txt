@@ -32,8 +32,7 @@ pybind11_add_module(_native MODULE
   cpp/module.cpp
   cpp/corr.cpp
   cpp/sampler.cpp
-  cpp/bdpnp.cpp
-  cpp/simd.cpp)
+  cpp/bdpnp.cpp)
 target_include_directories(_native PRIVATE cpp)
 target_link_libraries(_native PRIVATE Eigen3::Eigen OpenMP::OpenMP_CXX)
 # Portable optimisation: no -march=native, so a built wheel runs on any x86-64.

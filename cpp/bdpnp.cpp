@@ -141,6 +141,28 @@ inline Mat4 exp_matrix(const Vec6& delta) {
   return Em;
 }
 
+// Normal equations of a block of n residual rows stored by column:
+// J[i * stride + k] (i < 6), Jw = weight * J, rw = weight * residual.
+// H (row-major 6x6, upper triangle) += Jw J^T, g += J rw.
+CIR_CLONES void accumulate_normal_equations(const double* J, const double* Jw, const double* rw, int n, int stride,
+                                            double* H, double* g) {
+  for (int i = 0; i < 6; ++i) {
+    const double* wi = Jw + i * stride;
+    for (int j = i; j < 6; ++j) {
+      const double* cj = J + j * stride;
+      double s = 0;
+#pragma omp simd reduction(+ : s)
+      for (int k = 0; k < n; ++k) s += wi[k] * cj[k];
+      H[6 * i + j] += s;
+    }
+    const double* ci = J + i * stride;
+    double s = 0;
+#pragma omp simd reduction(+ : s)
+    for (int k = 0; k < n; ++k) s += ci[k] * rw[k];
+    g[i] += s;
+  }
+}
+
 // Normal equations of a chunk of pixels. Residual rows are buffered by
 // column in a per-thread block and folded into H and g a block at a time by
 // a vectorised kernel. (Per-thread, not per-chunk: large per-call buffers

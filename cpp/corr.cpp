@@ -27,6 +27,35 @@ void check_radius(int radius) {
                                 std::to_string(radius));
 }
 
+// scale * <a, level[offsets[k] : offsets[k] + C]> for k < count.
+template <typename T>
+CIR_CLONES void patch_dots(const T* a, const T* level, const int64_t* offsets, int count, int64_t C, double scale,
+                           double* out) {
+  for (int k = 0; k < count; ++k) {
+    const T* m = level + offsets[k];
+    T acc = 0;
+#pragma omp simd reduction(+ : acc)
+    for (int64_t c = 0; c < C; ++c) acc += a[c] * m[c];
+    out[k] = scale * double(acc);
+  }
+}
+
+// Adjoint of patch_dots (scale folded into gv): ga += sum_k gv[k] m_k; gm_k += gv[k] a.
+template <typename T>
+CIR_CLONES void patch_dots_adjoint(const T* a, T* ga, const T* level, T* glevel, const int64_t* offsets, const T* gv,
+                                   int count, int64_t C) {
+  for (int k = 0; k < count; ++k) {
+    const T* m = level + offsets[k];
+    T* gm = glevel + offsets[k];
+    const T g = gv[k];
+#pragma omp simd
+    for (int64_t c = 0; c < C; ++c) {
+      ga[c] += g * m[c];
+      gm[c] += g * a[c];
+    }
+  }
+}
+
 // Combines a (K+1)x(K+1) patch (row-major, rows = y) into K*K taps, x outer.
 template <typename T>
 inline void taps_from_patch(const double* patch, int K, const Bilinear& s, T* out, int64_t stride) {

@@ -10,6 +10,7 @@
 
 #include <optional>
 #include <string>
+#include <vector>
 
 #include "kernels.h"
 
@@ -28,6 +29,31 @@ auto by_dtype(const py::array& key, const char* name, F32&& f32, F64&& f64) {
 }
 
 using OptArray = std::optional<py::array>;
+
+// T(**fields) for a bound struct: each keyword is set through the field's
+// property, so a misspelt name is an AttributeError; `required` must be given.
+template <typename T>
+void init_by_keyword(py::class_<T>& cls, std::vector<std::string> required) {
+  cls.def(py::init([required](py::kwargs fields) {
+    for (const auto& name : required)
+      if (!fields.contains(name)) throw py::type_error(std::string(py::str(py::type::of<T>().attr("__name__"))) +
+                                                       ": missing keyword " + name);
+    py::object obj = py::cast(T());
+    for (auto item : fields) py::setattr(obj, item.first, item.second);
+    return obj.cast<T>();
+  }));
+}
+
+// The fields BdpnpInputs and BdpnpGrads share: the differentiable inputs.
+template <typename S>
+py::class_<S>& differentiable_fields(py::class_<S>& cls) {
+  return cls.def_readwrite("G0", &S::G0)
+      .def_readwrite("tgt_r2i", &S::tgt_r2i)
+      .def_readwrite("w_r2i", &S::w_r2i)
+      .def_readwrite("tgt_i2r", &S::tgt_i2r)
+      .def_readwrite("w_i2r", &S::w_i2r)
+      .def_readwrite("depth_damping", &S::depth_damping);
+}
 
 }  // namespace
 
@@ -101,23 +127,9 @@ PYBIND11_MODULE(_native, m) {
       py::kw_only(), py::arg("fmap1"), py::arg("fmap2_levels"), py::arg("coords"), py::arg("grad_out"),
       py::arg("grad_fmap1"), py::arg("grad_fmap2_levels"), py::arg("radius"), py::arg("scale"), py::arg("threads"));
 
-  // Each lambda parameter below is named as its field and its keyword.
-  py::class_<BdpnpOptions>(m, "BdpnpOptions", "BD-PnP solver options, all required keywords")
-      .def(py::init([](int iters, double lm, double ep, double depth_ep, double min_depth, bool depth_as_variable,
-                       int threads) {
-             BdpnpOptions o;
-             o.iters = iters;
-             o.lm = lm;
-             o.ep = ep;
-             o.depth_ep = depth_ep;
-             o.min_depth = min_depth;
-             o.depth_as_variable = depth_as_variable;
-             o.threads = threads;
-             return o;
-           }),
-           py::kw_only(), py::arg("iters"), py::arg("lm"), py::arg("ep"), py::arg("depth_ep"), py::arg("min_depth"),
-           py::arg("depth_as_variable"), py::arg("threads"))
-      .def_readwrite("iters", &BdpnpOptions::iters)
+  py::class_<BdpnpOptions> options(m, "BdpnpOptions", "BD-PnP solver options, every one a required keyword");
+  init_by_keyword(options, {"iters", "lm", "ep", "depth_ep", "min_depth", "depth_as_variable", "threads"});
+  options.def_readwrite("iters", &BdpnpOptions::iters)
       .def_readwrite("lm", &BdpnpOptions::lm)
       .def_readwrite("ep", &BdpnpOptions::ep)
       .def_readwrite("depth_ep", &BdpnpOptions::depth_ep)
@@ -125,36 +137,14 @@ PYBIND11_MODULE(_native, m) {
       .def_readwrite("depth_as_variable", &BdpnpOptions::depth_as_variable)
       .def_readwrite("threads", &BdpnpOptions::threads);
 
-  py::class_<BdpnpInputs>(m, "BdpnpInputs",
-                          "BD-PnP input arrays by keyword; leave a direction's arrays out (None) to drop it")
-      .def(py::init([](py::array G0, py::array Gr, py::array K, OptArray invd_r, OptArray tgt_r2i, OptArray w_r2i,
-                       OptArray invd_i, OptArray tgt_i2r, OptArray w_i2r, OptArray depth_damping) {
-             BdpnpInputs in;
-             in.G0 = G0;
-             in.Gr = Gr;
-             in.K = K;
-             in.invd_r = invd_r;
-             in.tgt_r2i = tgt_r2i;
-             in.w_r2i = w_r2i;
-             in.invd_i = invd_i;
-             in.tgt_i2r = tgt_i2r;
-             in.w_i2r = w_i2r;
-             in.depth_damping = depth_damping;
-             return in;
-           }),
-           py::kw_only(), py::arg("G0"), py::arg("Gr"), py::arg("K"), py::arg("invd_r") = py::none(),
-           py::arg("tgt_r2i") = py::none(), py::arg("w_r2i") = py::none(), py::arg("invd_i") = py::none(),
-           py::arg("tgt_i2r") = py::none(), py::arg("w_i2r") = py::none(), py::arg("depth_damping") = py::none())
-      .def_readwrite("G0", &BdpnpInputs::G0)
+  py::class_<BdpnpInputs> inputs(m, "BdpnpInputs",
+                                 "BD-PnP input arrays by keyword; leave a direction's arrays out (None) to drop it");
+  init_by_keyword(inputs, {"G0", "Gr", "K"});
+  differentiable_fields(inputs)
       .def_readwrite("Gr", &BdpnpInputs::Gr)
       .def_readwrite("K", &BdpnpInputs::K)
       .def_readwrite("invd_r", &BdpnpInputs::invd_r)
-      .def_readwrite("tgt_r2i", &BdpnpInputs::tgt_r2i)
-      .def_readwrite("w_r2i", &BdpnpInputs::w_r2i)
-      .def_readwrite("invd_i", &BdpnpInputs::invd_i)
-      .def_readwrite("tgt_i2r", &BdpnpInputs::tgt_i2r)
-      .def_readwrite("w_i2r", &BdpnpInputs::w_i2r)
-      .def_readwrite("depth_damping", &BdpnpInputs::depth_damping);
+      .def_readwrite("invd_i", &BdpnpInputs::invd_i);
 
   py::class_<BdpnpTrace>(m, "BdpnpTrace", "BD-PnP forward result: G and what the backward replays")
       .def_readonly("G", &BdpnpTrace::G)
@@ -163,13 +153,8 @@ PYBIND11_MODULE(_native, m) {
       .def_readonly("steps", &BdpnpTrace::steps)
       .def_readonly("ok", &BdpnpTrace::ok);
 
-  py::class_<BdpnpGrads>(m, "BdpnpGrads", "BD-PnP gradients by input name (None for inputs not given)")
-      .def_readonly("G0", &BdpnpGrads::G0)
-      .def_readonly("tgt_r2i", &BdpnpGrads::tgt_r2i)
-      .def_readonly("w_r2i", &BdpnpGrads::w_r2i)
-      .def_readonly("tgt_i2r", &BdpnpGrads::tgt_i2r)
-      .def_readonly("w_i2r", &BdpnpGrads::w_i2r)
-      .def_readonly("depth_damping", &BdpnpGrads::depth_damping);
+  py::class_<BdpnpGrads> grads(m, "BdpnpGrads", "BD-PnP gradients by input name (None for inputs not given)");
+  differentiable_fields(grads);
 
   m.def(
       "bdpnp_forward",

@@ -2,8 +2,8 @@
 // forward and backward (gradients to the map and to the coordinates).
 //
 // Each thread copies a batch element's maps into zero-bordered scratch maps
-// (see simd.h), so that every corner read or write is in bounds without masks
-// or branches. Work then goes row by row of the output grid: a row's corner
+// (see kPadBefore), so that every corner read or write is in bounds without
+// masks or branches. Work then goes row by row of the output grid: a row's corner
 // indices and fractional offsets are computed once, then every channel is a
 // vectorised gather-and-blend over the row; the map gradient is a scalar
 // scatter. Non-finite coordinates are counted and reported so the Python
@@ -23,6 +23,97 @@ namespace cir {
 
 namespace {
 
+// The padded maps: 2 pixels of zeros on the top and left, 3 on the bottom and
+// right (row stride Wp = W + 5). Every coordinate clamped to [-2, W + 1] x
+// [-2, H + 1] then has its four corners inside the padded map: no masks, no
+// clamped indices, no branches. The loops over a row of taps below are the
+// sampler's vector code (see simd.h).
+constexpr int32_t kPadBefore = 2, kPadAfter = 3;
+
+// pidx[q]: padded index of corner (floor x, floor y); ax, ay: fractional
+// offsets. Non-finite coordinates sample nothing; the return value counts them.
+template <typename T>
+CIR_CLONES int64_t padded_taps(const T* __restrict coords, int64_t n, int32_t W, int32_t H, int32_t* __restrict pidx,
+                               T* __restrict ax, T* __restrict ay) {
+  T nonfinite = 0;
+  const T lo = T(-2), hx = T(W) + 1, hy = T(H) + 1, big = T(3e38);
+  const int32_t Wp = W + kPadBefore + kPadAfter, m = int32_t(n);
+#pragma omp simd reduction(+ : nonfinite)
+  for (int32_t q = 0; q < m; ++q) {
+    T x = coords[2 * q], y = coords[2 * q + 1];
+    const bool finite = (std::fabs(x) <= big) & (std::fabs(y) <= big);  // false for NaN and inf
+    nonfinite += finite ? T(0) : T(1);
+    x = std::min(std::max(finite ? x : lo, lo), hx);
+    y = std::min(std::max(finite ? y : lo, lo), hy);
+    const T xt = T(int32_t(x)), yt = T(int32_t(y));  // floor by truncation: x, y >= -2
+    const T xf = xt - T(xt > x), yf = yt - T(yt > y);
+    ax[q] = x - xf;
+    ay[q] = y - yf;
+    pidx[q] = (int32_t(yf) + kPadBefore) * Wp + int32_t(xf) + kPadBefore;
+  }
+  return int64_t(nonfinite);
+}
+
+// out[q]: the bilinear sample of the padded map mp at the taps.
+template <typename T>
+CIR_CLONES void padded_blend(const T* __restrict mp, int32_t Wp, const int32_t* __restrict pidx,
+                             const T* __restrict ax, const T* __restrict ay, int64_t n, T* __restrict out) {
+#pragma omp simd
+  for (int64_t q = 0; q < n; ++q) {
+    const T* p = mp + pidx[q];
+    const T top = p[0] + ax[q] * (p[1] - p[0]), bottom = p[Wp] + ax[q] * (p[Wp + 1] - p[Wp]);
+    out[q] = top + ay[q] * (bottom - top);
+  }
+}
+
+// g[q] times the derivatives of the sample at tap q along x and y.
+template <typename T>
+inline void tap_grad(const T* mp, int32_t Wp, int32_t i, T ax, T ay, T g, T& gx, T& gy) {
+  const T* p = mp + i;
+  const T v00 = p[0], v01 = p[1], v10 = p[Wp], v11 = p[Wp + 1];
+  gx = g * ((v01 - v00) * (1 - ay) + (v11 - v10) * ay);
+  gy = g * ((v10 - v00) * (1 - ax) + (v11 - v01) * ax);
+}
+
+// Coordinate gradient of one channel from its padded map mp: gx[q] += g[q] d out[q] / dx, gy likewise.
+template <typename T>
+CIR_CLONES void padded_coord_grad(const T* __restrict mp, int32_t Wp, const int32_t* __restrict pidx,
+                                  const T* __restrict ax, const T* __restrict ay, const T* __restrict g, int64_t n,
+                                  T* __restrict gx, T* __restrict gy) {
+#pragma omp simd
+  for (int64_t q = 0; q < n; ++q) {
+    T dx, dy;
+    tap_grad(mp, Wp, pidx[q], ax[q], ay[q], g[q], dx, dy);
+    gx[q] += dx;
+    gy[q] += dy;
+  }
+}
+
+// The same for one channel, written (not added) interleaved: gxy[2q] = d/dx, gxy[2q+1] = d/dy.
+template <typename T>
+CIR_CLONES void padded_coord_grad_xy(const T* __restrict mp, int32_t Wp, const int32_t* __restrict pidx,
+                                     const T* __restrict ax, const T* __restrict ay, const T* __restrict g,
+                                     int64_t n, T* __restrict gxy) {
+#pragma omp simd
+  for (int64_t q = 0; q < n; ++q) tap_grad(mp, Wp, pidx[q], ax[q], ay[q], g[q], gxy[2 * q], gxy[2 * q + 1]);
+}
+
+// Map gradient into the padded map gp: each corner += its bilinear weight * g[q].
+// Scalar: neighbouring taps often share corners.
+template <typename T>
+CIR_CLONES void padded_scatter(T* gp, int32_t Wp, const int32_t* pidx, const T* ax, const T* ay, const T* g,
+                               int64_t n) {
+  for (int64_t q = 0; q < n; ++q) {
+    const T gb = g[q] * ay[q], gt = g[q] - gb;  // bottom and top rows' shares
+    const T a = ax[q];
+    T* p = gp + pidx[q];
+    p[0] += gt - gt * a;
+    p[1] += gt * a;
+    p[Wp] += gb - gb * a;
+    p[Wp + 1] += gb * a;
+  }
+}
+
 void check_map_size(int64_t H, int64_t W) {
   if (H < 1 || W < 1) throw std::invalid_argument("image: empty spatial size");
   if (H * W >= (int64_t(1) << 31) || W > (1 << 30) || H > (1 << 30))
@@ -32,7 +123,7 @@ void check_map_size(int64_t H, int64_t W) {
 }  // namespace
 
 // Copies nc consecutive H x W maps into the interiors of consecutive padded
-// maps (see simd.h), zeroing only their borders.
+// maps, zeroing only their borders.
 template <typename T>
 void pad_maps(const T* m, int64_t nc, int64_t H, int64_t W, T* mp) {
   const int64_t Wp = W + kPadBefore + kPadAfter, P = (H + kPadBefore + kPadAfter) * Wp;
@@ -171,7 +262,7 @@ void interleave(const T* gx, const T* gy, int64_t n, T* gxy) {
 }
 
 // grad_image and grad_coords are overwritten. The map gradient is scattered
-// into zero-bordered scratch maps (see simd.h) whose interior is then copied
+// into zero-bordered scratch maps (kPadBefore) whose interior is then copied
 // out; channels go in groups so the scratch stays a few MB. Parallel over the
 // batch (one element's scatter never races with another's); with fewer batch
 // elements than threads, over each element's rows, every thread scattering

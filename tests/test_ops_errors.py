@@ -218,17 +218,17 @@ def test_native_binding_takes_arguments_by_name_only():
 
     G, K, invd = np.eye(4)[None], np.eye(3)[None], np.ones((1, 1, 2, 2))
     t = np.zeros((1, 1, 2, 2, 3))
-    with pytest.raises(TypeError):  # misspelt field
+    with pytest.raises(AttributeError, match="tgt_r2"):  # misspelt field
         _native.BdpnpInputs(G0=G, Gr=G[:, None], K=K, invd_r=invd, tgt_r2=t, w_r2i=t)
-    with pytest.raises(TypeError):  # missing field
+    with pytest.raises(TypeError, match="missing keyword G0"):
         _native.BdpnpInputs(Gr=G[:, None], K=K, invd_r=invd, tgt_r2i=t, w_r2i=t)
     with pytest.raises(TypeError):  # positional
         _native.BdpnpInputs(G, G[:, None], K)
     inputs = _native.BdpnpInputs(G0=G, Gr=G[:, None], K=K, invd_r=invd, tgt_r2i=t, w_r2i=t)
     with pytest.raises(AttributeError):
         inputs.tgt_r2 = t
-    assert inputs.tgt_i2r is None and inputs.tgt_r2i is t
-    with pytest.raises(TypeError):  # an option left out
+    assert inputs.tgt_i2r is None and inputs.tgt_r2i.shape == t.shape
+    with pytest.raises(TypeError, match="missing keyword threads"):
         _native.BdpnpOptions(iters=1, lm=1e-4, ep=1e-4, depth_ep=1e-4, min_depth=0.05, depth_as_variable=False)
     options = _native.BdpnpOptions(iters=2, lm=1e-4, ep=1e-4, depth_ep=1e-4, min_depth=0.05, depth_as_variable=False,
                                    threads=1)

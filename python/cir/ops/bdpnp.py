@@ -26,6 +26,7 @@ which steps were solvable.
 """
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass
 from typing import NamedTuple, Optional
 
@@ -35,6 +36,7 @@ from torch.autograd.function import once_differentiable
 from ..geometry import hat, lift, project, project_jacobian, se3_exp, se3_inv, transform_points
 from ._backend import as_numpy, check_finite, check_same, check_tensor, native_module, num_threads, resolve_backend
 
+DEFAULT_ITERS = 10
 DEFAULT_LM = 1e-4
 DEFAULT_EP = 1e-4
 DEFAULT_MIN_DEPTH = 0.05  # metres; points closer to a camera than this are ignored
@@ -184,7 +186,7 @@ def bdpnp(
     invd_i: Optional[torch.Tensor],
     tgt_i2r: Optional[torch.Tensor],
     w_i2r: Optional[torch.Tensor],
-    iters: int = 10,
+    iters: int = DEFAULT_ITERS,
     lm: float = DEFAULT_LM,
     ep: float = DEFAULT_EP,
     depth_as_variable: bool = False,
@@ -223,25 +225,7 @@ def bdpnp(
     ).G
 
 
-def bdpnp_unchecked(
-    G0: torch.Tensor,
-    Gr: torch.Tensor,
-    K: torch.Tensor,
-    invd_r: Optional[torch.Tensor],
-    tgt_r2i: Optional[torch.Tensor],
-    w_r2i: Optional[torch.Tensor],
-    invd_i: Optional[torch.Tensor],
-    tgt_i2r: Optional[torch.Tensor],
-    w_i2r: Optional[torch.Tensor],
-    iters: int = 10,
-    lm: float = DEFAULT_LM,
-    ep: float = DEFAULT_EP,
-    depth_as_variable: bool = False,
-    min_depth: float = DEFAULT_MIN_DEPTH,
-    depth_damping: Optional[torch.Tensor] = None,
-    depth_ep: Optional[float] = None,
-    backend: str = "auto",
-) -> BdpnpSolution:
+def bdpnp_unchecked(*args, **kwargs) -> BdpnpSolution:
     """:func:`bdpnp` without its full-tensor value scans; returns ``BdpnpSolution(G, ok)``.
 
     Same arguments and result ``G`` as :func:`bdpnp`. The shape, dtype and device checks
@@ -252,15 +236,16 @@ def bdpnp_unchecked(
     (but memory-safe) result. ``ok`` (B, iters) bool is False where a step's damped system
     was not finite or not positive definite, which left the pose unchanged.
     """
-    return _solve(
-        G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r, iters=iters, lm=lm, ep=ep,
-        depth_as_variable=depth_as_variable, min_depth=min_depth, depth_damping=depth_damping, depth_ep=depth_ep,
-        backend=backend, scan=False,
-    )
+    return _solve(*args, **kwargs, scan=False)
 
 
-def _solve(G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r, *, iters, lm, ep, depth_as_variable, min_depth,
-           depth_damping, depth_ep, backend, scan: bool) -> BdpnpSolution:
+bdpnp_unchecked.__signature__ = inspect.signature(bdpnp).replace(return_annotation=BdpnpSolution)
+
+
+# The defaults are bdpnp's (bdpnp passes every argument; bdpnp_unchecked callers may not).
+def _solve(G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r, iters=DEFAULT_ITERS, lm=DEFAULT_LM,
+           ep=DEFAULT_EP, depth_as_variable=False, min_depth=DEFAULT_MIN_DEPTH, depth_damping=None, depth_ep=None,
+           backend="auto", *, scan: bool) -> BdpnpSolution:
     """Checks the arguments (with the full-tensor scans when ``scan``) and solves."""
     op = "bdpnp"
     use_r2i = tgt_r2i is not None or w_r2i is not None
