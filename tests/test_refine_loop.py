@@ -118,3 +118,29 @@ def test_presets():
         preset("slow")
     with pytest.raises(ValueError, match="outer_loops"):
         RefineConfig(outer_loops=0).validate()
+
+
+class _BrokenForObject:
+    """The oracle, except that object ``b``'s targets are NaN (a diverged network)."""
+
+    def __init__(self, oracle, b):
+        self.oracle, self.b = oracle, b
+
+    def begin(self, pairs):
+        return self.oracle.begin(pairs)
+
+    def revise(self, state, G, r2i, i2r):
+        rev = self.oracle.revise(state, G, r2i, i2r)
+        rev.tgt_r2i[self.b] = float("nan")
+        return rev
+
+
+def test_a_stalled_solver_is_flagged_per_object_and_keeps_the_pose(scene):
+    s = scene
+    est = _BrokenForObject(OracleEstimator(s["gt"], s["renderer"], s["ids"]), b=1)
+    res = refine_objects(s["rgb"], s["depth"], torch.from_numpy(K), s["ids"], s["points"], s["init"],
+                         s["renderer"], est, RefineConfig(outer_loops=1, inner_loops=2, crop_size=CROP))
+    assert res.stalled.tolist() == [False, True]
+    assert torch.equal(res.poses[1], s["init"][1].to(res.poses.dtype))  # no NaN: the pose kept its value
+    t_mm, _ = _errors(res.poses[:1], s["gt"][:1])
+    assert (t_mm < 1.0).all()  # the other object refined as usual

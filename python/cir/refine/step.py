@@ -23,7 +23,7 @@ import torch
 from ..data.crops import crop_inputs
 from ..correspondence import CorrespondenceEstimator, PairBatch, Revision
 from ..geometry import inverse_depth
-from ..ops import bdpnp
+from ..ops.bdpnp import bdpnp_unchecked
 from .induced import induced
 from .views import grid_intrinsics, render_depth_on_grid, render_poses, render_views, to_grid
 
@@ -87,7 +87,7 @@ class StepOutput:
     G: torch.Tensor  # (B, 4, 4) the pose after BD-PnP
     revision: Revision
     w_r2i: torch.Tensor  # (B, N, H4, W4, 3) the masked render->image weights the solver used
-    stalled: torch.Tensor  # (B,) bool: the solver left the pose unchanged (singular or empty system)
+    stalled: torch.Tensor  # (B,) bool: some solver step met a singular or non-finite system (and kept the pose)
 
 
 def begin(estimator: CorrespondenceEstimator, pairs: PairBatch, clock: Clock = _no_clock) -> InnerState:
@@ -104,20 +104,23 @@ def mask_weights(rev: Revision, render_mask: torch.Tensor, crop_ok: torch.Tensor
 
 
 def solve_pose(G: torch.Tensor, pairs: PairBatch, crop_invd: torch.Tensor, crop_mask: torch.Tensor, rev: Revision,
-               *, iters: int, **solver: Any) -> tuple[torch.Tensor, torch.Tensor]:
-    """BD-PnP on one revision; returns (G, masked render->image weights).
+               *, iters: int, **solver: Any) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """BD-PnP on one revision; returns (G, masked render->image weights, (B,) stalled).
 
     In RGB mode the crop depth is a solver variable, damped by the estimator's learned
-    ``depth_damping`` when it reports one (the network's aggregation head).
+    ``depth_damping`` when it reports one (the network's aggregation head). The inputs were
+    checked where they entered (``Refiner.refine``, the estimator), so the solver skips its
+    full-tensor scans; a step whose system is not finite or not positive definite keeps the
+    pose and marks the object stalled.
     """
     rgb_only = pairs.rgb_only
     w_r2i, w_i2r = mask_weights(rev, pairs.render_mask, crop_mask & (crop_invd > 0))
     damping = rev.extras.get("depth_damping") if rgb_only and rev.extras else None
     dt = G.dtype
-    G = bdpnp(G, pairs.Gr, pairs.K, pairs.render_invd, rev.tgt_r2i.to(dt), w_r2i.to(dt), crop_invd,
-              rev.tgt_i2r.to(dt), w_i2r.to(dt), iters=iters, depth_as_variable=rgb_only,
-              depth_damping=None if damping is None else damping.to(dt), **solver)
-    return G, w_r2i
+    sol = bdpnp_unchecked(G, pairs.Gr, pairs.K, pairs.render_invd, rev.tgt_r2i.to(dt), w_r2i.to(dt), crop_invd,
+                          rev.tgt_i2r.to(dt), w_i2r.to(dt), iters=iters, depth_as_variable=rgb_only,
+                          depth_damping=None if damping is None else damping.to(dt), **solver)
+    return sol.G, w_r2i, ~sol.ok.all(dim=1)
 
 
 def inner_step(estimator: CorrespondenceEstimator, state: InnerState, G: torch.Tensor, *, solver_steps: int,
@@ -134,9 +137,8 @@ def inner_step(estimator: CorrespondenceEstimator, state: InnerState, G: torch.T
     with clock("flow"):
         rev = estimator.revise(state.estimator_state, G, ind_r2i, ind_i2r)
     with clock("solve"):
-        G_new, w_r2i = solve_pose(G, pairs, state.crop_invd, state.crop_mask, rev, iters=solver_steps,
-                                  **(solver or {}))
-        stalled = (G_new.detach() == G.detach()).flatten(1).all(dim=1)
+        G_new, w_r2i, stalled = solve_pose(G, pairs, state.crop_invd, state.crop_mask, rev, iters=solver_steps,
+                                           **(solver or {}))
     if pairs.rgb_only and refresh_depth:
         with clock("render"):
             grid = (pairs.crop_invd.shape[-1], pairs.crop_invd.shape[-2])
