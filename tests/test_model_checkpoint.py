@@ -146,9 +146,9 @@ def test_released_state_dict_loads_strict(rgb_only, table, tmp_path):
     net.load_state_dict(stripped, strict=True)
     for k, v in net.state_dict().items():
         assert torch.equal(v, sd["module." + k])
-    # from a path with no config: paper, RGB inferred from the agg keys
+    # from a path with no config: paper with the authors' conventions, RGB inferred from the agg keys
     loaded = load_network(path)
-    assert loaded.config == NetworkConfig.paper(rgb_only=rgb_only)
+    assert loaded.config == NetworkConfig.paper(rgb_only=rgb_only, conventions="authors")
     assert torch.equal(loaded.update.gru.convq.weight, sd["module.update.gru.convq.weight"])
     est = NetworkEstimator.from_checkpoint(path)
     assert not est.network.training and est.config.rgb_only == rgb_only
@@ -227,3 +227,20 @@ def test_warm_start_names_what_does_not_fit(tmp_path):
     assert all(torch.equal(v, before[k]) for k, v in paper.state_dict().items())  # nothing half-copied
     with pytest.raises(ValueError, match="no entry of the file matches"):
         warm_start(CIRNetwork(NetworkConfig.small()), {"other.weight": torch.zeros(2)})
+
+
+def test_conventions_are_saved_with_the_network(tmp_path):
+    from cir.model.checkpoint import save
+
+    for conv in ("cir", "authors"):
+        net = CIRNetwork(NetworkConfig.small(rgb_only=False).__class__.from_dict(
+            {**NetworkConfig.small().to_dict(), "conventions": conv}))
+        save(net, tmp_path / f"{conv}.pt")
+        assert load_network(tmp_path / f"{conv}.pt").config.conventions == conv
+    # a cir file saved before the field existed keeps cir's conventions
+    payload = torch.load(tmp_path / "cir.pt", weights_only=True)
+    del payload["config"]["conventions"]
+    torch.save(payload, tmp_path / "old.pt")
+    assert load_network(tmp_path / "old.pt").config.conventions == "cir"
+    with pytest.raises(ValueError, match="conventions"):
+        NetworkConfig(conventions="theirs")

@@ -235,3 +235,25 @@ def test_depth_ep_damps_the_depth_unknowns_apart_from_the_pose(backend):
     for bad in (-1.0, float("nan")):
         with pytest.raises(ValueError, match="depth_ep must be >= 0"):
             bdpnp(*p.args(), depth_ep=bad, depth_as_variable=True, backend=backend)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_damp_before_schur_is_the_authors_order(backend):
+    # Without lm the two orders solve the same system: ep I commutes with the elimination and
+    # the depth-depth entries are Hdd + depth_ep + damping either way. With lm they differ
+    # (the authors damp diag(H) of the pose block before eliminating, and not Hdd by lm).
+    p = bdpnp_problem(B=2, N=3, H=8, W=8, noise=0.5, holes=0.2, seed=13)
+    damping = torch.rand(2, 8, 8, dtype=f64, generator=torch.Generator().manual_seed(2)) * 10
+    kw = dict(iters=2, depth_as_variable=True, depth_damping=damping, ep=100.0, depth_ep=1e-4)
+    cir0 = bdpnp(*p.args(), lm=0.0, backend=backend, **kw)
+    authors0 = bdpnp(*p.args(), lm=0.0, damp_before_schur=True, backend=backend, **kw)
+    assert torch.allclose(cir0, authors0, atol=1e-12)
+    cir1 = bdpnp(*p.args(), lm=0.5, backend=backend, **kw)
+    authors1 = bdpnp(*p.args(), lm=0.5, damp_before_schur=True, backend=backend, **kw)
+    assert not torch.allclose(cir1, authors1, atol=1e-9)
+    # the native backend runs this option through the torch twin
+    twin = bdpnp(*p.args(), lm=0.5, damp_before_schur=True, backend="torch", **kw)
+    assert torch.equal(authors1, twin)
+    # without depth_as_variable there is no Schur complement: the option changes nothing
+    plain = bdpnp(*p.args(), iters=2, lm=0.5, backend=backend)
+    assert torch.equal(plain, bdpnp(*p.args(), iters=2, lm=0.5, damp_before_schur=True, backend=backend))

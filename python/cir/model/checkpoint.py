@@ -64,8 +64,9 @@ def saved_config(path_or_dict: PathOrDict, map_location: Any = "cpu") -> Optiona
 
 
 def infer_config(state_dict: Mapping[str, torch.Tensor]) -> NetworkConfig:
-    """The ``paper`` config, RGB or RGB-D by the presence of the aggregation head's weights."""
-    return NetworkConfig.paper(rgb_only=any(k.startswith("agg.") for k in state_dict))
+    """The ``paper`` config with the authors' conventions (a file without a config is theirs),
+    RGB or RGB-D by the presence of the aggregation head's weights."""
+    return NetworkConfig.paper(rgb_only=any(k.startswith("agg.") for k in state_dict), conventions="authors")
 
 
 def load_into(network: CIRNetwork, state_dict: Mapping[str, torch.Tensor]) -> None:

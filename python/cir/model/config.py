@@ -32,11 +32,19 @@ class NetworkConfig:
     crop_width: int = 320
     rgb_only: bool = False  # RGB variant: adds the aggregation head and two depth planes to the correlation input
     grad_clip: float = 0.01  # gradient limit of the clipping layers on the GRU inputs
+    # the inner-loop conventions the weights were trained with (cir.model.conventions):
+    # "cir" for networks trained here, "authors" for the authors' released checkpoints
+    conventions: str = "cir"
 
     def __post_init__(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
-            if f.name == "rgb_only":
+            if f.name == "conventions":
+                from .conventions import CONVENTIONS
+
+                if value not in CONVENTIONS:
+                    raise ValueError(f"NetworkConfig: conventions must be one of {CONVENTIONS}, got {value!r}")
+            elif f.name == "rgb_only":
                 if not isinstance(value, bool):
                     raise TypeError(f"NetworkConfig: rgb_only must be a bool, got {value!r}")
             elif f.name == "grad_clip":
@@ -75,9 +83,9 @@ class NetworkConfig:
         return cls(**dict(values))
 
     @classmethod
-    def paper(cls, rgb_only: bool = False) -> "NetworkConfig":
-        """The authors' sizes (checkpoint compatible)."""
-        return cls(rgb_only=rgb_only)
+    def paper(cls, rgb_only: bool = False, conventions: str = "cir") -> "NetworkConfig":
+        """The authors' sizes (checkpoint compatible); ``conventions="authors"`` for their weights."""
+        return cls(rgb_only=rgb_only, conventions=conventions)
 
     @classmethod
     def small(cls, rgb_only: bool = False) -> "NetworkConfig":

@@ -44,6 +44,7 @@ class _Options:
     depth_as_variable: bool
     use_r2i: bool
     use_i2r: bool
+    damp_before_schur: bool = False
 
 
 # ---------------------------------------------------------------- torch twin
@@ -100,13 +101,19 @@ def _bdpnp_torch(G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r, dept
                 e = torch.einsum("bnhwci,bnhwc->bhwi", J, wv * Jd)
                 gd = (wv * Jd * r).sum(dim=(1, 4))
                 Hdd = (wv * Jd * Jd).sum(dim=(1, 4))
-                D = Hdd * (1 + o.lm) + o.depth_ep
+                # cir damps the reduced system; the authors' order damps the pose block first and
+                # leaves the depth-depth entries undamped by lm
+                D = Hdd * (1 + (0.0 if o.damp_before_schur else o.lm)) + o.depth_ep
                 if depth_damping is not None:
                     D = D + depth_damping
                 inv_D = torch.where(D > 0, 1 / torch.where(D > 0, D, torch.ones_like(D)), torch.zeros_like(D))
-                Hsys = Hsys - torch.einsum("bhwi,bhw,bhwj->bij", e, inv_D, e)
-                g = g - torch.einsum("bhwi,bhw->bi", e, inv_D * gd)
+                schur_H = torch.einsum("bhwi,bhw,bhwj->bij", e, inv_D, e)
+                schur_g = torch.einsum("bhwi,bhw->bi", e, inv_D * gd)
+                if not o.damp_before_schur:
+                    Hsys, g = Hsys - schur_H, g - schur_g
         Hd = Hsys + o.lm * torch.diag_embed(torch.diagonal(Hsys, dim1=-2, dim2=-1)) + o.ep * eye6
+        if o.damp_before_schur and o.use_i2r and o.depth_as_variable:
+            Hd, g = Hd - schur_H, g - schur_g
         finite = torch.isfinite(Hd).all(dim=(-1, -2)) & torch.isfinite(g).all(dim=-1)
         _, info = torch.linalg.cholesky_ex(torch.where(finite[:, None, None], Hd, eye6).detach())
         ok = finite & (info == 0)
@@ -176,6 +183,7 @@ def bdpnp(
     min_depth: float = DEFAULT_MIN_DEPTH,
     depth_damping: Optional[torch.Tensor] = None,
     depth_ep: Optional[float] = None,
+    damp_before_schur: bool = False,
     backend: str = "auto",
 ) -> torch.Tensor:
     """Refine ``G0`` (B, 4, 4) with ``iters`` Gauss-Newton steps of BD-PnP; returns (B, 4, 4).
@@ -197,6 +205,10 @@ def bdpnp(
             gradients flow to it.
         depth_ep: constant damping of the crop-depth unknowns (default: ``ep``); each one's damped
             depth-depth entry is ``Hdd (1 + lm) + depth_ep + depth_damping``.
+        damp_before_schur: with depth_as_variable, the authors' order (their RGB solver): the pose
+            block is damped (``H + lm diag(H) + ep I``) before the crop depths are eliminated, whose
+            entries are then ``Hdd + depth_ep + depth_damping``. Only the torch twin implements it;
+            the native backend falls back to the twin for this option.
         backend: "auto" | "native" | "torch".
 
     Pass ``None`` for both target and weight of a direction to leave it out.
@@ -255,7 +267,9 @@ def bdpnp(
         if bool((depth_damping < 0).any()):
             raise ValueError(f"{op}: depth_damping must be >= 0")
     o = _Options(iters, float(lm), float(ep), float(depth_ep), float(min_depth), bool(depth_as_variable),
-                 use_r2i, use_i2r)
+                 use_r2i, use_i2r, bool(damp_before_schur and depth_as_variable))
+    if o.damp_before_schur:
+        use_native = False  # the C++ solver has cir's order only: the torch twin runs this option
 
     if not use_native:
         return _bdpnp_torch(G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r, depth_damping, o)

@@ -1,0 +1,130 @@
+"""cir's inner loop against the authors' own ``RaftSe3.forward``, iteration by iteration.
+
+The data under tests/data/authors/ were made outside this repository by running the
+authors' code (princeton-vl/Coupled-Iterative-Refinement, see the README there) on
+small synthetic problems with random weights. Those weights are not stored: every
+parameter is regenerated here from ``numpy.random.RandomState(crc32(name))`` with the
+recipe of :func:`authors_state_dict`, written into an authors'-format file (a bare
+``module.``-prefixed state dict) and loaded strictly by ``cir.model.checkpoint``.
+"""
+from __future__ import annotations
+
+import json
+import os
+import zlib
+
+import numpy as np
+import pytest
+import torch
+
+from cir.model import checkpoint
+from cir.model.config import NetworkConfig
+from cir.model.network import CIRNetwork
+
+DATA = os.path.join(os.path.dirname(__file__), "data", "authors")
+PROBLEMS = ("rgbd_views3", "rgbd_views5", "rgb_views3")
+ROT_TOL_DEG = 1e-2
+TRANS_TOL_MM = 1e-2
+
+
+def authors_state_dict(rgb_only: bool) -> dict[str, torch.Tensor]:
+    """The harness's weights: N(0, 1) per name; 4-d weights / sqrt(fan_in), everything else * 0.05."""
+    shapes = {k: v.shape for k, v in CIRNetwork(NetworkConfig.paper(rgb_only=rgb_only)).state_dict().items()}
+    out = {}
+    for name, shape in shapes.items():
+        x = np.random.RandomState(zlib.crc32(name.encode())).standard_normal(tuple(shape))
+        x = x / np.sqrt(np.prod(shape[1:])) if len(shape) == 4 else x * 0.05
+        out["module." + name] = torch.from_numpy(x.astype(np.float32))
+    return out
+
+
+def load_problem(name: str) -> dict:
+    with np.load(os.path.join(DATA, f"{name}.npz")) as f:
+        d = {k: f[k] for k in f.files}
+    d["meta"] = json.loads(str(d["meta"]))
+    return d
+
+
+@pytest.fixture(scope="module")
+def networks(tmp_path_factory):
+    """Authors'-format checkpoints (RGB-D and RGB) written to disk and loaded back by cir."""
+    out = {}
+    for rgb in (False, True):
+        path = tmp_path_factory.mktemp("authors") / f"{'rgb' if rgb else 'rgbd'}.pth"
+        torch.save(authors_state_dict(rgb), path)
+        out[rgb] = checkpoint.load_network(path).eval()
+    return out
+
+
+def pose_gap(A: np.ndarray, B: np.ndarray) -> tuple[float, float]:
+    """(rotation degrees, translation mm) between two 4x4 poses."""
+    dR = A[:3, :3] @ B[:3, :3].T
+    cos = np.clip((np.trace(dR) - 1) / 2, -1.0, 1.0)
+    return float(np.degrees(np.arccos(cos))), float(np.linalg.norm(A[:3, 3] - B[:3, 3]) * 1e3)
+
+
+def run_cir(network: CIRNetwork, prob: dict) -> list[np.ndarray]:
+    """Drive cir's inner loop on a stored problem; the image pose after each inner iteration."""
+    from cir.model.estimator import NetworkEstimator
+    from cir.refine.estimator import PairBatch
+    from cir.refine.induced import induced
+    from cir.refine.loop import solve_pose
+    from cir.refine.views import grid_intrinsics, inverse_depth, to_grid
+
+    meta = prob["meta"]
+    rgb_only, N = meta["rgb"], meta["renders"]
+    images = torch.from_numpy(prob["images"][0]).float() / 255
+    depths = torch.from_numpy(prob["depths"][0]).double()
+    masks = torch.from_numpy(prob["masks"][0])
+    poses = torch.from_numpy(prob["poses"][0]).double()
+    K4 = grid_intrinsics(torch.from_numpy(prob["K"][0, -1]).double(), 4)[None]
+    G, Gr = poses[-1][None], poses[:N][None]
+    render_invd = inverse_depth(to_grid(depths[:N], 4))[None]
+    render_mask = render_invd > 0
+    if rgb_only:
+        crop_invd, crop_mask = render_invd[:, 0].clone(), render_mask[:, 0].clone()
+    else:
+        crop_invd = inverse_depth(to_grid(depths[-1], 4))[None]
+        crop_mask = to_grid(masks[-1], 4)[None]
+    est = NetworkEstimator(network, backend="torch")
+    pairs = PairBatch(crop_rgb=images[-1][None], crop_invd=crop_invd, crop_mask=crop_mask,
+                      render_rgb=images[:N][None], render_invd=render_invd, render_mask=render_mask,
+                      K=K4, Gr=Gr, rgb_only=rgb_only)
+    solver = est.solver_settings(rgb_only)
+    out = []
+    with torch.no_grad():
+        state = est.begin(pairs)
+        for it in range(meta["inner"]):
+            ind_r2i, ind_i2r = induced(G, Gr, K4, render_invd, crop_invd)
+            rev = est.revise(state, G, ind_r2i, ind_i2r)
+            G, _ = solve_pose(G, Gr, K4, render_invd, render_mask, crop_invd, crop_mask, rev,
+                              iters=meta["solver_steps"], rgb_only=rgb_only, backend="torch", **solver)
+            out.append(G[0].numpy().copy())
+            if rgb_only:
+                crop_invd = inverse_depth(torch.from_numpy(prob["out_rendered_depth"][it]).double())[None]
+                crop_mask = crop_invd > 0
+    return out
+
+
+def test_weights_load_strictly_and_reproduce(networks):
+    for rgb, net in networks.items():
+        sd = net.state_dict()
+        ref = authors_state_dict(rgb)
+        assert set("module." + k for k in sd) == set(ref)
+        name = "update.weight.2.weight"
+        assert torch.equal(sd[name], ref["module." + name])
+
+
+@pytest.mark.parametrize("name", PROBLEMS)
+def test_poses_follow_the_authors_iteration_by_iteration(networks, name):
+    prob = load_problem(name)
+    meta = prob["meta"]
+    ours = run_cir(networks[meta["rgb"]], prob)
+    theirs = prob["out_poses"][1:, -1]  # image pose after each inner iteration
+    assert len(ours) == len(theirs) == meta["inner"]
+    gaps = [pose_gap(a, b) for a, b in zip(ours, theirs)]
+    moved = [pose_gap(prob["out_poses"][i + 1, -1], prob["out_poses"][i, -1]) for i in range(meta["inner"])]
+    # the reference must move the pose by far more than the tolerance, or the test shows nothing
+    assert min(m[0] for m in moved) > 100 * ROT_TOL_DEG
+    for i, (deg, mm) in enumerate(gaps):
+        assert deg < ROT_TOL_DEG and mm < TRANS_TOL_MM, f"{name} iteration {i}: {deg:.3g} deg, {mm:.3g} mm; all {gaps}"
