@@ -58,51 +58,61 @@ def networks(tmp_path_factory):
 
 def pose_gap(A: np.ndarray, B: np.ndarray) -> tuple[float, float]:
     """(rotation degrees, translation mm) between two 4x4 poses."""
-    dR = A[:3, :3] @ B[:3, :3].T
-    cos = np.clip((np.trace(dR) - 1) / 2, -1.0, 1.0)
-    return float(np.degrees(np.arccos(cos))), float(np.linalg.norm(A[:3, 3] - B[:3, 3]) * 1e3)
+    dR = A[:3, :3].astype(np.float64) @ B[:3, :3].T.astype(np.float64)
+    # atan2 of the skew and symmetric parts: accurate for small angles (arccos of the trace is not)
+    s = np.linalg.norm([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]]) / 2
+    c = (np.trace(dR) - 1) / 2
+    return float(np.degrees(np.arctan2(s, c))), float(np.linalg.norm(A[:3, 3] - B[:3, 3]) * 1e3)
 
 
-def run_cir(network: CIRNetwork, prob: dict) -> list[np.ndarray]:
-    """Drive cir's inner loop on a stored problem; the image pose after each inner iteration."""
+def run_cir(network: CIRNetwork, prob: dict, backend: str = "torch", revisions: list | None = None) -> list[np.ndarray]:
+    """Drive cir's inner loop on a stored problem; the image pose after each inner iteration.
+
+    ``revisions``, when given, collects each iteration's (targets, weights), (2N, H4, W4, 3) each,
+    in the authors' pair order (render->image, then image->render)."""
+    from cir.model.conventions import conventions_of
     from cir.model.estimator import NetworkEstimator
     from cir.refine.estimator import PairBatch
     from cir.refine.induced import induced
     from cir.refine.loop import solve_pose
     from cir.refine.views import grid_intrinsics, inverse_depth, to_grid
 
+    conv = conventions_of(network)
     meta = prob["meta"]
     rgb_only, N = meta["rgb"], meta["renders"]
     images = torch.from_numpy(prob["images"][0]).float() / 255
     depths = torch.from_numpy(prob["depths"][0]).double()
     masks = torch.from_numpy(prob["masks"][0])
     poses = torch.from_numpy(prob["poses"][0]).double()
-    K4 = grid_intrinsics(torch.from_numpy(prob["K"][0, -1]).double(), 4)[None]
+    K4 = grid_intrinsics(torch.from_numpy(prob["K"][0, -1]).double(), 4, offset=conv.grid_offset)[None]
     G, Gr = poses[-1][None], poses[:N][None]
     render_invd = inverse_depth(to_grid(depths[:N], 4))[None]
     render_mask = render_invd > 0
-    if rgb_only:
-        crop_invd, crop_mask = render_invd[:, 0].clone(), render_mask[:, 0].clone()
-    else:
-        crop_invd = inverse_depth(to_grid(depths[-1], 4))[None]
-        crop_mask = to_grid(masks[-1], 4)[None]
-    est = NetworkEstimator(network, backend="torch")
+    crop_mask = to_grid(masks[-1], 4)[None]
+    crop_invd = render_invd[:, 0].clone() if rgb_only else inverse_depth(to_grid(depths[-1], 4))[None]
+    est = NetworkEstimator(network, backend=backend)
     pairs = PairBatch(crop_rgb=images[-1][None], crop_invd=crop_invd, crop_mask=crop_mask,
                       render_rgb=images[:N][None], render_invd=render_invd, render_mask=render_mask,
-                      K=K4, Gr=Gr, rgb_only=rgb_only)
+                      K=K4, Gr=Gr, rgb_only=rgb_only, crop_mask_full=masks[-1][None],
+                      render_mask_full=(depths[:N] > 1e-3)[None])
     solver = est.solver_settings(rgb_only)
+    steps = conv.rgb_solver_steps if rgb_only and conv.rgb_solver_steps else meta["solver_steps"]
     out = []
     with torch.no_grad():
         state = est.begin(pairs)
         for it in range(meta["inner"]):
-            ind_r2i, ind_i2r = induced(G, Gr, K4, render_invd, crop_invd)
+            ind_r2i, ind_i2r = induced(G, Gr, K4, render_invd, crop_invd, clamp_depth=conv.clamp_missing_depth,
+                                       min_z=conv.project_min_z)
             rev = est.revise(state, G, ind_r2i, ind_i2r)
+            if revisions is not None:
+                revisions.append((torch.cat([rev.tgt_r2i, rev.tgt_i2r], 1)[0].numpy(),
+                                  torch.cat([rev.w_r2i, rev.w_i2r], 1)[0].numpy()))
             G, _ = solve_pose(G, Gr, K4, render_invd, render_mask, crop_invd, crop_mask, rev,
-                              iters=meta["solver_steps"], rgb_only=rgb_only, backend="torch", **solver)
+                              iters=steps, rgb_only=rgb_only, backend=backend, **solver)
             out.append(G[0].numpy().copy())
             if rgb_only:
                 crop_invd = inverse_depth(torch.from_numpy(prob["out_rendered_depth"][it]).double())[None]
-                crop_mask = crop_invd > 0
+                est.set_crop_depth(state, crop_invd)
     return out
 
 
@@ -128,3 +138,20 @@ def test_poses_follow_the_authors_iteration_by_iteration(networks, name):
     assert min(m[0] for m in moved) > 100 * ROT_TOL_DEG
     for i, (deg, mm) in enumerate(gaps):
         assert deg < ROT_TOL_DEG and mm < TRANS_TOL_MM, f"{name} iteration {i}: {deg:.3g} deg, {mm:.3g} mm; all {gaps}"
+
+
+@pytest.mark.parametrize("name", PROBLEMS)
+def test_revised_targets_and_weights_match(networks, name):
+    # every revision's targets and masked weights agree to float32 precision (measured: <= 3.2e-4)
+    prob = load_problem(name)
+    revs: list = []
+    run_cir(networks[prob["meta"]["rgb"]], prob, revisions=revs)
+    assert len(revs) == prob["meta"]["inner"]
+    for i, (tgt, w) in enumerate(revs):
+        ref_t, ref_w = prob["out_target"][i], prob["out_weight"][i]
+        if prob["meta"]["rgb"]:
+            w, ref_w = w[..., :2], ref_w[..., :2]  # the RGB solver reads (u, v) only
+        assert (ref_w > 0).mean() > 0.05
+        assert np.abs(w - ref_w).max() < 1e-3, f"iteration {i}"
+        on = (ref_w > 0).any(-1)
+        assert np.abs(tgt[on] - ref_t[on]).max() < 1e-3, f"iteration {i}"

@@ -21,6 +21,7 @@ import torch
 from ..ops import CorrPyramid, bilinear_sample
 from ..refine.estimator import PairBatch, Revision
 from .config import NetworkConfig
+from .conventions import Conventions, conventions_of
 from .network import CIRNetwork
 
 CORR_MODES = ("auto", "all_pairs", "on_the_fly")
@@ -50,6 +51,11 @@ class NetworkState:
     tgt_mask: torch.Tensor  # (B * 2N, 1, H4, W4) float target mask
     depth_planes: Optional[torch.Tensor] = None  # RGB mode: (B * 2N, 2, H4, W4) source and target depth
     prev_target: Optional[torch.Tensor] = None  # (B, 2N, H4, W4, 3) revised targets of the previous step
+    # the authors' conventions only: per-pair source masks and depths, the full-resolution target masks
+    src_mask: Optional[torch.Tensor] = None  # (B, 2N, H4, W4) bool
+    invd_src: Optional[torch.Tensor] = None  # (B, 2N, H4, W4)
+    invd_tgt: Optional[torch.Tensor] = None  # (B, 2N, H4, W4)
+    tgt_mask_full: Optional[torch.Tensor] = None  # (B * 2N, 1, Hc, Wc) float
     step: int = 0
     extras: dict[str, Any] = field(default_factory=dict)
 
@@ -86,6 +92,7 @@ class NetworkEstimator:
         if corr_mode not in CORR_MODES:
             raise ValueError(f"NetworkEstimator: corr_mode must be one of {CORR_MODES}, got {corr_mode!r}")
         self.network, self.backend, self.corr_mode = network, backend, corr_mode
+        self.conventions: Conventions = conventions_of(network.config)
 
     @classmethod
     def from_checkpoint(
@@ -110,10 +117,17 @@ class NetworkEstimator:
         ep=1e4. RGB: the pose block ep=0.1, lm=1e-4 (ep=100 here); the crop-depth unknowns
         1e-7 plus the learned damping (depth_ep=1e-4 here; the head's output is scaled to
         match, see DEPTH_DAMPING_SCALE).
+
+        With the authors' conventions also their 0.2 m depth limit and, RGB, their damping order
+        (the pose block damped before the Schur complement).
         """
+        authors = self.conventions.name == "authors"
+        extra = {"min_depth": self.conventions.min_depth} if authors else {}
         if rgb_only:
-            return {"lm": 1e-4, "ep": 100.0, "depth_ep": 1e-4}
-        return {"lm": 1e-5, "ep": 1e4}
+            if self.conventions.damp_before_schur:
+                extra["damp_before_schur"] = True
+            return {"lm": 1e-4, "ep": 100.0, "depth_ep": 1e-4, **extra}
+        return {"lm": 1e-5, "ep": 1e4, **extra}
 
     @property
     def config(self) -> NetworkConfig:
@@ -175,6 +189,7 @@ class NetworkEstimator:
 
     def _begin(self, pairs: PairBatch) -> NetworkState:
         B, N, H, W = self._validate_pairs(pairs)
+        Hc, Wc = pairs.crop_rgb.shape[-2:]
         c, net_ = self.config, self.network
         dtype, device = net_.dtype, net_.device
         P = B * 2 * N
@@ -198,11 +213,20 @@ class NetworkEstimator:
         render_invd = pairs.render_invd.to(device, dtype)
         invd_src, invd_tgt = _both(render_invd, crop_invd, N)
         mask_src, mask_tgt = _both(pairs.render_mask.to(device).bool(), pairs.crop_mask.to(device).bool(), N)
-        depth_planes = None
-        if c.rgb_only:
-            # the released RGB model also sees both depth maps (clamped at 1 mm) beside the correlation
-            depth = lambda d: torch.where(d > 0, 1 / d.clamp(min=1e-12), torch.full_like(d, 1e-3))  # noqa: E731
-            depth_planes = torch.stack([depth(invd_src), depth(invd_tgt)], dim=2).reshape(P, 2, H, W)
+        depth_planes = _depth_planes(invd_src, invd_tgt) if c.rgb_only else None
+        authors = {}
+        if self.conventions.fullres_masks:
+            def full(m, shape):
+                return torch.ones(shape, dtype=torch.bool, device=device) if m is None else m.to(device).bool()
+            crop_full = full(pairs.crop_mask_full, (B, Hc, Wc))
+            render_full = full(pairs.render_mask_full, (B, N, Hc, Wc))
+            if crop_full.shape != (B, Hc, Wc) or render_full.shape != (B, N, Hc, Wc):
+                raise ValueError(
+                    f"NetworkEstimator.begin: full-resolution masks must be (B, Hc, Wc) and (B, N, Hc, Wc), got "
+                    f"{tuple(crop_full.shape)} and {tuple(render_full.shape)}")
+            _, tgt_full = _both(render_full, crop_full, N)
+            authors = dict(src_mask=mask_src, invd_src=invd_src, invd_tgt=invd_tgt,
+                           tgt_mask_full=tgt_full.to(dtype).reshape(P, 1, Hc, Wc))
         return NetworkState(
             pairs=pairs,
             batch=B,
@@ -215,9 +239,49 @@ class NetworkEstimator:
             tgt_mask=mask_tgt.to(dtype).reshape(P, 1, H, W),
             depth_planes=depth_planes,
             extras={"corr_mode": mode},
+            **authors,
         )
 
+    def set_crop_depth(self, state: NetworkState, crop_invd: torch.Tensor) -> None:
+        """RGB, authors' conventions: the crop depth re-rendered at the new pose becomes the state.
+
+        It feeds the next revisions' depth planes, the render->image target inverse depth and the
+        validity of the crop's pixels (their ``depths[:, -1]``). Other conventions keep ``begin``'s.
+        """
+        if not self.conventions.image_depth_state or state.invd_src is None:
+            return
+        B, N = state.batch, state.renders
+        H, W = state.tgt_mask.shape[-2:]
+        _check("crop_invd", crop_invd, (B, H, W), f"(B={B}, H4={H}, W4={W})")
+        crop = crop_invd.to(self.network.device, self.network.dtype)
+        invd_src, invd_tgt = state.invd_src.clone(), state.invd_tgt.clone()
+        invd_src[:, N:] = crop[:, None]
+        invd_tgt[:, :N] = crop[:, None]
+        state.invd_src, state.invd_tgt = invd_src, invd_tgt
+        P = B * 2 * N
+        state.tgt_invd = torch.where(invd_tgt > 0, invd_tgt, torch.full_like(invd_tgt, MISSING_INVD)).reshape(P, 1, H, W)
+        if state.depth_planes is not None:
+            state.depth_planes = _depth_planes(invd_src, invd_tgt)
+
     # ----------------------------------------------------------------- revise
+
+    def _authors_keep(self, state: NetworkState, induced_r2i: torch.Tensor, induced_i2r: torch.Tensor,
+                      target: torch.Tensor) -> torch.Tensor:
+        """The authors' weight mask (B, 2N, H4, W4): the source lies on its mask with depth and
+        projection both beyond ``min_depth`` at the current pose, and the target's full-resolution
+        mask, bilinearly sampled at stride x the target, strictly inside that image."""
+        B, N = state.batch, state.renders
+        H, W = state.tgt_mask.shape[-2:]
+        Hc, Wc = state.tgt_mask_full.shape[-2:]
+        P = B * 2 * N
+        zmax = 1.0 / self.conventions.min_depth  # Z > min_depth <=> inverse depth < 1 / min_depth
+        induced_d = torch.cat([induced_r2i[..., 2], induced_i2r[..., 2]], dim=1).to(target.device)
+        src_ok = state.src_mask & (state.invd_src > 0) & (state.invd_src < zmax) & (induced_d < zmax)
+        xy = target[..., :2] * float(Wc // W)  # the grid's stride
+        inside = (xy[..., 0] > 0) & (xy[..., 1] > 0) & (xy[..., 0] < Wc - 1) & (xy[..., 1] < Hc - 1)
+        on_mask = bilinear_sample(state.tgt_mask_full, xy.reshape(P, H, W, 2), backend=self.backend)
+        return (src_ok & inside).to(target.dtype) * on_mask.view(B, 2 * N, H, W)
+
 
     def revise(
         self, state: NetworkState, G: torch.Tensor, induced_r2i: torch.Tensor, induced_i2r: torch.Tensor
@@ -265,7 +329,9 @@ class NetworkEstimator:
             resid = torch.zeros_like(coords)
         else:
             resid = state.prev_target - coords
-        resid = resid.reshape(P, H, W, 3).permute(0, 3, 1, 2)
+        resid = resid.reshape(P, H, W, 3)
+        # the authors' flow encoder reads the (H, W, 3) memory as (3, H, W): a reshape, no permute
+        resid = resid.reshape(P, 3, H, W) if self.conventions.raw_residual else resid.permute(0, 3, 1, 2)
 
         net, delta, logits = self.network.update(state.net, state.inp, corr, resid, dz)
         delta = delta.permute(0, 2, 3, 1).reshape(B, 2 * N, H, W, 3)
@@ -274,10 +340,13 @@ class NetworkEstimator:
         target = coords + delta
         # weights vanish where the source has no valid depth / object, and where the target
         # lands off the image or off the target's object mask
-        tx, ty = target[..., 0], target[..., 1]
-        inside = (tx > 0) & (ty > 0) & (tx < W - 1) & (ty < H - 1)
-        on_mask = bilinear_sample(state.tgt_mask, target[..., :2].reshape(P, H, W, 2), backend=self.backend)
-        keep = (state.src_valid & finite & inside).to(dtype) * on_mask.view(B, 2 * N, H, W)
+        if self.conventions.fullres_masks:
+            keep = self._authors_keep(state, induced_r2i, induced_i2r, target)
+        else:
+            tx, ty = target[..., 0], target[..., 1]
+            inside = (tx > 0) & (ty > 0) & (tx < W - 1) & (ty < H - 1)
+            on_mask = bilinear_sample(state.tgt_mask, target[..., :2].reshape(P, H, W, 2), backend=self.backend)
+            keep = (state.src_valid & finite & inside).to(dtype) * on_mask.view(B, 2 * N, H, W)
         weight = torch.sigmoid(logits) * keep[..., None]
         if self.config.rgb_only:
             # the released RGB solver fits (u, v) only; the crop depth is a variable there
@@ -301,3 +370,10 @@ class NetworkEstimator:
         return Revision(
             tgt_r2i=target[:, :N], w_r2i=weight[:, :N], tgt_i2r=target[:, N:], w_i2r=weight[:, N:], extras=extras
         )
+
+
+def _depth_planes(invd_src: torch.Tensor, invd_tgt: torch.Tensor) -> torch.Tensor:
+    # the released RGB model also sees both depth maps (clamped at 1 mm) beside the correlation
+    depth = lambda d: torch.where(d > 0, 1 / d.clamp(min=1e-12), torch.full_like(d, 1e-3))  # noqa: E731
+    B, P2, H, W = invd_src.shape
+    return torch.stack([depth(invd_src), depth(invd_tgt)], dim=2).reshape(B * P2, 2, H, W)

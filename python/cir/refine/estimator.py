@@ -14,7 +14,7 @@ the loop passes them on.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, Optional, Protocol
 
 import torch
 
@@ -32,6 +32,10 @@ class PairBatch:
     K: torch.Tensor  # (B, 3, 3) intrinsics of the H4 x W4 grid, shared by crop and renders
     Gr: torch.Tensor  # (B, N, 4, 4) render poses (object to crop camera), fixed
     rgb_only: bool = False  # crop_invd was rendered at the current pose (RGB mode)
+    # full-resolution masks, used by networks with the authors' conventions to mask their weights
+    # (the target's mask sampled at stride x the target): None = from the 1/4 masks' crop size, all ones
+    crop_mask_full: Optional[torch.Tensor] = None  # (B, Hc, Wc) bool: the object mask of the crop
+    render_mask_full: Optional[torch.Tensor] = None  # (B, N, Hc, Wc) bool: render depth > 1e-3
 
 
 @dataclass
