@@ -155,3 +155,48 @@ def test_revised_targets_and_weights_match(networks, name):
         assert np.abs(w - ref_w).max() < 1e-3, f"iteration {i}"
         on = (ref_w > 0).any(-1)
         assert np.abs(tgt[on] - ref_t[on]).max() < 1e-3, f"iteration {i}"
+
+
+def solve_like_authors(prob: dict, it: int, damp_before_schur: bool = True, backend: str = "torch") -> np.ndarray:
+    """cir's BD-PnP on the authors' own targets, weights (and RGB damping) of iteration ``it``."""
+    from cir.model.conventions import PROFILES
+    from cir.model.estimator import DEPTH_DAMPING_SCALE
+    from cir.ops import bdpnp
+    from cir.refine.views import grid_intrinsics, inverse_depth, to_grid
+
+    meta = prob["meta"]
+    rgb, N = meta["rgb"], meta["renders"]
+    conv = PROFILES["authors"]
+    poses = torch.from_numpy(prob["out_poses"][it]).double()
+    K4 = grid_intrinsics(torch.from_numpy(prob["K"][0, -1]).double(), 4, offset=conv.grid_offset)[None]
+    depths = torch.from_numpy(prob["depths"][0]).double()
+    invd_r = inverse_depth(to_grid(depths[:N], 4))[None]
+    if rgb:  # the image depth: view 0's at first, then the re-render at the last pose
+        invd_i = invd_r[:, 0] if it == 0 else inverse_depth(torch.from_numpy(prob["out_rendered_depth"][it - 1]).double())[None]
+    else:
+        invd_i = inverse_depth(to_grid(depths[-1], 4))[None]
+    tgt = torch.from_numpy(prob["out_target"][it]).double()[None]
+    w = torch.from_numpy(prob["out_weight"][it]).double()[None]
+    kw = dict(lm=1e-5, ep=1e4, iters=meta["solver_steps"])
+    if rgb:
+        w = w * torch.tensor([1.0, 1.0, 0.0], dtype=w.dtype)
+        eta = torch.from_numpy(prob["out_eta"][it]).double().reshape(1, *invd_i.shape[-2:])
+        kw = dict(lm=1e-4, ep=100.0, depth_ep=1e-4, iters=conv.rgb_solver_steps, depth_as_variable=True,
+                  depth_damping=DEPTH_DAMPING_SCALE * eta, damp_before_schur=damp_before_schur)
+    G = bdpnp(poses[-1][None], poses[:N][None], K4, invd_r, tgt[:, :N], w[:, :N], invd_i, tgt[:, N:], w[:, N:],
+              min_depth=conv.min_depth, backend=backend, **kw)
+    return G[0].numpy()
+
+
+@pytest.mark.parametrize("name", PROBLEMS)
+def test_solver_reproduces_the_authors_step_on_their_own_revisions(name):
+    # Without the network in the way the solver can be held much tighter. The RGB damping order
+    # moves the pose by only ~1e-3 deg per step here, below the loop tolerance: this catches it.
+    prob = load_problem(name)
+    tol_deg, tol_mm = 2e-4, 2e-4
+    for it in range(prob["meta"]["inner"]):
+        d, m = pose_gap(solve_like_authors(prob, it), prob["out_poses"][it + 1, -1])
+        assert d < tol_deg and m < tol_mm, f"iteration {it}: {d:.3g} deg {m:.3g} mm"
+    if prob["meta"]["rgb"]:
+        d, m = pose_gap(solve_like_authors(prob, 0, damp_before_schur=False), prob["out_poses"][1, -1])
+        assert d > 3 * tol_deg or m > 3 * tol_mm, f"cir's damping order is as close: {d:.3g} deg {m:.3g} mm"

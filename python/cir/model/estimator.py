@@ -274,7 +274,8 @@ class NetworkEstimator:
         H, W = state.tgt_mask.shape[-2:]
         Hc, Wc = state.tgt_mask_full.shape[-2:]
         P = B * 2 * N
-        zmax = 1.0 / self.conventions.min_depth  # Z > min_depth <=> inverse depth < 1 / min_depth
+        md = self.conventions.min_depth
+        zmax = 1.0 / md if md > 0 else float("inf")  # Z > min_depth <=> inverse depth < 1 / min_depth
         induced_d = torch.cat([induced_r2i[..., 2], induced_i2r[..., 2]], dim=1).to(target.device)
         src_ok = state.src_mask & (state.invd_src > 0) & (state.invd_src < zmax) & (induced_d < zmax)
         xy = target[..., :2] * float(Wc // W)  # the grid's stride
