@@ -20,6 +20,7 @@ import torch
 from cir.model import checkpoint
 from cir.model.config import NetworkConfig
 from cir.model.network import CIRNetwork
+from conftest import requires_native
 
 DATA = os.path.join(os.path.dirname(__file__), "data", "authors")
 PROBLEMS = ("rgbd_views3", "rgbd_views5", "rgb_views3")
@@ -125,11 +126,12 @@ def test_weights_load_strictly_and_reproduce(networks):
         assert torch.equal(sd[name], ref["module." + name])
 
 
+@pytest.mark.parametrize("backend", ["torch", pytest.param("native", marks=requires_native)])
 @pytest.mark.parametrize("name", PROBLEMS)
-def test_poses_follow_the_authors_iteration_by_iteration(networks, name):
+def test_poses_follow_the_authors_iteration_by_iteration(networks, name, backend):
     prob = load_problem(name)
     meta = prob["meta"]
-    ours = run_cir(networks[meta["rgb"]], prob)
+    ours = run_cir(networks[meta["rgb"]], prob, backend=backend)
     theirs = prob["out_poses"][1:, -1]  # image pose after each inner iteration
     assert len(ours) == len(theirs) == meta["inner"]
     gaps = [pose_gap(a, b) for a, b in zip(ours, theirs)]
