@@ -23,9 +23,11 @@ from cir.model.network import CIRNetwork
 from conftest import requires_native
 
 DATA = os.path.join(os.path.dirname(__file__), "data", "authors")
-PROBLEMS = ("rgbd_views3", "rgbd_views5", "rgb_views3")
+PROBLEMS = ("rgbd_views3", "rgbd_views5", "rgb_views3")  # float32, as the authors run
+PROBLEMS_F64 = ("rgbd_views3_f64", "rgb_views3_f64")  # both sides in float64, longer runs
 ROT_TOL_DEG = 1e-2
 TRANS_TOL_MM = 1e-2
+F64_TOL = 1e-9  # degrees and millimetres (measured: <= 1.5e-12)
 
 
 def authors_state_dict(rgb_only: bool) -> dict[str, torch.Tensor]:
@@ -54,6 +56,7 @@ def networks(tmp_path_factory):
         path = tmp_path_factory.mktemp("authors") / f"{'rgb' if rgb else 'rgbd'}.pth"
         torch.save(authors_state_dict(rgb), path)
         out[rgb] = checkpoint.load_network(path).eval()
+        assert out[rgb].config.conventions == "authors"
     return out
 
 
@@ -81,10 +84,11 @@ def run_cir(network: CIRNetwork, prob: dict, backend: str = "torch", revisions: 
     conv = conventions_of(network)
     meta = prob["meta"]
     rgb_only, N = meta["rgb"], meta["renders"]
-    images = torch.from_numpy(prob["images"][0]).float() / 255
+    images = torch.from_numpy(prob["images"][0]).to(network.dtype) / 255  # as the harness: in the run's dtype
     depths = torch.from_numpy(prob["depths"][0]).double()
     masks = torch.from_numpy(prob["masks"][0])
-    poses = torch.from_numpy(prob["poses"][0]).double()
+    # the poses as their forward holds them (quaternions of the stored float32 matrices)
+    poses = torch.from_numpy(prob["out_poses"][0]).double()
     K4 = grid_intrinsics(torch.from_numpy(prob["K"][0, -1]).double(), 4, offset=conv.grid_offset)[None]
     G, Gr = poses[-1][None], poses[:N][None]
     render_invd = inverse_depth(to_grid(depths[:N], 4))[None]
@@ -140,6 +144,21 @@ def test_poses_follow_the_authors_iteration_by_iteration(networks, name, backend
     assert min(m[0] for m in moved) > 100 * ROT_TOL_DEG
     for i, (deg, mm) in enumerate(gaps):
         assert deg < ROT_TOL_DEG and mm < TRANS_TOL_MM, f"{name} iteration {i}: {deg:.3g} deg, {mm:.3g} mm; all {gaps}"
+
+
+@pytest.mark.parametrize("name", PROBLEMS_F64)
+def test_poses_follow_the_authors_in_float64(networks, name):
+    prob = load_problem(name)
+    meta = prob["meta"]
+    assert meta["dtype"] == "float64"
+    net = CIRNetwork(networks[meta["rgb"]].config).double().eval()
+    net.load_state_dict(networks[meta["rgb"]].state_dict())
+    ours = run_cir(net, prob)
+    theirs = prob["out_poses"][1:, -1]
+    assert len(ours) == len(theirs) == meta["inner"]
+    for i, (a, b) in enumerate(zip(ours, theirs)):
+        deg, mm = pose_gap(a, b)
+        assert deg < F64_TOL and mm < F64_TOL, f"{name} iteration {i}: {deg:.3g} deg, {mm:.3g} mm"
 
 
 @pytest.mark.parametrize("name", PROBLEMS)
