@@ -69,21 +69,38 @@ def pose_gap(A: np.ndarray, B: np.ndarray) -> tuple[float, float]:
     return float(np.degrees(np.arctan2(s, c))), float(np.linalg.norm(A[:3, 3] - B[:3, 3]) * 1e3)
 
 
+class _ReplayRenderer:
+    """Stands in for the renderer of the RGB image depth: replays the depths the authors' run rendered."""
+
+    def __init__(self, depths: np.ndarray):
+        self.depths, self.calls = depths, 0
+
+    def render(self, obj_id, poses, K, rgb=False, width=None, height=None):
+        from types import SimpleNamespace
+
+        d = self.depths[self.calls]
+        assert d.shape == (height, width)
+        self.calls += 1
+        return SimpleNamespace(depth=d[None], rgb=None)
+
+
 def run_cir(network: CIRNetwork, prob: dict, backend: str = "torch", revisions: list | None = None) -> list[np.ndarray]:
-    """Drive cir's inner loop on a stored problem; the image pose after each inner iteration.
+    """Drive cir's shared inner step (cir.refine.step) on a stored problem; the image pose after each iteration.
 
-    ``revisions``, when given, collects each iteration's (targets, weights), (2N, H4, W4, 3) each,
-    in the authors' pair order (render->image, then image->render)."""
-    from cir.model.conventions import conventions_of
+    The crops and renders are the stored ones, so the pairs are built here as ``make_pairs``
+    builds them from a crop. ``revisions``, when given, collects each iteration's (targets,
+    weights), (2N, H4, W4, 3) each, in the authors' pair order (render->image, then image->render).
+    """
+    from cir.correspondence import PairBatch
     from cir.model.estimator import NetworkEstimator
-    from cir.refine.estimator import PairBatch
-    from cir.refine.induced import induced
-    from cir.refine.loop import solve_pose
-    from cir.refine.views import grid_intrinsics, inverse_depth, to_grid
+    from cir.refine.step import RENDER_MASK_DEPTH, begin, conventions_for, inner_step, solver_settings
+    from cir.geometry import inverse_depth
+    from cir.refine.views import grid_intrinsics, to_grid
 
-    conv = conventions_of(network)
     meta = prob["meta"]
     rgb_only, N = meta["rgb"], meta["renders"]
+    est = NetworkEstimator(network, backend=backend)
+    conv = conventions_for(est)
     images = torch.from_numpy(prob["images"][0]).to(network.dtype) / 255  # as the harness: in the run's dtype
     depths = torch.from_numpy(prob["depths"][0]).double()
     masks = torch.from_numpy(prob["masks"][0])
@@ -93,31 +110,29 @@ def run_cir(network: CIRNetwork, prob: dict, backend: str = "torch", revisions: 
     G, Gr = poses[-1][None], poses[:N][None]
     render_invd = inverse_depth(to_grid(depths[:N], 4))[None]
     render_mask = render_invd > 0
-    crop_mask = to_grid(masks[-1], 4)[None]
-    crop_invd = render_invd[:, 0].clone() if rgb_only else inverse_depth(to_grid(depths[-1], 4))[None]
-    est = NetworkEstimator(network, backend=backend)
+    object_mask = to_grid(masks[-1], 4)[None]
+    if rgb_only:
+        crop_invd = render_invd[:, 0].clone()
+        crop_mask = object_mask if conv.fullres_masks else render_mask[:, 0].clone()
+    else:
+        crop_invd, crop_mask = inverse_depth(to_grid(depths[-1], 4))[None], object_mask
+    full = dict(crop_mask_full=masks[-1][None], render_mask_full=(depths[:N] > RENDER_MASK_DEPTH)[None])
     pairs = PairBatch(crop_rgb=images[-1][None], crop_invd=crop_invd, crop_mask=crop_mask,
                       render_rgb=images[:N][None], render_invd=render_invd, render_mask=render_mask,
-                      K=K4, Gr=Gr, rgb_only=rgb_only, crop_mask_full=masks[-1][None],
-                      render_mask_full=(depths[:N] > 1e-3)[None])
-    solver = est.solver_settings(rgb_only)
-    steps = conv.rgb_solver_steps if rgb_only and conv.rgb_solver_steps else meta["solver_steps"]
+                      K=K4, Gr=Gr, rgb_only=rgb_only, **(full if conv.fullres_masks else {}))
+    renderer = _ReplayRenderer(prob["out_rendered_depth"].astype(np.float64)) if rgb_only else None
+    solver = {**solver_settings(est, rgb_only), "backend": backend}
     out = []
     with torch.no_grad():
-        state = est.begin(pairs)
+        state = begin(est, pairs)
         for it in range(meta["inner"]):
-            ind_r2i, ind_i2r = induced(G, Gr, K4, render_invd, crop_invd, clamp_depth=conv.clamp_missing_depth,
-                                       min_z=conv.project_min_z)
-            rev = est.revise(state, G, ind_r2i, ind_i2r)
+            step = inner_step(est, state, G, solver_steps=meta["solver_steps"], solver=solver, renderer=renderer,
+                              obj_ids=[0], refresh_depth=it + 1 < meta["inner"])
+            G, rev = step.G, step.revision
             if revisions is not None:
                 revisions.append((torch.cat([rev.tgt_r2i, rev.tgt_i2r], 1)[0].numpy(),
                                   torch.cat([rev.w_r2i, rev.w_i2r], 1)[0].numpy()))
-            G, _ = solve_pose(G, Gr, K4, render_invd, render_mask, crop_invd, crop_mask, rev,
-                              iters=steps, rgb_only=rgb_only, backend=backend, **solver)
             out.append(G[0].numpy().copy())
-            if rgb_only:
-                crop_invd = inverse_depth(torch.from_numpy(prob["out_rendered_depth"][it]).double())[None]
-                est.set_crop_depth(state, crop_invd)
     return out
 
 
@@ -183,7 +198,8 @@ def solve_like_authors(prob: dict, it: int, damp_before_schur: bool = True, back
     from cir.model.conventions import PROFILES
     from cir.model.estimator import DEPTH_DAMPING_SCALE
     from cir.ops import bdpnp
-    from cir.refine.views import grid_intrinsics, inverse_depth, to_grid
+    from cir.geometry import inverse_depth
+    from cir.refine.views import grid_intrinsics, to_grid
 
     meta = prob["meta"]
     rgb, N = meta["rgb"], meta["renders"]

@@ -58,7 +58,7 @@ def test_clamped_induced_projects_pixels_without_depth():
 
 
 def _pairs(rgb_only=False, near=False):
-    from cir.refine.estimator import PairBatch
+    from cir.correspondence import PairBatch
 
     g = torch.Generator().manual_seed(0)
     B, N, H, W = 1, 2, 8, 8

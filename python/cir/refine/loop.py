@@ -22,7 +22,7 @@ import torch
 
 from ..correspondence import CorrespondenceEstimator, Revision
 from .presets import RefineConfig
-from .step import begin, inner_step, make_pairs, solver_settings
+from .step import begin, conventions_for, inner_step, make_pairs, solver_settings
 
 STAGES = ("crop", "render", "flow", "solve")
 
@@ -72,6 +72,7 @@ def refine_objects(
     renderer: Any,
     estimator: CorrespondenceEstimator,
     config: RefineConfig,
+    masks: torch.Tensor | None = None,
 ) -> LoopResult:
     """Refine the poses of the B objects of one image together.
 
@@ -86,6 +87,9 @@ def refine_objects(
         estimator: proposes correspondence revisions (DIS, oracle, network).
         config: loop sizes, with the crop size decided (``config.crop_size_for(estimator)``;
             the Refiner does it in :func:`cir.refine.estimators.resolve_model`).
+        masks: optional (B, H, W) bool masks of the objects in the image (detections or the
+            user's); the crops' object masks (RGB-D; RGB too with the authors' conventions).
+            None: all ones, as before.
     """
     if config.crop_size is None:
         raise ValueError("refine_objects: config.crop_size is None; pass replace(config, "
@@ -93,6 +97,7 @@ def refine_objects(
     config = config.validate()
     rgb_only = depth is None
     solver = solver_settings(estimator, rgb_only)
+    conventions = conventions_for(estimator)
     N = config.views_for(rgb_only)
     clock = _Clock()
     start = time.perf_counter()
@@ -104,7 +109,7 @@ def refine_objects(
     boxes = None
     for _ in range(config.outer_loops):
         made = make_pairs(rgb, depth, K, G, points, obj_ids, renderer, crop_size=config.crop_size, num_views=N,
-                          stride=config.stride, clock=clock)
+                          stride=config.stride, clock=clock, masks=masks, conventions=conventions)
         boxes, render_mask = made.boxes, made.pairs.render_mask
         state = begin(estimator, made.pairs, clock=clock)
         for it in range(config.inner_loops):

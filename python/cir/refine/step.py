@@ -11,6 +11,11 @@ per-outer state). Each inner iteration is one :func:`inner_step`::
 
 Training differs only in keeping the graph (the network in training mode, the
 pose optionally detached between steps) and in collecting every step's output.
+
+The estimator's conventions (:mod:`cir.model.conventions`, a field of a network's
+config: ``"cir"`` or the authors' ``"authors"``) switch the details below in this
+one place: the grid intrinsics, the induced correspondences of pixels without
+depth, the full-resolution masks, RGB's solver steps and its image depth.
 """
 from __future__ import annotations
 
@@ -23,6 +28,7 @@ import torch
 from ..data.crops import crop_inputs
 from ..correspondence import CorrespondenceEstimator, PairBatch, Revision
 from ..geometry import inverse_depth
+from ..model.conventions import Conventions, conventions_of
 from ..ops import bdpnp
 from .induced import induced
 from .views import grid_intrinsics, render_depth_on_grid, render_poses, render_views, to_grid
@@ -44,32 +50,54 @@ class Pairs:
     stride: int
 
 
+RENDER_MASK_DEPTH = 1e-3  # metres: a render pixel is on the object where its depth exceeds this (the authors')
+
+
 def make_pairs(rgb: torch.Tensor, depth: torch.Tensor | None, K: torch.Tensor, G: torch.Tensor,
                points: torch.Tensor, obj_ids: Sequence[Hashable], renderer: Any, *, crop_size: tuple[int, int],
-               num_views: int, stride: int = 4, clock: Clock = _no_clock) -> Pairs:
+               num_views: int, stride: int = 4, clock: Clock = _no_clock, masks: torch.Tensor | None = None,
+               conventions: Conventions | str = "cir") -> Pairs:
     """Crop around each pose G (B, 4, 4), render ``num_views`` views about it, subsample onto the grid.
 
     ``rgb`` (3, H, W) or (B, 3, H, W) and ``depth`` (H, W) / (B, H, W) metres, or None for RGB
-    mode, where the crop's depth is the render at G itself (view 0).
+    mode, where the crop's depth is the render at G itself (view 0). ``masks`` (B, H, W): each
+    object's mask in the image (a detection's, or the user's), cropped with it; in RGB-D it is
+    the crop's object mask (else all ones). ``conventions``: the estimator's (see
+    :func:`conventions_for`); with the authors' the grid intrinsics are K / stride, the
+    full-resolution masks travel with the pairs, and the RGB crop mask is the object mask too.
     """
+    conv = conventions if isinstance(conventions, Conventions) else conventions_of(conventions)
     rgb_only = depth is None
     with clock("crop"):
-        crops = crop_inputs(rgb, K, G, points, depth=depth, size=crop_size)
-        K4 = grid_intrinsics(crops.K, stride)
+        crops = crop_inputs(rgb, K, G, points, depth=depth, mask=masks, size=crop_size)
+        K4 = grid_intrinsics(crops.K, stride, offset=conv.grid_offset)
+        object_mask = crops.mask if masks is not None else None  # (B, Hc, Wc) bool
     with clock("render"):
         Gr = render_poses(G, num_views)
         renders = render_views(renderer, obj_ids, Gr, crops.K, crop_size)
         render_invd = inverse_depth(to_grid(renders.depth, stride))
         render_mask = render_invd > 0
+        grid_object = None if object_mask is None else to_grid(object_mask, stride)
         if rgb_only:
             crop_invd = render_invd[:, 0].clone()  # view 0 is the current pose itself
-            crop_mask = render_mask[:, 0].clone()
+            if conv.fullres_masks:  # the authors': the object mask (all ones without one)
+                crop_mask = torch.ones_like(render_mask[:, 0]) if grid_object is None else grid_object.clone()
+            else:
+                crop_mask = render_mask[:, 0].clone()
         else:
             crop_invd = inverse_depth(to_grid(crops.depth.to(torch.float64), stride))
-            crop_mask = torch.ones_like(crop_invd, dtype=torch.bool)
+            crop_mask = torch.ones_like(crop_invd, dtype=torch.bool) if grid_object is None else grid_object.clone()
+    full = {}
+    if conv.fullres_masks:
+        full = dict(crop_mask_full=object_mask, render_mask_full=renders.depth > RENDER_MASK_DEPTH)
     pairs = PairBatch(crop_rgb=crops.rgb, crop_invd=crop_invd, crop_mask=crop_mask, render_rgb=renders.rgb,
-                      render_invd=render_invd, render_mask=render_mask, K=K4, Gr=Gr, rgb_only=rgb_only)
+                      render_invd=render_invd, render_mask=render_mask, K=K4, Gr=Gr, rgb_only=rgb_only, **full)
     return Pairs(pairs=pairs, boxes=crops.boxes, crop_K=crops.K, stride=stride)
+
+
+def conventions_for(estimator: Any) -> Conventions:
+    """The inner-loop conventions of an estimator: its network's, else cir's (DIS, oracle)."""
+    return conventions_of(estimator)
 
 
 @dataclass
@@ -129,8 +157,13 @@ def inner_step(estimator: CorrespondenceEstimator, state: InnerState, G: torch.T
     ``refresh_depth=False`` skips the RGB re-render (the last step of an outer loop needs none).
     """
     pairs = state.pairs
+    conv = conventions_for(estimator)
+    if pairs.rgb_only and conv.rgb_solver_steps:
+        solver_steps = conv.rgb_solver_steps  # the authors' RGB solver takes one step per inner iteration
     with clock("solve"):
-        ind_r2i, ind_i2r = induced(G, pairs.Gr, pairs.K, pairs.render_invd, state.crop_invd)
+        # cir: pixels without depth keep their own position; the authors': clamped depth, projected
+        ind_r2i, ind_i2r = induced(G, pairs.Gr, pairs.K, pairs.render_invd, state.crop_invd,
+                                   clamp_depth=conv.clamp_missing_depth, min_z=conv.project_min_z)
     with clock("flow"):
         rev = estimator.revise(state.estimator_state, G, ind_r2i, ind_i2r)
     with clock("solve"):
@@ -141,7 +174,12 @@ def inner_step(estimator: CorrespondenceEstimator, state: InnerState, G: torch.T
         with clock("render"):
             grid = (pairs.crop_invd.shape[-1], pairs.crop_invd.shape[-2])
             state.crop_invd = inverse_depth(render_depth_on_grid(renderer, obj_ids, G_new.detach(), pairs.K, grid))
-            state.crop_mask = state.crop_invd > 0
+            if conv.image_depth_state:
+                # the authors': the new depth is the image's state (depth planes, target depth, validity);
+                # the crop mask stays the object mask
+                estimator.set_crop_depth(state.estimator_state, state.crop_invd)
+            else:
+                state.crop_mask = state.crop_invd > 0
     return StepOutput(G=G_new, revision=rev, w_r2i=w_r2i, stalled=stalled)
 
 

@@ -14,7 +14,7 @@ import torch
 
 from ..correspondence import PairBatch
 from ..geometry import inverse_depth
-from ..refine.step import begin, inner_step, make_pairs, solver_settings
+from ..refine.step import begin, conventions_for, inner_step, make_pairs, solver_settings
 from ..refine.views import render_depth_on_grid
 from .losses import ground_truth_flow, pose_metrics, sequence_loss, stack_symmetries
 
@@ -77,10 +77,11 @@ class Batch:
                    gt=t([s.gt for s in samples]), init=t([s.init for s in samples]))
 
 
-def prepare_pairs(batch: Batch, renderer: Any, points: torch.Tensor, crop_size: tuple[int, int], num_views: int):
+def prepare_pairs(batch: Batch, renderer: Any, points: torch.Tensor, crop_size: tuple[int, int], num_views: int,
+                  conventions: Any = "cir"):
     """The loop's pairs at the initial pose, and the ground truth's object depth on the grid."""
     pairs = make_pairs(batch.rgb, batch.depth, batch.K, batch.init, points, batch.obj_ids, renderer,
-                       crop_size=crop_size, num_views=num_views, stride=STRIDE).pairs
+                       crop_size=crop_size, num_views=num_views, stride=STRIDE, conventions=conventions).pairs
     grid = (crop_size[0] // STRIDE, crop_size[1] // STRIDE)
     gt_invd = inverse_depth(render_depth_on_grid(renderer, batch.obj_ids, batch.gt, pairs.K, grid))
     return pairs, gt_invd, _visible(pairs, gt_invd)
@@ -111,7 +112,8 @@ def train_step(estimator: Any, batch: Batch, renderer: Any, points: torch.Tensor
     """
     config = config.validate()
     size = (estimator.config.crop_width, estimator.config.crop_height)
-    pairs, gt_invd, visible = prepare_pairs(batch, renderer, points, size, config.num_views)
+    pairs, gt_invd, visible = prepare_pairs(batch, renderer, points, size, config.num_views,
+                                            conventions=conventions_for(estimator))
     rgb_only = pairs.rgb_only
     if rgb_only != estimator.config.rgb_only:
         raise ValueError(f"train_step: the batch is {'RGB' if rgb_only else 'RGB-D'} but the network config "
