@@ -117,3 +117,22 @@ def test_authors_rgb_depth_state_refreshes_planes_and_target_depth():
             assert torch.allclose(state.depth_planes.view(1, 2 * N, 2, 8, 8)[0, :N, 1], torch.tensor(0.25))
             assert torch.allclose(state.depth_planes.view(1, 2 * N, 2, 8, 8)[0, N:, 0], torch.tensor(0.25))
             assert torch.allclose(state.tgt_invd.view(1, 2 * N, 8, 8)[0, :N], torch.tensor(4.0))
+
+
+def test_authors_checkpoint_gets_the_authors_preset(tmp_path):
+    import cir
+    from cir.refine.presets import preset
+    import pytest
+
+    sd = {"module." + k: v for k, v in CIRNetwork(NetworkConfig.paper()).state_dict().items()}
+    path = tmp_path / "released.pth"
+    torch.save(sd, path)
+    ref = cir.Refiner.from_pretrained(path)
+    assert ref.estimator.config.conventions == "authors"
+    cfg = ref.config
+    assert (cfg.outer_loops, cfg.inner_loops, cfg.solver_steps, cfg.crop_size) == (4, 40, 10, (320, 240))
+    assert cfg.views_for(False) == 7 and cfg.views_for(True) == 13
+    assert cfg == preset("authors", learned=True)
+    assert cir.Refiner.from_pretrained(path, preset="fast").config.inner_loops == 10  # asked for: kept
+    with pytest.raises(ValueError, match="authors"):
+        preset("authors")  # DIS

@@ -118,3 +118,34 @@ def test_presets():
         preset("slow")
     with pytest.raises(ValueError, match="outer_loops"):
         RefineConfig(outer_loops=0).validate()
+
+
+def test_make_pairs_conventions_and_object_masks(scene):
+    from cir.refine.step import make_pairs
+
+    s = scene
+    masks = torch.zeros(2, H, W, dtype=torch.bool)
+    masks[:, 60:180, 80:240] = True
+    kw = dict(crop_size=(96, 64), num_views=2)
+    args = (s["rgb"], s["depth"], torch.from_numpy(K), s["init"], s["points"], s["ids"], s["renderer"])
+    plain = make_pairs(*args, **kw)
+    masked = make_pairs(*args, **kw, masks=masks)
+    authors = make_pairs(*args, **kw, masks=masks, conventions="authors")
+    # no mask: all ones, as before; a mask: the crop's object mask on the grid
+    assert plain.pairs.crop_mask.all() and plain.pairs.crop_mask_full is None
+    assert not masked.pairs.crop_mask.all() and masked.pairs.crop_mask.any()
+    assert torch.equal(masked.pairs.crop_mask, authors.pairs.crop_mask)
+    # grid intrinsics: (c - 1) / 4 for cir, c / 4 for the authors; the grid itself is [1::4, 1::4] either way
+    Kc = plain.crop_K
+    assert torch.allclose(plain.pairs.K[:, 0, 2], (Kc[:, 0, 2] - 1) / 4)
+    assert torch.allclose(authors.pairs.K[:, 0, 2], Kc[:, 0, 2] / 4)
+    assert torch.allclose(authors.pairs.K[:, 1, 1], Kc[:, 1, 1] / 4)
+    assert torch.equal(plain.pairs.render_invd, authors.pairs.render_invd)
+    # the authors' full-resolution masks: the crop's object mask and render depth > 1 mm
+    assert authors.pairs.crop_mask_full.shape == (2, 64, 96)
+    assert torch.equal(authors.pairs.render_mask_full[..., 1::4, 1::4], authors.pairs.render_mask)
+    # RGB: cir's crop mask is view 0's silhouette; the authors' is the object mask
+    rgb_cir = make_pairs(s["rgb"], None, *args[2:], **kw, masks=masks)
+    rgb_auth = make_pairs(s["rgb"], None, *args[2:], **kw, masks=masks, conventions="authors")
+    assert torch.equal(rgb_cir.pairs.crop_mask, rgb_cir.pairs.render_mask[:, 0])
+    assert torch.equal(rgb_auth.pairs.crop_mask, masked.pairs.crop_mask)

@@ -68,14 +68,15 @@ def resolve_model(model: str | os.PathLike | None = None, *, preset: str = "defa
 
     Args:
         model: None (the shipped default), ``"dis"``, a shipped model's name or a checkpoint path.
-        preset: ``fast`` / ``default`` / ``accurate``; a shipped model names its own loops for each.
+        preset: ``fast`` / ``default`` / ``accurate`` / ``authors``; a shipped model names its own loops for
+            each; ``default`` with a network of the authors' conventions (their checkpoints) is ``authors``.
         config: a full schedule, overriding the preset (not for a shipped model's DIS stand-in).
         estimator, rgb_estimator: custom estimators (override ``model``); RGB images go to
             ``rgb_estimator`` when given, else to ``estimator``.
     """
     if estimator is not None:
         learned = not isinstance(estimator, DisEstimator)
-        cfg = config or named_preset(preset, learned=learned)
+        cfg = config or named_preset(_preset_for(estimator, preset) if learned else preset, learned=learned)
         rgbd = ModeSetup("custom", estimator, _final(cfg, estimator))
         rgb_est = rgb_estimator if rgb_estimator is not None else estimator
         return {False: rgbd, True: ModeSetup("custom", rgb_est, _final(cfg, rgb_est))}
@@ -100,5 +101,12 @@ def resolve_model(model: str | os.PathLike | None = None, *, preset: str = "defa
             raise FileNotFoundError(f"{what} an existing checkpoint file")
         raise ValueError(f"{what} a checkpoint file")
     est = make_estimator("network", path=path)
-    setup = ModeSetup("checkpoint", est, _final(config or named_preset(preset, learned=True), est))
+    setup = ModeSetup("checkpoint", est, _final(config or named_preset(_preset_for(est, preset), learned=True), est))
     return {False: setup, True: setup}
+
+
+def _preset_for(estimator: Any, preset: str) -> str:
+    # a checkpoint with the authors' conventions (their released files) runs their test.py schedule
+    # unless another preset is asked for
+    conventions = getattr(getattr(estimator, "config", None), "conventions", None)
+    return "authors" if preset == "default" and conventions == "authors" else preset

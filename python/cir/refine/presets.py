@@ -81,18 +81,25 @@ _PRESETS = {
         "fast": RefineConfig(outer_loops=2, inner_loops=10),
         "default": RefineConfig(outer_loops=4, inner_loops=40),  # the paper's test setting
         "accurate": RefineConfig(outer_loops=6, inner_loops=40),  # more outer loops: the paper's speed/accuracy trade
+        # the authors' test.py for their released checkpoints: 4 outer x 40 inner, 10 solver steps
+        # (their RGB solver takes one per inner iteration: the network's conventions say so), 320 x 240
+        # crops, 7 views (RGB-D) or 13 (RGB) at +-22.5 and +-45 deg. Picked for checkpoints with the
+        # authors' conventions (cir.refine.estimators.resolve_model).
+        "authors": RefineConfig(outer_loops=4, inner_loops=40, solver_steps=10, num_views=None, crop_size=(320, 240)),
     },
 }
 
-PRESET_NAMES = ("fast", "default", "accurate")
+PRESET_NAMES = ("fast", "default", "accurate", "authors")
 
 # DisEstimator keyword arguments per preset (``Refiner(model="dis", preset=...)``)
 DIS_OPTIONS: dict[str, dict] = {"fast": {}, "default": {}, "accurate": {"finest_scale": 0}}
 
 
 def preset(name: str = "default", *, learned: bool = False, **overrides) -> RefineConfig:
-    """The named preset (``fast``, ``default``, ``accurate``), with keyword overrides."""
+    """The named preset (``fast``, ``default``, ``accurate``; learned also ``authors``), with keyword overrides."""
     table = _PRESETS["learned" if learned else "dis"]
+    if name == "authors" and not learned:
+        raise ValueError("preset 'authors' is the authors' schedule for learned models (their checkpoints), not DIS")
     if name not in table:
         raise ValueError(f"unknown preset {name!r}; choose from {', '.join(PRESET_NAMES)}")
     return replace(table[name], **overrides).validate()

@@ -135,7 +135,7 @@ class Refiner:
         return self._renderers[key][1]
 
     def refine(self, rgb: Any, depth: Any, K: Any, obj_ids: Sequence[int], init_poses: Any, *,
-               objects: Any = None) -> RefineOutput:
+               objects: Any = None, masks: Any = None) -> RefineOutput:
         """Refine the poses of M objects seen in one image.
 
         Args:
@@ -145,6 +145,10 @@ class Refiner:
             obj_ids: M object ids, keys of ``objects``.
             init_poses: (M, 4, 4) initial object-to-camera poses, metres.
             objects: the models (default: the refiner's ``objects``).
+            masks: optional (M, H, W) masks of the objects in the image (bool or 0/1), from a
+                detector or the user. With depth they are the crops' object masks (as the
+                authors' test.py uses its detector's); without depth too for a network of the
+                authors' conventions. None (default): no mask, the behaviour without one.
 
         Raises ``ValueError`` naming the first bad input (and the object index for poses).
         """
@@ -169,6 +173,15 @@ class Refiner:
             problem = pose_problem(poses[i], Kn, size, np.asarray(objects[o].points, np.float64))
             if problem:
                 raise ValueError(f"init_poses[{i}] (obj_id {o}): {problem}")
+        mask_t = None
+        if masks is not None:
+            m = np.asarray(masks.detach().cpu().numpy() if hasattr(masks, "detach") else masks)
+            if m.shape == size and len(obj_ids) == 1:
+                m = m[None]
+            if m.shape != (len(obj_ids), *size):
+                raise ValueError(f"masks: expected ({len(obj_ids)}, {size[0]}, {size[1]}) for {len(obj_ids)} obj_ids "
+                                 f"on a {size[0]}x{size[1]} image, got {m.shape}")
+            mask_t = torch.from_numpy(m.astype(bool))
         setup = self.setup(d is None)
         if setup.fallback and not self._warned_rgb:
             warnings.warn(f"Refiner: {self.name} has no RGB network; refining images without depth with DIS flow",
@@ -182,6 +195,7 @@ class Refiner:
                 torch.from_numpy(img).permute(2, 0, 1).contiguous(),
                 None if d is None else torch.from_numpy(d),
                 torch.from_numpy(Kn), obj_ids, points, torch.from_numpy(poses), renderer, setup.estimator, setup.config,
+                masks=mask_t,
             )
         confidence = None
         if res.confidence is not None:
