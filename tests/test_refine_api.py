@@ -125,3 +125,26 @@ def test_from_pretrained_errors(tmp_path):
         cir.Refiner.from_pretrained(tmp_path / "missing.pth")
     with pytest.raises(ValueError, match="small-synth"):
         cir.Refiner.from_pretrained("small-synthh")
+
+
+def test_refine_with_object_masks(objects):
+    from cir.render import Renderer
+
+    r = Renderer(dict(objects), 640, 480)
+    gt = _pose((0.02, -0.01, 0.5))
+    gt[:3, :3] = trimesh.transformations.rotation_matrix(0.6, [1, 1, 0])[:3, :3]
+    view = r.render(3, gt, K)
+    init = gt.copy()
+    init[:3, 3] += [0.004, -0.003, 0.006]
+    ref = cir.Refiner(model="dis", preset="fast")
+    args = (view.rgb[0], view.depth[0], K, [3], init[None])
+    none = ref.refine(*args, objects=objects)
+    again = ref.refine(*args, objects=objects, masks=None)
+    assert np.array_equal(none.poses, again.poses)  # no mask: as before
+    full = np.ones((1, 480, 640), bool)
+    assert np.array_equal(ref.refine(*args, objects=objects, masks=full).poses, none.poses)  # all ones == none
+    half = np.zeros((480, 640), bool)  # one object: (H, W) is accepted
+    half[:, :330] = True  # cuts the object: its right part may not constrain the pose
+    assert not np.allclose(ref.refine(*args, objects=objects, masks=half).poses, none.poses)
+    with pytest.raises(ValueError, match=r"masks: expected \(1, 480, 640\)"):
+        ref.refine(*args, objects=objects, masks=np.ones((2, 480, 640), bool))
