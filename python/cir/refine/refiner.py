@@ -135,7 +135,7 @@ class Refiner:
         return self._renderers[key][1]
 
     def refine(self, rgb: Any, depth: Any, K: Any, obj_ids: Sequence[int], init_poses: Any, *,
-               objects: Any = None, check_depth: bool = True) -> RefineOutput:
+               objects: Any = None, check_depth: bool = True, masks: Any = None) -> RefineOutput:
         """Refine the poses of M objects seen in one image.
 
         Args:
@@ -147,6 +147,10 @@ class Refiner:
             objects: the models (default: the refiner's ``objects``).
             check_depth: refuse depth that disagrees with the initial poses by more than a factor
                 ~3 on most of an object's pixels (depth in the wrong units); False skips the check.
+            masks: optional (M, H, W) masks of the objects in the image (bool or 0/1), from a
+                detector or the user. With depth they are the crops' object masks (as the
+                authors' test.py uses its detector's); without depth too for a network of the
+                authors' conventions. None (default): no mask, the behaviour without one.
 
         Raises ``ValueError`` naming the first bad input (and the object index for poses). Warns
         about objects more than ~100 diameters from the camera.
@@ -179,6 +183,15 @@ class Refiner:
             far = _validate.far_object_warning(poses[i], float(getattr(objects[o], "diameter", 0.0)))
             if far:
                 warnings.warn(f"init_poses[{i}] (obj_id {o}): {far}", stacklevel=2)
+        mask_t = None
+        if masks is not None:
+            m = np.asarray(masks.detach().cpu().numpy() if hasattr(masks, "detach") else masks)
+            if m.shape == size and len(obj_ids) == 1:
+                m = m[None]
+            if m.shape != (len(obj_ids), *size):
+                raise ValueError(f"masks: expected ({len(obj_ids)}, {size[0]}, {size[1]}) for {len(obj_ids)} obj_ids "
+                                 f"on a {size[0]}x{size[1]} image, got {m.shape}")
+            mask_t = torch.from_numpy(m.astype(bool))
         setup = self.setup(d is None)
         if setup.fallback and not self._warned_rgb:
             warnings.warn(f"Refiner: {self.name} has no RGB network; refining images without depth with DIS flow",
@@ -192,6 +205,7 @@ class Refiner:
                 torch.from_numpy(img).permute(2, 0, 1).contiguous(),
                 None if d is None else torch.from_numpy(d),
                 torch.from_numpy(Kn), obj_ids, points, torch.from_numpy(poses), renderer, setup.estimator, setup.config,
+                masks=mask_t,
             )
         confidence = None
         if res.confidence is not None:
