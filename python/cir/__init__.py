@@ -14,6 +14,8 @@ from . import geometry, ops  # noqa: F401  (light imports; rendering and data lo
 _LAZY = {
     "Refiner": ("cir.refine.refiner", "Refiner"),
     "Objects": ("cir.data.objects", "Objects"),
+    "Detection": ("cir.estimate.detections", "Detection"),
+    "Estimator": ("cir.estimate.estimator", "Estimator"),
 }
 
 
@@ -26,4 +28,4 @@ def __getattr__(name: str):
     raise AttributeError(f"module 'cir' has no attribute {name!r}")
 
 
-__all__ = ["geometry", "ops", "Refiner", "Objects", "__version__"]
+__all__ = ["geometry", "ops", "Refiner", "Objects", "Detection", "Estimator", "__version__"]

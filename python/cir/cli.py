@@ -15,6 +15,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("cir.eval.cli", "BOP19 scores (VSD, MSSD, MSPD recall and their average) of a results CSV"),
     "synth": ("cir.data.synth", "write a synthetic BOP-format dataset (procedural or given objects)"),
     "refine": ("cir.refine.cli_refine", "refine the poses of a BOP results CSV (DIS flow or a learned model)"),
+    "estimate": ("cir.estimate.cli_estimate", "6D poses from detections (BOP default-detections JSON), no initial pose"),
     "viz": ("cir.refine.viz", "overlay PNGs: model contours at the initial and refined poses"),
     "train": ("cir.train.cli", "train the CIR network on a BOP-format dataset (checkpoints, --resume, CSV log)"),
     "plot-train": ("cir.train.plot", "PNG of a training run's loss, pose errors and validation AR"),

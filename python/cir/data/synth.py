@@ -297,6 +297,17 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--min-per-image", type=int, default=3)
     parser.add_argument("--max-per-image", type=int, default=8)
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    det = parser.add_argument_group("detections", "a detector stand-in: noisy detections from the ground truth "
+                                                  "(see cir.estimate.noisy_detections)")
+    det.add_argument("--detections", metavar="JSON", default=None,
+                     help="also write a BOP default-detections JSON here (jittered boxes, eroded/dilated masks, "
+                          "misses, false positives)")
+    det.add_argument("--det-seed", type=int, default=0, help="seed of the detection noise (default 0)")
+    det.add_argument("--det-miss", type=float, default=0.05, help="probability an instance is missed (default 0.05)")
+    det.add_argument("--det-false-positives", type=float, default=0.3,
+                     help="mean false detections per image (default 0.3)")
+    det.add_argument("--det-rle", choices=("compressed", "uncompressed"), default="compressed",
+                     help="COCO RLE form of the masks (default compressed)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -311,4 +322,15 @@ def run(args: argparse.Namespace) -> int:
         return 1
     print(f"wrote {summary.images} images ({summary.instances} object instances) in {summary.scenes} scene(s) "
           f"to {summary.root} in {summary.seconds:.1f} s")
+    if getattr(args, "detections", None):
+        from ..estimate.noisy_detections import write_noisy_detections
+
+        try:
+            n = write_noisy_detections(args.out, args.detections, split=args.split, seed=args.det_seed,
+                                       miss=args.det_miss, false_positives=args.det_false_positives,
+                                       compressed=args.det_rle == "compressed")
+        except (ValueError, KeyError, OSError) as err:
+            print(f"cir synth: error writing detections: {err}")
+            return 1
+        print(f"wrote {n} noisy detections to {args.detections}")
     return 0

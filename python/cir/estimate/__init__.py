@@ -1,0 +1,14 @@
+"""cir.estimate: from detections to 6D poses, with no initial pose.
+
+The paper's first two stages in front of the refiner:
+
+* :mod:`cir.estimate.detections` -- ``Detection``, ``read_detections`` (the BOP
+  default-detections JSON, both COCO RLE forms), ``filter_detections`` (targets, min score).
+* :mod:`cir.estimate.hypotheses` -- ``rotation_grid`` (a near-uniform SO(3) grid with a stated
+  spacing), ``reduce_by_symmetry``, ``initial_translation``.
+* :mod:`cir.estimate.scoring` -- ``HypothesisScorer``: every hypothesis of a detection scored at
+  once by low-resolution render-and-compare (mask and depth agreement).
+* :mod:`cir.estimate.estimator` -- ``Estimator``: hypotheses -> scoring -> refine the best k ->
+  final pick.
+* :mod:`cir.estimate.cli_estimate` -- ``cir estimate``.
+"""

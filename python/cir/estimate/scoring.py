@@ -1,0 +1,216 @@
+"""Cheap, batched render-and-compare of many pose hypotheses against one detection.
+
+Every hypothesis is "rendered" at once by splatting the model's surface points into a small
+square crop around the detection (``resolution`` cells a side, 64 by default) with a z-buffer
+(``torch.scatter_reduce`` ``amin``), holes closed by one 3x3 dilation and erosion. No OpenGL, no
+per-pose draw call: hundreds of hypotheses cost a few tens of milliseconds on one thread, far
+less than one refinement (see benchmarks/bench_estimate.py for the measured figures).
+
+Before scoring, each rotation gets its own translation (:meth:`HypothesisScorer.adjust`): with
+depth, its depth is the observed median depth in the mask plus that rotation's own offset from
+the visible surface to the centre; without, the depth at which its projected box has the
+detection box's size; then it is shifted so that its projected box is centred on the detection's.
+
+Score (in [0, 1], higher is better), per hypothesis, on the crop's cells:
+
+* mask agreement: IoU of the rendered and the detected mask; with depth, rendered cells where
+  the sensor sees something clearly in front (an occluder) are not counted against it;
+* depth agreement (RGB-D only): over the detected mask's cells with valid depth, the mean of
+  ``max(0, 1 - |d_obs - d_render| / tau)`` (0 where the render has no surface), tau = 5 % of
+  the diameter plus 5 mm;
+* score = IoU (RGB) or (IoU + depth agreement) / 2 (RGB-D).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+
+@dataclass
+class Observation:
+    """A detection resampled onto its scoring crop."""
+
+    K: np.ndarray  # (3, 3) crop intrinsics (pixel centres at integers)
+    mask: torch.Tensor  # (S, S) bool detected mask (the box when the detection has none)
+    depth: torch.Tensor | None  # (S, S) float observed depth, 0 = none; None in RGB mode
+    box: np.ndarray  # (4,) detection box x1, y1, x2, y2 (pixel edges, image)
+    depth_median: float | None  # median valid depth in the mask, metres
+
+
+class HypothesisScorer:
+    """Scores (R, t) hypotheses of one object against one detection (see the module docstring).
+
+    Args:
+        objects: ``{obj_id: ObjectModel}`` (e.g. :class:`cir.Objects`).
+        resolution: side of the square scoring crop in cells.
+        n_points: surface points splatted per hypothesis (sampled once per object).
+        margin: crop side = margin x the box's larger side.
+    """
+
+    def __init__(self, objects: Any, resolution: int = 64, n_points: int = 4000, margin: float = 1.4):
+        if not (isinstance(resolution, int) and 8 <= resolution <= 512):
+            raise ValueError(f"resolution must be an int in 8..512, got {resolution!r}")
+        if not (isinstance(n_points, int) and n_points >= 100):
+            raise ValueError(f"n_points must be an int >= 100, got {n_points!r}")
+        self.objects = objects
+        self.resolution = resolution
+        self.n_points = n_points
+        self.margin = float(margin)
+        self._points: dict[int, torch.Tensor] = {}
+
+    def points(self, obj_id: int) -> torch.Tensor:
+        """(P, 3) float32 surface points of the object, relative to its box centre."""
+        if obj_id not in self._points:
+            import trimesh
+
+            from .hypotheses import model_centre
+
+            obj = self.objects[obj_id]
+            pts, _ = trimesh.sample.sample_surface(obj.mesh, self.n_points, seed=0)
+            self._points[obj_id] = torch.from_numpy((np.asarray(pts) - model_centre(obj)).astype(np.float32))
+        return self._points[obj_id]
+
+    # -- the observation --------------------------------------------------------
+    def observe(self, box_xyxy: Any, K: Any, mask: np.ndarray | None, depth: np.ndarray | None) -> Observation:
+        """Resample a detection (box, optional mask) and the depth image onto the scoring crop."""
+        S = self.resolution
+        box = np.asarray(box_xyxy, np.float64).reshape(4)
+        K = np.asarray(K, np.float64)
+        side = self.margin * max(box[2] - box[0], box[3] - box[1])
+        x0 = 0.5 * (box[0] + box[2]) - 0.5 * side
+        y0 = 0.5 * (box[1] + box[3]) - 0.5 * side
+        s = S / side
+        Kc = np.array([[K[0, 0] * s, K[0, 1] * s, (K[0, 2] - x0) * s - 0.5],
+                       [0.0, K[1, 1] * s, (K[1, 2] - y0) * s - 0.5], [0.0, 0.0, 1.0]])
+        cells = (np.arange(S) + 0.5) / s
+        us = np.floor(x0 + cells + 0.5).astype(np.int64)  # nearest image pixel of each cell centre
+        vs = np.floor(y0 + cells + 0.5).astype(np.int64)
+        if mask is not None:
+            H, W = mask.shape
+        elif depth is not None:
+            H, W = depth.shape
+        else:
+            H, W = None, None
+        if mask is not None:
+            inside = (vs[:, None] >= 0) & (vs[:, None] < H) & (us[None] >= 0) & (us[None] < W)
+            m = np.zeros((S, S), bool)
+            vv, uu = np.clip(vs, 0, H - 1), np.clip(us, 0, W - 1)
+            m[inside] = mask[np.ix_(vv, uu)][inside]
+            if not m.any():  # a mask thinner than a cell: keep its box instead
+                mask = None
+        if mask is None:
+            cu = x0 + cells - 0.5
+            cv = y0 + cells - 0.5
+            m = ((cv[:, None] >= box[1]) & (cv[:, None] <= box[3]) & (cu[None] >= box[0]) & (cu[None] <= box[2]))
+        d_t, med = None, None
+        if depth is not None:
+            H, W = depth.shape
+            inside = (vs[:, None] >= 0) & (vs[:, None] < H) & (us[None] >= 0) & (us[None] < W)
+            d = np.zeros((S, S), np.float32)
+            vv, uu = np.clip(vs, 0, H - 1), np.clip(us, 0, W - 1)
+            d[inside] = depth[np.ix_(vv, uu)][inside]
+            d[~np.isfinite(d)] = 0.0
+            d_t = torch.from_numpy(d)
+            vals = d[m & (d > 0)]
+            med = float(np.median(vals)) if len(vals) >= 3 else None
+        return Observation(Kc, torch.from_numpy(m), d_t, box, med)
+
+    # -- splatting ----------------------------------------------------------------
+    def splat(self, obj_id: int, R: torch.Tensor, t: torch.Tensor, K: np.ndarray) -> torch.Tensor:
+        """(N, S, S) z-buffer (0 = empty) of the object at N poses (R (N, 3, 3), centre t (N, 3))
+        on an S x S grid with intrinsics ``K``."""
+        S = self.resolution
+        pts = self.points(obj_id)
+        cam = torch.einsum("nij,pj->npi", R.float(), pts) + t.float()[:, None, :]
+        z = cam[..., 2]
+        zs = z.clamp_min(1e-6)
+        u = torch.round(K[0, 0] * cam[..., 0] / zs + K[0, 1] * cam[..., 1] / zs + K[0, 2]).long()
+        v = torch.round(K[1, 1] * cam[..., 1] / zs + K[1, 2]).long()
+        ok = (z > 1e-6) & (u >= 0) & (u < S) & (v >= 0) & (v < S)
+        n = R.shape[0]
+        flat = (torch.arange(n)[:, None] * (S * S) + v * S + u)[ok]
+        zbuf = torch.full((n * S * S,), math.inf).scatter_reduce(0, flat, z[ok], "amin", include_self=True)
+        zbuf = zbuf.view(n, 1, S, S)
+        # close one-cell holes: min-filter depth (dilate), then erode the mask back
+        filled = -F.max_pool2d(-zbuf, 3, 1, 1)
+        hit = torch.isfinite(filled).float()
+        keep = -F.max_pool2d(-hit, 3, 1, 1) > 0.5
+        keep |= torch.isfinite(zbuf)
+        out = torch.where(keep, filled, torch.zeros_like(filled))
+        return out.view(n, S, S)
+
+    def projected_boxes(self, obj_id: int, R: torch.Tensor, t: torch.Tensor, K: np.ndarray) -> torch.Tensor:
+        """(N, 4) x1, y1, x2, y2 of the projected surface points (amodal, image pixels)."""
+        pts = self.points(obj_id)
+        cam = torch.einsum("nij,pj->npi", R.float(), pts) + t.float()[:, None, :]
+        z = cam[..., 2].clamp_min(1e-6)
+        u = K[0, 0] * cam[..., 0] / z + K[0, 1] * cam[..., 1] / z + K[0, 2]
+        v = K[1, 1] * cam[..., 1] / z + K[1, 2]
+        return torch.stack([u.min(1).values - 0.5, v.min(1).values - 0.5, u.max(1).values + 0.5, v.max(1).values + 0.5], 1)
+
+    # -- per-rotation translation ---------------------------------------------------
+    def adjust(self, obj_id: int, obs: Observation, R: torch.Tensor, t0: np.ndarray, K: Any,
+               iterations: int = 2) -> torch.Tensor:
+        """(N, 3) centre translations, one per rotation (see the module docstring)."""
+        K = np.asarray(K, np.float64)
+        n = R.shape[0]
+        t = torch.as_tensor(np.asarray(t0, np.float64), dtype=torch.float32).reshape(1, 3).repeat(n, 1)
+        box = obs.box
+        bw, bh = box[2] - box[0], box[3] - box[1]
+        du, dv = 0.5 * (box[0] + box[2]), 0.5 * (box[1] + box[3])
+        if obs.depth is not None and obs.depth_median is not None:
+            zbuf = self.splat(obj_id, R, t, obs.K)
+            surf = zbuf > 0
+            inter = surf & obs.mask[None]
+            use = torch.where(inter.flatten(1).any(1)[:, None, None], inter, surf)
+            vals = torch.where(use, zbuf, torch.full_like(zbuf, math.nan)).flatten(1)
+            med = torch.nanmedian(vals, 1).values
+            offset = torch.where(torch.isfinite(med), t[:, 2] - med, torch.zeros_like(med))
+            z = obs.depth_median + offset
+        else:
+            pb = self.projected_boxes(obj_id, R, t, K)
+            ratio = torch.sqrt((bw * bh) / ((pb[:, 2] - pb[:, 0]) * (pb[:, 3] - pb[:, 1])).clamp_min(1e-6))
+            z = t[:, 2] / ratio.clamp(0.5, 2.0)
+        z = z.clamp_min(0.05)
+        t = torch.stack([(du - K[0, 2]) / K[0, 0] * z, (dv - K[1, 2]) / K[1, 1] * z, z], 1).float()
+        for _ in range(iterations):
+            pb = self.projected_boxes(obj_id, R, t, K)
+            pu, pv = 0.5 * (pb[:, 0] + pb[:, 2]), 0.5 * (pb[:, 1] + pb[:, 3])
+            t[:, 0] += (du - pu) * t[:, 2] / K[0, 0]
+            t[:, 1] += (dv - pv) * t[:, 2] / K[1, 1]
+        return t
+
+    # -- the score ----------------------------------------------------------------
+    def score(self, obj_id: int, obs: Observation, R: torch.Tensor, t: torch.Tensor,
+              chunk: int = 256) -> dict[str, torch.Tensor]:
+        """Scores of N hypotheses: ``score``, ``iou`` and (RGB-D) ``depth``, each (N,)."""
+        parts: dict[str, list] = {"score": [], "iou": [], "depth": []}
+        diameter = float(self.objects[obj_id].diameter)
+        tau = 0.05 * diameter + 0.005
+        O = obs.mask[None]
+        for s in range(0, R.shape[0], chunk):
+            zbuf = self.splat(obj_id, R[s:s + chunk], t[s:s + chunk], obs.K)
+            rend = zbuf > 0
+            if obs.depth is not None:
+                D = obs.depth[None]
+                valid = D > 0
+                occluded = rend & valid & (D < zbuf - tau) & ~O
+                inter = (rend & O).flatten(1).sum(1).float()
+                union = ((rend & ~occluded) | O).flatten(1).sum(1).float()
+                iou = inter / union.clamp_min(1)
+                fit = torch.where(rend & O & valid, (1 - (D - zbuf).abs() / tau).clamp_min(0), torch.zeros_like(zbuf))
+                depth = fit.flatten(1).sum(1) / (O & valid).flatten(1).sum(1).clamp_min(1).float()
+                parts["depth"].append(depth)
+                parts["score"].append(0.5 * (iou + depth))
+            else:
+                inter = (rend & O).flatten(1).sum(1).float()
+                union = (rend | O).flatten(1).sum(1).float()
+                iou = inter / union.clamp_min(1)
+                parts["score"].append(iou)
+            parts["iou"].append(iou)
+        return {k: torch.cat(v) for k, v in parts.items() if v}
