@@ -48,14 +48,14 @@ def test_grid_spacing_shrinks_and_is_about_megapose():
 def test_symmetry_reduction_discrete_and_continuous():
     n = 600
     grid = rotation_grid(n)
-    tol = grid_spacing(n) / 2
+    tol = 0.75 * grid_spacing(n)  # the Estimator's SYMMETRY_TOLERANCE
     # 4-fold about z: about a quarter survive, and they still cover SO(3) modulo the symmetry
     syms = np.stack([axis_angle_matrix(k * math.pi / 2, [0, 0, 1]) for k in range(4)])
     kept = reduce_by_symmetry(grid, syms, tol)
     assert n / 6 < len(kept) < n / 3
     q = _random_rotations(5000, 1)
     worst = _nearest_angle(q, grid[kept], syms).max()
-    assert worst < grid_spacing(n) + tol
+    assert worst < grid_spacing(n)  # measured 28.4 deg against the stated 31.7
     # no two kept rotations are equivalent within the tolerance
     for i in kept[:50]:
         others = [j for j in kept if j != i]
@@ -68,11 +68,11 @@ def test_symmetry_reduction_discrete_and_continuous():
 
     obj = Obj()
     obj.info = info
-    csyms = symmetry_rotations(obj, tol)
+    csyms = symmetry_rotations(obj, grid_spacing(n) / 2)
     assert 8 <= len(csyms) <= 64
     kept_c = reduce_by_symmetry(grid, csyms, tol)
     assert len(kept_c) < n / 8
-    assert _nearest_angle(q, grid[kept_c], csyms).max() < grid_spacing(n) + tol + 2 * math.pi / len(csyms)
+    assert _nearest_angle(q, grid[kept_c], csyms).max() < grid_spacing(n)  # measured 25.9 deg
     # no symmetry: nothing dropped
     assert len(reduce_by_symmetry(grid, np.eye(3)[None], tol)) == n
 

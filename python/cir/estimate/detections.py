@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import warnings
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
@@ -203,7 +204,9 @@ def decode_rle(seg: Any, where: str = "segmentation") -> np.ndarray:
     from pycocotools import mask as mask_utils
 
     rle, _, _ = _rle_parts(seg, where)
-    return np.asarray(mask_utils.decode(rle), dtype=bool)
+    with warnings.catch_warnings():  # pycocotools' numpy-2 copy= deprecation notice
+        warnings.simplefilter("ignore", DeprecationWarning)
+        return np.asarray(mask_utils.decode(rle), dtype=bool)
 
 
 def rle_area(seg: Any, where: str = "segmentation") -> int:

@@ -32,6 +32,11 @@ from .scoring import HypothesisScorer
 
 STAGES = ("hypotheses", "scoring", "refine", "final")
 
+# a grid rotation is dropped when within this fraction of the grid spacing of a kept one composed
+# with a symmetry: 0.75 keeps about N / |S| (600 -> 146 for 4-fold, 285 for 2-fold, 45 for a
+# continuous axis) and still covers SO(3) modulo the symmetries within the spacing (measured)
+SYMMETRY_TOLERANCE = 0.75
+
 
 @dataclass
 class EstimateOutput:
@@ -59,13 +64,13 @@ class Estimator:
             its public ``refine``; None with ``refine_top=0`` scores hypotheses only.
         hypotheses: rotations in the SO(3) grid before symmetry reduction (default 600).
         refine_top: hypotheses refined per detection (default 4); 0: keep the best unrefined.
-        resolution: side of the scoring crop in cells (default 64).
+        resolution: side of the scoring crop in cells (default 40).
         final_weight: weight of the refiner's confidence in the final score (the rest is the
             render-and-compare score of the refined pose).
     """
 
     def __init__(self, objects: Any = None, refiner: Any = None, *, hypotheses: int = DEFAULT_HYPOTHESES,
-                 refine_top: int = 4, resolution: int = 64, n_points: int = 4000, final_weight: float = 0.25):
+                 refine_top: int = 4, resolution: int = 40, n_points: int = 3000, final_weight: float = 0.25):
         if refiner is None and refine_top:
             from ..refine.refiner import Refiner
 
@@ -91,7 +96,7 @@ class Estimator:
         if obj_id not in self._reduced:
             obj = self.objects[obj_id]
             syms = symmetry_rotations(obj, self.spacing / 2)
-            self._reduced[obj_id] = reduce_by_symmetry(self.grid, syms, self.spacing / 2)
+            self._reduced[obj_id] = reduce_by_symmetry(self.grid, syms, SYMMETRY_TOLERANCE * self.spacing)
         return self._reduced[obj_id]
 
     def _pick_top(self, R: np.ndarray, scores: np.ndarray, k: int) -> list[int]:
@@ -162,8 +167,9 @@ class Estimator:
             obs = self.scorer.observe(det.box_xyxy, Kn, mask, d)
             t1 = time.perf_counter()
             timings["hypotheses"] += t1 - t0
-            t = self.scorer.adjust(det.obj_id, obs, R, centre, Kn)
-            s = self.scorer.score(det.obj_id, obs, R, t)["score"].numpy().astype(np.float64)
+            rotated = self.scorer.rotate(det.obj_id, R)
+            t = self.scorer.adjust(det.obj_id, rotated, obs, centre, Kn)
+            s = self.scorer.score(det.obj_id, rotated, obs, t)["score"].numpy().astype(np.float64)
             s = np.where(np.isfinite(s), s, -1.0)
             top = self._pick_top(self.grid[idx], s, k)
             off = model_centre(obj)
@@ -206,7 +212,7 @@ class Estimator:
             Rs = torch.from_numpy(refined[i, ok, :3, :3]).float()
             ts = torch.from_numpy(refined[i, ok, :3, 3] + refined[i, ok, :3, :3] @ off).float()
             obs = self.scorer.observe(det.box_xyxy, Kn, det.get_mask(size), d)
-            s = self.scorer.score(det.obj_id, obs, Rs, ts)["score"].numpy().astype(np.float64)
+            s = self.scorer.score(det.obj_id, self.scorer.rotate(det.obj_id, Rs), obs, ts)["score"].numpy().astype(np.float64)
             c = conf[i, ok]
             w = self.final_weight
             final[i, ok] = np.where(np.isfinite(c), (1 - w) * s + w * np.clip(c, 0, 1), s)

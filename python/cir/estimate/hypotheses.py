@@ -20,9 +20,9 @@ import numpy as np
 DEFAULT_HYPOTHESES = 600
 
 # covering radius of the super-Fibonacci grid over the radius of N balls that would just cover
-# SO(3) by volume (a lower bound for any grid): 1.25-1.45 measured for N = 20 .. 5000 on 200k
-# random rotations each; 1.6 leaves a margin (see tests/test_estimate_hypotheses.py)
-_COVERING_FACTOR = 1.6
+# SO(3) by volume (a lower bound for any grid): 1.40-1.57 measured for N = 20 .. 5000 (worst of
+# 50k random rotations each); 1.75 leaves a margin (see tests/test_estimate_hypotheses.py)
+_COVERING_FACTOR = 1.75
 
 _PHI = math.sqrt(2.0)
 _PSI = 1.533751168755204288118041

@@ -1,8 +1,8 @@
 """Cheap, batched render-and-compare of many pose hypotheses against one detection.
 
 Every hypothesis is "rendered" at once by splatting the model's surface points into a small
-square crop around the detection (``resolution`` cells a side, 64 by default) with a z-buffer
-(``torch.scatter_reduce`` ``amin``), holes closed by one 3x3 dilation and erosion. No OpenGL, no
+square crop around the detection (``resolution`` cells a side, 40 by default) with a z-buffer
+(``torch.scatter_reduce`` ``amin``), one-cell holes closed. No OpenGL, no
 per-pose draw call: hundreds of hypotheses cost a few tens of milliseconds on one thread, far
 less than one refinement (see benchmarks/bench_estimate.py for the measured figures).
 
@@ -31,6 +31,24 @@ import torch
 import torch.nn.functional as F
 
 
+def _min3(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """Minimum over each element and its two neighbours along ``dim`` (1 or 2), inf outside."""
+    pad = [0, 0, 0, 0]
+    pad[2 * (2 - dim)] = pad[2 * (2 - dim) + 1] = 1
+    p = F.pad(x, pad, value=math.inf)
+    n = x.shape[dim]
+    return torch.minimum(torch.minimum(p.narrow(dim, 0, n), p.narrow(dim, 1, n)), p.narrow(dim, 2, n))
+
+
+def _all3(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """True where an element and its two neighbours along ``dim`` all are (False outside)."""
+    pad = [0, 0, 0, 0]
+    pad[2 * (2 - dim)] = pad[2 * (2 - dim) + 1] = 1
+    p = F.pad(x, pad, value=False)
+    n = x.shape[dim]
+    return p.narrow(dim, 0, n) & p.narrow(dim, 1, n) & p.narrow(dim, 2, n)
+
+
 @dataclass
 class Observation:
     """A detection resampled onto its scoring crop."""
@@ -52,7 +70,7 @@ class HypothesisScorer:
         margin: crop side = margin x the box's larger side.
     """
 
-    def __init__(self, objects: Any, resolution: int = 64, n_points: int = 4000, margin: float = 1.4):
+    def __init__(self, objects: Any, resolution: int = 40, n_points: int = 3000, margin: float = 1.4):
         if not (isinstance(resolution, int) and 8 <= resolution <= 512):
             raise ValueError(f"resolution must be an int in 8..512, got {resolution!r}")
         if not (isinstance(n_points, int) and n_points >= 100):
@@ -63,17 +81,34 @@ class HypothesisScorer:
         self.margin = float(margin)
         self._points: dict[int, torch.Tensor] = {}
 
-    def points(self, obj_id: int) -> torch.Tensor:
-        """(P, 3) float32 surface points of the object, relative to its box centre."""
+    def points(self, obj_id: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(P, 3) float32 surface points of the object and (V, 3) its convex hull's vertices (whose
+        projections bound the object's), both relative to its box centre."""
         if obj_id not in self._points:
             import trimesh
 
             from .hypotheses import model_centre
 
             obj = self.objects[obj_id]
+            c = model_centre(obj)
             pts, _ = trimesh.sample.sample_surface(obj.mesh, self.n_points, seed=0)
-            self._points[obj_id] = torch.from_numpy((np.asarray(pts) - model_centre(obj)).astype(np.float32))
+            try:
+                hull = np.asarray(obj.mesh.convex_hull.vertices)
+            except Exception:  # a flat mesh has no 3D hull: all its vertices
+                hull = np.asarray(obj.mesh.vertices)
+            self._points[obj_id] = (torch.from_numpy((np.asarray(pts) - c).astype(np.float32)),
+                                    torch.from_numpy((hull - c).astype(np.float32)))
         return self._points[obj_id]
+
+    def _leak(self, obj_id: int) -> float:
+        return 0.1 * float(self.objects[obj_id].diameter)
+
+    def rotate(self, obj_id: int, R: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The object's points and hull vertices rotated by each of N rotations: (N, P, 3), (N, V, 3).
+        Computed once per detection and shared by :meth:`adjust` and :meth:`score`."""
+        pts, hull = self.points(obj_id)
+        Rt = R.float().transpose(1, 2)
+        return torch.matmul(pts, Rt), torch.matmul(hull, Rt)
 
     # -- the observation --------------------------------------------------------
     def observe(self, box_xyxy: Any, K: Any, mask: np.ndarray | None, depth: np.ndarray | None) -> Observation:
@@ -121,80 +156,91 @@ class HypothesisScorer:
         return Observation(Kc, torch.from_numpy(m), d_t, box, med)
 
     # -- splatting ----------------------------------------------------------------
-    def splat(self, obj_id: int, R: torch.Tensor, t: torch.Tensor, K: np.ndarray) -> torch.Tensor:
-        """(N, S, S) z-buffer (0 = empty) of the object at N poses (R (N, 3, 3), centre t (N, 3))
-        on an S x S grid with intrinsics ``K``."""
+    def splat(self, Rp: torch.Tensor, t: torch.Tensor, K: np.ndarray, leak: float = 0.02) -> torch.Tensor:
+        """(N, S, S) z-buffer (0 = empty) of rotated points ``Rp`` (N, P, 3) moved to centres
+        ``t`` (N, 3), on an S x S grid with intrinsics ``K``; one-cell holes closed, and a cell
+        more than ``leak`` metres behind its nearest neighbour taken for a back face."""
         S = self.resolution
-        pts = self.points(obj_id)
-        cam = torch.einsum("nij,pj->npi", R.float(), pts) + t.float()[:, None, :]
+        n = Rp.shape[0]
+        cam = Rp + t.float()[:, None, :]
         z = cam[..., 2]
-        zs = z.clamp_min(1e-6)
-        u = torch.round(K[0, 0] * cam[..., 0] / zs + K[0, 1] * cam[..., 1] / zs + K[0, 2]).long()
-        v = torch.round(K[1, 1] * cam[..., 1] / zs + K[1, 2]).long()
+        iz = 1.0 / z.clamp_min(1e-6)
+        u = torch.round((K[0, 0] * cam[..., 0] + K[0, 1] * cam[..., 1]) * iz + K[0, 2])
+        v = torch.round(K[1, 1] * cam[..., 1] * iz + K[1, 2])
         ok = (z > 1e-6) & (u >= 0) & (u < S) & (v >= 0) & (v < S)
-        n = R.shape[0]
-        flat = (torch.arange(n)[:, None] * (S * S) + v * S + u)[ok]
-        zbuf = torch.full((n * S * S,), math.inf).scatter_reduce(0, flat, z[ok], "amin", include_self=True)
-        zbuf = zbuf.view(n, 1, S, S)
-        # close one-cell holes: min-filter depth (dilate), then erode the mask back
-        filled = -F.max_pool2d(-zbuf, 3, 1, 1)
-        hit = torch.isfinite(filled).float()
-        keep = -F.max_pool2d(-hit, 3, 1, 1) > 0.5
-        keep |= torch.isfinite(zbuf)
-        out = torch.where(keep, filled, torch.zeros_like(filled))
-        return out.view(n, S, S)
+        # points off the grid go to one spare cell past the end (no boolean indexing: cheaper)
+        flat = torch.where(ok, v * S + u + (torch.arange(n, dtype=u.dtype) * (S * S))[:, None],
+                           torch.full_like(u, n * S * S)).long()
+        zbuf = torch.full((n * S * S + 1,), math.inf).scatter_reduce(0, flat.view(-1), z.reshape(-1), "amin")
+        zbuf = zbuf[:-1].view(n, S, S)
+        # close holes (and hide back faces seen through them): a 3x3 min filter (dilation), then
+        # the mask eroded back by 3x3; both separable, elementwise
+        filled = _min3(_min3(zbuf, 2), 1)
+        hit = torch.isfinite(filled)
+        keep = _all3(_all3(hit, 2), 1) | torch.isfinite(zbuf)
+        # a cell keeps its own depth unless it is far behind its neighbours' (a back face seen
+        # through a hole); empty cells inside the silhouette take the neighbours' nearest
+        own = torch.isfinite(zbuf) & (zbuf <= filled + leak)
+        inner = torch.where(own, zbuf, torch.where(keep, filled, torch.full_like(filled, math.inf)))
+        return torch.where(torch.isfinite(inner), inner, torch.zeros_like(inner))
 
-    def projected_boxes(self, obj_id: int, R: torch.Tensor, t: torch.Tensor, K: np.ndarray) -> torch.Tensor:
-        """(N, 4) x1, y1, x2, y2 of the projected surface points (amodal, image pixels)."""
-        pts = self.points(obj_id)
-        cam = torch.einsum("nij,pj->npi", R.float(), pts) + t.float()[:, None, :]
+    def projected_boxes(self, hull: torch.Tensor, t: torch.Tensor, K: np.ndarray) -> torch.Tensor:
+        """(N, 4) x1, y1, x2, y2 of the projected object (its rotated hull vertices (N, V, 3) moved
+        to ``t``), image pixels."""
+        cam = hull + t.float()[:, None, :]
         z = cam[..., 2].clamp_min(1e-6)
-        u = K[0, 0] * cam[..., 0] / z + K[0, 1] * cam[..., 1] / z + K[0, 2]
+        u = (K[0, 0] * cam[..., 0] + K[0, 1] * cam[..., 1]) / z + K[0, 2]
         v = K[1, 1] * cam[..., 1] / z + K[1, 2]
         return torch.stack([u.min(1).values - 0.5, v.min(1).values - 0.5, u.max(1).values + 0.5, v.max(1).values + 0.5], 1)
 
     # -- per-rotation translation ---------------------------------------------------
-    def adjust(self, obj_id: int, obs: Observation, R: torch.Tensor, t0: np.ndarray, K: Any,
-               iterations: int = 2) -> torch.Tensor:
-        """(N, 3) centre translations, one per rotation (see the module docstring)."""
+    def adjust(self, obj_id: int, rotated: tuple[torch.Tensor, torch.Tensor], obs: Observation, t0: np.ndarray,
+               K: Any, iterations: int = 2) -> torch.Tensor:
+        """(N, 3) centre translations, one per rotation (``rotated``: :meth:`rotate`'s output;
+        see the module docstring)."""
         K = np.asarray(K, np.float64)
-        n = R.shape[0]
+        Rp, hull = rotated
+        n = Rp.shape[0]
         t = torch.as_tensor(np.asarray(t0, np.float64), dtype=torch.float32).reshape(1, 3).repeat(n, 1)
         box = obs.box
         bw, bh = box[2] - box[0], box[3] - box[1]
         du, dv = 0.5 * (box[0] + box[2]), 0.5 * (box[1] + box[3])
         if obs.depth is not None and obs.depth_median is not None:
-            zbuf = self.splat(obj_id, R, t, obs.K)
+            zbuf = self.splat(Rp, t, obs.K, leak=self._leak(obj_id))
             surf = zbuf > 0
             inter = surf & obs.mask[None]
             use = torch.where(inter.flatten(1).any(1)[:, None, None], inter, surf)
+            # the rendered surface's median depth where it meets the detected mask (all of it when
+            # it does not): this rotation's offset from its visible surface to its centre
             vals = torch.where(use, zbuf, torch.full_like(zbuf, math.nan)).flatten(1)
             med = torch.nanmedian(vals, 1).values
             offset = torch.where(torch.isfinite(med), t[:, 2] - med, torch.zeros_like(med))
             z = obs.depth_median + offset
         else:
-            pb = self.projected_boxes(obj_id, R, t, K)
+            pb = self.projected_boxes(hull, t, K)
             ratio = torch.sqrt((bw * bh) / ((pb[:, 2] - pb[:, 0]) * (pb[:, 3] - pb[:, 1])).clamp_min(1e-6))
             z = t[:, 2] / ratio.clamp(0.5, 2.0)
         z = z.clamp_min(0.05)
         t = torch.stack([(du - K[0, 2]) / K[0, 0] * z, (dv - K[1, 2]) / K[1, 1] * z, z], 1).float()
         for _ in range(iterations):
-            pb = self.projected_boxes(obj_id, R, t, K)
+            pb = self.projected_boxes(hull, t, K)
             pu, pv = 0.5 * (pb[:, 0] + pb[:, 2]), 0.5 * (pb[:, 1] + pb[:, 3])
             t[:, 0] += (du - pu) * t[:, 2] / K[0, 0]
             t[:, 1] += (dv - pv) * t[:, 2] / K[1, 1]
         return t
 
     # -- the score ----------------------------------------------------------------
-    def score(self, obj_id: int, obs: Observation, R: torch.Tensor, t: torch.Tensor,
+    def score(self, obj_id: int, rotated: tuple[torch.Tensor, torch.Tensor], obs: Observation, t: torch.Tensor,
               chunk: int = 256) -> dict[str, torch.Tensor]:
-        """Scores of N hypotheses: ``score``, ``iou`` and (RGB-D) ``depth``, each (N,)."""
+        """Scores of N hypotheses (``rotated``: :meth:`rotate`'s output, ``t`` (N, 3) their centres):
+        ``score``, ``iou`` and (RGB-D) ``depth``, each (N,)."""
+        Rp = rotated[0]
         parts: dict[str, list] = {"score": [], "iou": [], "depth": []}
         diameter = float(self.objects[obj_id].diameter)
         tau = 0.05 * diameter + 0.005
         O = obs.mask[None]
-        for s in range(0, R.shape[0], chunk):
-            zbuf = self.splat(obj_id, R[s:s + chunk], t[s:s + chunk], obs.K)
+        for s in range(0, Rp.shape[0], chunk):
+            zbuf = self.splat(Rp[s:s + chunk], t[s:s + chunk], obs.K, leak=self._leak(obj_id))
             rend = zbuf > 0
             if obs.depth is not None:
                 D = obs.depth[None]
