@@ -190,3 +190,20 @@ def test_estimate_cli_argument_errors(hidden_split, tmp_path, capsys):
     assert "not found" in capsys.readouterr().err
     assert main(base[:4] + [str(tmp_path / "missing.json")] + base[5:]) == 2
     assert "missing.json" in capsys.readouterr().err
+
+
+def test_synth_writes_detections(tmp_path, capsys):
+    out = tmp_path / "ds"
+    dets = tmp_path / "dets.json"
+    rc = main(["synth", str(out), "--images", "1", "--width", "160", "--height", "120", "--num-objects", "2",
+               "--min-per-image", "2", "--max-per-image", "2", "--quiet", "--detections", str(dets),
+               "--det-rle", "uncompressed", "--det-miss", "0", "--det-false-positives", "0"])
+    assert rc == 0, capsys.readouterr()
+    raw = json.load(open(dets))
+    assert raw and all(isinstance(e["segmentation"]["counts"], list) for e in raw)
+    assert {"scene_id", "image_id", "category_id", "score", "bbox", "segmentation"} <= set(raw[0])
+    read = read_detections(dets, obj_ids=[1, 2], image_size=(120, 160))
+    assert all(d.get_mask((120, 160)).any() for d in read)
+    assert main(["synth", str(tmp_path / "ds2"), "--images", "1", "--width", "64", "--height", "48", "--quiet",
+                 "--detections", str(dets), "--det-miss", "3"]) == 1
+    assert "miss" in capsys.readouterr().out

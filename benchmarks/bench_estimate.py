@@ -1,0 +1,157 @@
+"""Pose estimation from detections, no initial pose, on a ``cir synth`` test set of held-out objects.
+
+Targets (issue 13, on the 2-core development machine, one thread): RGB-D average recall (mean of
+VSD, MSSD, MSPD recall) >= 0.6 with the shipped model from noisy ground-truth-derived detections;
+DIS beside it; s/image split per stage (hypotheses, scoring, refine, final); the full hypothesis
+count against fewer; top-1 against top-k.
+
+The test set is bench_refine's (``cir synth --seed 7``, 2 scenes x 5 images: objects the shipped
+model never saw, it trained on seed 1000). The detections come from its ground truth through
+:func:`cir.estimate.noisy_detections.noisy_detections` (boxes jittered by 5 % per edge, masks
+eroded or dilated by up to 3 px, 5 % missed, 0.3 false positives per image), then the targets
+filter (``test_targets_bop19.json``), as ``cir estimate`` does. Nothing else of the ground truth
+is used before scoring.
+
+Every run refines the top k hypotheses of each detection; from the same run come the "top-1"
+pick (the refinement of the best-scored hypothesis alone; all objects refine independently in
+the batch, so it is what ``--refine-top 1`` gives, without its time) and the "unrefined" pick
+(the best hypothesis before refinement). Rows marked "run" are measured runs.
+
+    python benchmarks/bench_estimate.py --configs dis:rgbd:600:4,dis:rgbd:150:4 [--name NAME]
+
+A config is METHOD:MODE:HYPOTHESES:TOP_K, METHOD ``dis``, a shipped model's name or a checkpoint.
+Prints a table, writes benchmarks/results/NAME.json and .md.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import tempfile
+import time
+
+import numpy as np
+import torch
+from _report import write_report
+
+import cir
+from cir.data.bop import BopDataset
+from cir.data.results import PoseEstimate
+from cir.data.synth import generate
+from cir.estimate.cli_estimate import estimate_dataset
+from cir.estimate.detections import filter_detections
+from cir.estimate.estimator import STAGES, Estimator
+from cir.estimate.noisy_detections import noisy_detections
+from cir.eval import score_estimates
+from cir.refine.cli_refine import make_refiner
+
+
+def _picks(run, k):
+    """Estimates of the run's final pick, its top-1 and its unrefined best hypothesis."""
+    final, top1, unrefined = [], [], []
+    for (scene_id, im_id), out in run.outputs.items():
+        for i, obj_id in enumerate(out.obj_ids):
+            final.append(PoseEstimate(scene_id, im_id, obj_id, out.poses[i], float(out.scores[i])))
+            if out.refined_poses is not None and np.all(np.isfinite(out.refined_poses[i, 0])):
+                s = out.refined_scores[i, 0]
+                top1.append(PoseEstimate(scene_id, im_id, obj_id, out.refined_poses[i, 0], float(s) if np.isfinite(s) else 0.0))
+            unrefined.append(PoseEstimate(scene_id, im_id, obj_id, out.initial_poses[i, 0], float(out.hypothesis_scores[i, 0])))
+    return final, top1, unrefined
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenes", type=int, default=2)
+    ap.add_argument("--images", type=int, default=5, help="images per scene")
+    ap.add_argument("--seed", type=int, default=7, help="synthetic data seed (7: bench_refine's held-out set)")
+    ap.add_argument("--det-seed", type=int, default=0, help="seed of the detection noise")
+    ap.add_argument("--configs", default="dis:rgbd:600:4", help="comma-separated METHOD:MODE:HYPOTHESES:TOP_K")
+    ap.add_argument("--max-images", type=int, default=0, help="only the first N target images (0: all)")
+    ap.add_argument("--preset", default="default", help="the refiner's preset")
+    ap.add_argument("--data", default=None, help="reuse/keep the synthetic dataset here")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--name", default="bench_estimate")
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+
+    root = args.data or os.path.join(tempfile.gettempdir(), f"cir_bench_refine_{args.scenes}x{args.images}_s{args.seed}")
+    if not os.path.isfile(os.path.join(root, "test_targets_bop19.json")):
+        generate(root, scenes=args.scenes, images=args.images, seed=args.seed, progress=False)
+    ds = BopDataset(root)
+    dets = filter_detections(noisy_detections(ds, seed=args.det_seed), targets=ds.targets)
+    keys = sorted({(d.scene_id, d.im_id) for d in dets})
+    if args.max_images:
+        # a budgeted run: the first N target images, scored on their own targets only
+        keys = keys[: args.max_images]
+        dets = [d for d in dets if (d.scene_id, d.im_id) in set(keys)]
+        ds.__dict__["targets"] = [t for t in ds.targets if (t["scene_id"], t["im_id"]) in set(keys)]
+    objects = cir.Objects(ds.load_objects())
+    rows = []
+    for config in args.configs.split(","):
+        method, mode, n_hyp, k = config.split(":")
+        n_hyp, k = int(n_hyp), int(k)
+        refiner = (make_refiner(objects, flow="dis", preset=args.preset) if method == "dis"
+                   else make_refiner(objects, weights=method, preset=args.preset))
+        est = Estimator(objects=objects, refiner=refiner, hypotheses=n_hyp, refine_top=k)
+        load0 = os.getloadavg()[0]
+        start = time.perf_counter()
+        run = estimate_dataset(ds, dets, est, mode=mode, progress=False, report=print, keep_outputs=True)
+        wall = time.perf_counter() - start
+        load1 = os.getloadavg()[0]
+        n_img = max(run.images, 1)
+        final, top1, unrefined = _picks(run, k)
+        per_stage = {s: run.timings.get(s, 0.0) / n_img for s in STAGES}
+        n_det = len(final)
+        hyps = [len(est.grid_for(o)) for o in sorted({d.obj_id for d in dets})]
+        for pick, ests in ((f"top-{k}", final), ("top-1 (same run)", top1), ("unrefined best", unrefined)):
+            if pick == "top-1 (same run)" and k == 1:
+                continue
+            if not ests:
+                continue
+            sc = score_estimates(ds, ests)
+            measured = pick == f"top-{k}"
+            row = {
+                "method": os.path.basename(method), "mode": mode, "hypotheses": n_hyp,
+                "hypotheses_after_symmetry": [min(hyps), max(hyps)], "refine_top": k, "pick": pick,
+                "measured_time": measured, "images": run.images, "detections": n_det, "targets": sc.targets_count,
+                "ar": sc.average_recall, **{f"ar_{m}": sc.average_recall_of(m) for m in sc.tables},
+                "s_per_image": (run.timings.get("total", 0.0) / n_img) if measured else None,
+                "wall_s_per_image": wall / n_img if measured else None,
+                **({f"s_{s}_per_image": v for s, v in per_stage.items()} if measured else {}),
+                "loadavg_start": load0, "loadavg_end": load1,
+            }
+            rows.append(row)
+            t = f"{row['s_per_image']:.2f} s/image" if measured else "(from the same run)"
+            print(f"{method:12s} {mode:5s} {n_hyp:4d} hyp top-{k} {pick:18s} AR {row['ar']:.3f}  {t}  "
+                  f"(load {load0:.1f}-{load1:.1f})", flush=True)
+
+    header = ("| method | mode | hypotheses | refined | pick | AR | VSD | MSSD | MSPD | s/image | hypotheses | scoring | "
+              "refine | final |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    lines = [header]
+    for r in rows:
+        lo, hi = r["hypotheses_after_symmetry"]
+        hyp = f"{r['hypotheses']} ({lo}-{hi} after symmetry)" if lo != hi or lo != r["hypotheses"] else str(r["hypotheses"])
+        if r["measured_time"]:
+            times = (f"{r['s_per_image']:.2f} | {r['s_hypotheses_per_image']:.3f} | {r['s_scoring_per_image']:.2f} | "
+                     f"{r['s_refine_per_image']:.2f} | {r['s_final_per_image']:.3f}")
+        else:
+            times = "— | — | — | — | —"
+        lines.append(f"| {r['method']} | {r['mode']} | {hyp} | top {r['refine_top']} | {r['pick']} | **{r['ar']:.3f}** | "
+                     f"{r['ar_vsd']:.2f} | {r['ar_mssd']:.2f} | {r['ar_mspd']:.2f} | {times} |")
+    table = "\n".join(lines)
+    print(table)
+    result = {
+        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+                    "torch": torch.__version__, "cir": cir.__version__},
+        "dataset": {"root": root, "scenes": args.scenes, "images_per_scene": args.images, "seed": args.seed,
+                    "det_seed": args.det_seed, "detections": len(dets), "images": len(keys), "preset": args.preset},
+        "command": "python benchmarks/bench_estimate.py " + " ".join(
+            f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v not in (None, "", 0) and k != "out"),
+        "rows": rows,
+    }
+    write_report(args.out, args.name, result, "Pose estimation from noisy detections (held-out objects)", table)
+
+
+if __name__ == "__main__":
+    main()
