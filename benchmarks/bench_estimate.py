@@ -96,7 +96,7 @@ def main() -> None:
         est = Estimator(objects=objects, refiner=refiner, hypotheses=n_hyp, refine_top=k)
         load0 = os.getloadavg()[0]
         start = time.perf_counter()
-        run = estimate_dataset(ds, dets, est, mode=mode, progress=False, report=print, keep_outputs=True)
+        run = estimate_dataset(ds, dets, est, mode=mode, progress=True, report=print, keep_outputs=True)
         wall = time.perf_counter() - start
         load1 = os.getloadavg()[0]
         n_img = max(run.images, 1)

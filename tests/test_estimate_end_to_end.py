@@ -207,3 +207,16 @@ def test_synth_writes_detections(tmp_path, capsys):
     assert main(["synth", str(tmp_path / "ds2"), "--images", "1", "--width", "64", "--height", "48", "--quiet",
                  "--detections", str(dets), "--det-miss", "3"]) == 1
     assert "miss" in capsys.readouterr().out
+
+
+def test_demo_from_detections(tmp_path, capsys):
+    out = tmp_path / "demo"
+    rc = main(["demo", "--from-detections", "--flow", "dis", "--images", "1", "--preset", "fast", "--threads", "1",
+               "--out", str(out)])
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    assert "best hyp." in text and "final" in text and "AR (mean)" in text
+    assert (out / "detections.json").is_file() and (out / "estimated.csv").is_file()
+    pngs = sorted(p.name for p in out.iterdir() if p.suffix == ".png")
+    assert pngs == ["overlay_000001_000000.png"]
+    assert len(read_results(out / "estimated.csv")) == len(read_detections(out / "detections.json"))

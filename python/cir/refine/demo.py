@@ -3,6 +3,11 @@
 Writes under ``--out``: the synthetic dataset, ``init.csv`` and ``refined.csv``
 (BOP results format), ``scores.json`` and one overlay PNG per image (red:
 initial contours, green: refined). Prints the before/after table of ``cir eval``.
+
+``cir demo --from-detections``: the same scene from masks alone, no initial pose. Noisy
+detections are made from the ground truth (``detections.json``), ``cir.Estimator`` finds the
+poses (``estimated.csv``) and each overlay draws the detections (yellow boxes and mask
+outlines), the best hypothesis of each before refinement (red) and the final pose (green).
 """
 from __future__ import annotations
 
@@ -23,6 +28,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--flow", choices=("dis",), default=None, help="training-free DIS flow instead")
     parser.add_argument("--images", type=int, default=2, help="synthetic images (default 2)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--from-detections", action="store_true",
+                        help="no initial poses: estimate them from noisy detections (cir.Estimator)")
     parser.add_argument("--threads", type=int, default=0,
                         help="torch CPU threads (default 0: torch's own setting, all cores; pass 1 on a machine "
                              "busy with other work, where OpenMP threads spin-waiting for a core slow BD-PnP down)")
@@ -55,6 +62,8 @@ def run(args: argparse.Namespace) -> int:
     from .noise import perturbed_ground_truth
     from .viz import overlay, write_png
 
+    if getattr(args, "from_detections", False):
+        return run_from_detections(args)
     start = time.perf_counter()
     out = os.path.abspath(args.out)
     data = os.path.join(out, "dataset")
@@ -104,5 +113,84 @@ def run(args: argparse.Namespace) -> int:
         write_png(path, img)
         pngs.append(path)
     print(f"\ncir demo: overlays (red: initial, green: refined): {', '.join(pngs)}")
+    print(f"cir demo: done in {time.perf_counter() - start:.1f} s; results in {out}")
+    return 0
+
+
+DETECTION_COLOUR = (255, 220, 0)
+
+
+def run_from_detections(args: argparse.Namespace) -> int:
+    """``cir demo --from-detections`` (see the module docstring)."""
+    import cv2
+    import numpy as np
+
+    from ..data.bop import BopDataset
+    from ..data.objects import Objects
+    from ..data.results import PoseEstimate, write_results
+    from ..data.synth import generate
+    from ..estimate.cli_estimate import estimate_dataset
+    from ..estimate.detections import filter_detections, write_detections
+    from ..estimate.estimator import Estimator
+    from ..estimate.noisy_detections import noisy_detections
+    from ..eval import score_estimates
+    from ..render import Renderer
+    from .cli_refine import make_refiner
+    from .viz import overlay, write_png
+
+    start = time.perf_counter()
+    out = os.path.abspath(args.out)
+    data = os.path.join(out, "dataset")
+    print(f"cir demo: synthesising {args.images} image(s) into {data}")
+    generate(data, scenes=1, images=args.images, seed=args.seed, num_procedural=6, objects_per_image=(3, 5), progress=False)
+    ds = BopDataset(data)
+    dets = filter_detections(noisy_detections(ds, seed=args.seed), targets=ds.targets)
+    write_detections(os.path.join(out, "detections.json"), dets)
+    print(f"cir demo: {len(dets)} noisy detection(s) from the ground truth (jittered boxes, eroded/dilated masks)")
+    objects = Objects(ds.load_objects())
+    try:
+        if args.weights and args.flow:
+            raise ValueError("give --weights or --flow, not both")
+        refiner = make_refiner(objects, weights=args.weights, flow=args.flow, preset=args.preset,
+                               threads=args.threads or None)
+    except (OSError, RuntimeError, ValueError) as err:
+        print(f"cir demo: error: {err}")
+        return 2
+    est = Estimator(objects=objects, refiner=refiner)
+    what = "DIS flow" if args.flow == "dis" else f"learned model {args.weights or refiner.flow}"
+    print(f"cir demo: estimating from the detections, {len(est.grid)} rotation hypotheses, refining the best "
+          f"{est.refine_top} with {what}, {args.mode.upper()}")
+    run = estimate_dataset(ds, dets, est, mode=args.mode, progress=False, keep_outputs=True)
+    write_results(os.path.join(out, "estimated.csv"), run.estimates)
+    best = [PoseEstimate(s, i, o, p) for (s, i), o_ in run.outputs.items()
+            for o, p in zip(o_.obj_ids, o_.initial_poses[:, 0])]
+    print("cir demo: scoring with cir eval (VSD, MSSD, MSPD)")
+    before = score_estimates(ds, best)
+    after = score_estimates(ds, run.estimates)
+    per_img = float(np.mean(run.image_seconds)) if run.image_seconds else 0.0
+    print()
+    print(score_table(before, after).replace("initial", "best hyp.").replace("refined", "final"))
+    stages = ", ".join(f"{k} {v / max(run.images, 1):.2f}" for k, v in run.timings.items() if k != "total")
+    print(f"\nseconds per image: {per_img:.2f} ({stages})")
+    with open(os.path.join(out, "scores.json"), "w") as f:
+        json.dump({"best_hypothesis": before.to_json(), "final": after.to_json(), "mode": args.mode,
+                   "seconds_per_image": per_img, "timings": run.timings}, f, indent=1)
+
+    renderer = Renderer(dict(objects), *ds.image_size)
+    pngs = []
+    for (scene_id, im_id), o in run.outputs.items():
+        image = ds.image(scene_id, im_id)
+        img = overlay(image.rgb(), renderer, image.K, o.obj_ids, o.poses, initial=o.initial_poses[:, 0])
+        for d in (d for d in dets if (d.scene_id, d.im_id) == (scene_id, im_id)):
+            x1, y1, x2, y2 = (int(round(v)) for v in d.box_xyxy)
+            cv2.rectangle(img, (x1, y1), (x2, y2), DETECTION_COLOUR, 1)
+            m = d.get_mask()
+            if m is not None:
+                contours, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+                cv2.drawContours(img, contours, -1, DETECTION_COLOUR, 1)
+        path = os.path.join(out, f"overlay_{scene_id:06d}_{im_id:06d}.png")
+        write_png(path, img)
+        pngs.append(path)
+    print(f"\ncir demo: overlays (yellow: detections, red: best hypothesis, green: final): {', '.join(pngs)}")
     print(f"cir demo: done in {time.perf_counter() - start:.1f} s; results in {out}")
     return 0
