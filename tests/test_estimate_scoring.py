@@ -71,21 +71,33 @@ def test_scorer_ranks_gt_rotation_first_on_clean_renders(scene, mode):
         assert np.median(near) < 2 * grid_spacing(n)
 
 
-def test_scoring_600_hypotheses_is_cheap(scene):
+def test_scoring_600_hypotheses_costs_less_than_one_refinement(scene):
+    """The issue's design target, measured in one process so that machine load cancels out:
+    scoring 600 hypotheses of a detection against one DIS refinement of that object."""
+    import cir
+
     objects, renderer = scene
     scorer = HypothesisScorer(objects)
     rng = np.random.default_rng(1)
     obj_id = sorted(objects)[0]
     K, T, centre, depth, mask, box = _clean_view(objects, renderer, obj_id, rng)
+    rgb = renderer.render(obj_id, T, K).rgb[0]
     R = torch.from_numpy(rotation_grid(600)).float()
     scorer.points(obj_id)
-    obs = scorer.observe(box, K, mask, depth)
-    start = time.perf_counter()
-    rotated = scorer.rotate(obj_id, R)
-    t = scorer.adjust(obj_id, rotated, obs, centre, K)
-    scorer.score(obj_id, rotated, obs, t)
-    elapsed = time.perf_counter() - start
-    assert elapsed < 2.0  # measured ~0.1-0.2 s on one thread; DIS refinement of one object is ~0.45 s
+    refiner = cir.Refiner(flow="dis", objects=cir.Objects(objects))
+    refiner.refine(rgb, depth, K, [obj_id], T)  # warm-up (GL context, buffers)
+    scoring, refining = [], []
+    for _ in range(2):
+        start = time.perf_counter()
+        obs = scorer.observe(box, K, mask, depth)
+        rotated = scorer.rotate(obj_id, R)
+        t = scorer.adjust(obj_id, rotated, obs, centre, K)
+        scorer.score(obj_id, rotated, obs, t)
+        scoring.append(time.perf_counter() - start)
+        start = time.perf_counter()
+        refiner.refine(rgb, depth, K, [obj_id], T)
+        refining.append(time.perf_counter() - start)
+    assert min(scoring) < min(refining), (scoring, refining)
 
 
 def test_scorer_argument_errors(scene):
