@@ -51,7 +51,7 @@ def test_estimator_beats_no_rotation_baseline(dataset):
     from cir.estimate.hypotheses import initial_translation, model_centre
 
     objects = cir.Objects(dataset.load_objects())
-    refiner = cir.Refiner(flow="dis", objects=objects, preset="fast")
+    refiner = cir.Refiner(model="dis", objects=objects, preset="fast")
     est = cir.Estimator(objects=objects, refiner=refiner, refine_top=3)
     dets = by_image(noisy_detections(dataset, seed=0, miss=0.0, false_positives=0.0))
     ours, base = [], []
@@ -205,8 +205,8 @@ def test_synth_writes_detections(tmp_path, capsys):
     read = read_detections(dets, obj_ids=[1, 2], image_size=(120, 160))
     assert all(d.get_mask((120, 160)).any() for d in read)
     assert main(["synth", str(tmp_path / "ds2"), "--images", "1", "--width", "64", "--height", "48", "--quiet",
-                 "--detections", str(dets), "--det-miss", "3"]) == 1
-    assert "miss" in capsys.readouterr().out
+                 "--detections", str(dets), "--det-miss", "3"]) == 2
+    assert "miss" in capsys.readouterr().err
 
 
 def test_demo_from_detections(tmp_path, capsys):

@@ -84,7 +84,7 @@ def test_scoring_600_hypotheses_costs_less_than_one_refinement(scene):
     rgb = renderer.render(obj_id, T, K).rgb[0]
     R = torch.from_numpy(rotation_grid(600)).float()
     scorer.points(obj_id)
-    refiner = cir.Refiner(flow="dis", objects=cir.Objects(objects))
+    refiner = cir.Refiner(model="dis", objects=cir.Objects(objects))
     refiner.refine(rgb, depth, K, [obj_id], T)  # warm-up (GL context, buffers)
     scoring, refining = [], []
     for _ in range(2):

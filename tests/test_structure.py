@@ -14,7 +14,7 @@ LAYERS = {
     "geometry": 0, "render": 0, "_native": 0, "io": 0,
     "ops": 1, "data": 1, "correspondence": 1,
     "model": 2, "eval": 2,
-    "refine": 3,
+    "refine": 3, "estimate": 3,
     "train": 4, "testing": 4,
     "cli": 5, "__init__": 5,
 }

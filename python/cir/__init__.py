@@ -14,7 +14,7 @@ from . import geometry, ops  # noqa: F401  (light imports; rendering and data lo
 _LAZY = {
     "Refiner": ("cir.refine.refiner", "Refiner"),
     "Objects": ("cir.data.objects", "Objects"),
-    "Detection": ("cir.estimate.detections", "Detection"),
+    "Detection": ("cir.data.detections", "Detection"),
     "Estimator": ("cir.estimate.estimator", "Estimator"),
 }
 

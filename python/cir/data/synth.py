@@ -299,7 +299,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-per-image", type=int, default=8)
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     det = parser.add_argument_group("detections", "a detector stand-in: noisy detections from the ground truth "
-                                                  "(see cir.estimate.noisy_detections)")
+                                                  "(see cir.data.noisy_detections)")
     det.add_argument("--detections", metavar="JSON", default=None,
                      help="also write a BOP default-detections JSON here (jittered boxes, eroded/dilated masks, "
                           "misses, false positives)")
@@ -324,14 +324,14 @@ def run(args: argparse.Namespace) -> int:
     print(f"wrote {summary.images} images ({summary.instances} object instances) in {summary.scenes} scene(s) "
           f"to {summary.root} in {summary.seconds:.1f} s")
     if getattr(args, "detections", None):
-        from ..estimate.noisy_detections import write_noisy_detections
+        from .noisy_detections import write_noisy_detections
 
         try:
             n = write_noisy_detections(args.out, args.detections, split=args.split, seed=args.det_seed,
                                        miss=args.det_miss, false_positives=args.det_false_positives,
                                        compressed=args.det_rle == "compressed")
         except (ValueError, KeyError, OSError) as err:
-            print(f"cir synth: error writing detections: {err}")
-            return 1
+            print(f"cir synth: error writing detections: {err}", file=sys.stderr)
+            return 2
         print(f"wrote {n} noisy detections to {args.detections}")
     return 0

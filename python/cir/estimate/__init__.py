@@ -2,8 +2,9 @@
 
 The paper's first two stages in front of the refiner:
 
-* :mod:`cir.estimate.detections` -- ``Detection``, ``read_detections`` (the BOP
-  default-detections JSON, both COCO RLE forms), ``filter_detections`` (targets, min score).
+* :mod:`cir.data.detections` (re-exported as ``cir.estimate.detections``) -- ``Detection``,
+  ``read_detections`` (the BOP default-detections JSON, both COCO RLE forms), ``filter_detections``
+  (targets, min score); :mod:`cir.data.noisy_detections` -- the detector stand-in of ``cir synth``.
 * :mod:`cir.estimate.hypotheses` -- ``rotation_grid`` (a near-uniform SO(3) grid with a stated
   spacing), ``reduce_by_symmetry``, ``initial_translation``.
 * :mod:`cir.estimate.scoring` -- ``HypothesisScorer``: every hypothesis of a detection scored at

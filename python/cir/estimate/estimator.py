@@ -8,7 +8,7 @@ kept::
 
     import cir
     objects = cir.Objects.from_bop_models("models/")
-    est = cir.Estimator(objects=objects, refiner=cir.Refiner(flow="dis"))
+    est = cir.Estimator(objects=objects, refiner=cir.Refiner(model="dis"))
     out = est.estimate(rgb, depth, K, [cir.Detection(obj_id=5, box=(x, y, w, h), mask=m)])
     out.poses, out.scores, out.hypotheses, out.timings
 
@@ -60,7 +60,7 @@ class Estimator:
 
     Args:
         objects: :class:`cir.Objects` (or ``{obj_id: ObjectModel}``); default: the refiner's.
-        refiner: a :class:`cir.Refiner` (default ``cir.Refiner(flow="dis")``), used through
+        refiner: a :class:`cir.Refiner` (default ``cir.Refiner(model="dis")``), used through
             its public ``refine``; None with ``refine_top=0`` scores hypotheses only.
         hypotheses: rotations in the SO(3) grid before symmetry reduction (default 600).
         refine_top: hypotheses refined per detection (default 4); 0: keep the best unrefined.
@@ -74,7 +74,7 @@ class Estimator:
         if refiner is None and refine_top:
             from ..refine.refiner import Refiner
 
-            refiner = Refiner(flow="dis", objects=objects)
+            refiner = Refiner(model="dis", objects=objects)
         objects = objects if objects is not None else getattr(refiner, "objects", None)
         if objects is None:
             raise ValueError("Estimator: no objects; pass objects=cir.Objects.from_bop_models(...)")
