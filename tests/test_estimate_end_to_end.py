@@ -190,6 +190,11 @@ def test_estimate_cli_argument_errors(hidden_split, tmp_path, capsys):
     assert "not found" in capsys.readouterr().err
     assert main(base[:4] + [str(tmp_path / "missing.json")] + base[5:]) == 2
     assert "missing.json" in capsys.readouterr().err
+    # the output path is checked before any work: a folder, or a path under a regular file
+    assert main(base[:6] + [str(tmp_path)] + base[7:]) == 2
+    assert "--out" in capsys.readouterr().err
+    assert main(base[:6] + [dets + "/o.csv"] + base[7:]) == 2
+    assert "--out" in capsys.readouterr().err
 
 
 def test_synth_writes_detections(tmp_path, capsys):

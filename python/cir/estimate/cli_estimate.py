@@ -161,6 +161,13 @@ def run(args: argparse.Namespace) -> int:
     from .detections import filter_detections, read_detections
     from .estimator import Estimator
 
+    from ..io import OutputPathError, check_output_file
+
+    try:  # before any work: a bad --out fails in the first second, not after the last image
+        check_output_file(args.out, "--out")
+    except OutputPathError as err:
+        _stderr(f"error: {err}")
+        return 2
     if args.hypotheses < 1:
         _stderr(f"error: --hypotheses must be at least 1, got {args.hypotheses}")
         return 2
