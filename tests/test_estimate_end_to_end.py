@@ -140,7 +140,7 @@ def test_estimate_cli_on_a_hidden_split(hidden_split, tmp_path, capsys):
         with open(broken, "wb") as f:
             f.write(saved)
     captured = capsys.readouterr()
-    assert rc == 0, captured.err
+    assert rc == 1, captured.err  # finished, one image skipped (the exit codes of every command)
     assert "image 1" in captured.err and "skipped" in captured.err and "could not decode" in captured.err
     rows = read_results(out_csv)
     targets = json.load(open(os.path.join(root, "test_targets_bop19.json")))
@@ -225,3 +225,36 @@ def test_demo_from_detections(tmp_path, capsys):
     pngs = sorted(p.name for p in out.iterdir() if p.suffix == ".png")
     assert pngs == ["overlay_000001_000000.png"]
     assert len(read_results(out / "estimated.csv")) == len(read_detections(out / "detections.json"))
+
+
+def test_estimate_cli_keeps_finished_images_and_resumes(hidden_split, tmp_path, monkeypatch, capsys):
+    """Ctrl-C after the first image leaves a valid OUT.partial (exit 130); --resume finishes the rest only."""
+    from cir.data.results import read_results
+    from cir.estimate import cli_estimate
+
+    root, dets = hidden_split
+    out_csv = tmp_path / "est.csv"
+    args = ["estimate", "--dataset", root, "--detections", dets, "--out", str(out_csv), "--flow", "dis",
+            "--hypotheses", "60", "--refine-top", "1", "--preset", "fast", "--quiet", "--no-targets"]
+    real = cli_estimate.estimate_dataset
+    seen = []
+
+    def interrupted_after_one(*a, sink=None, **kw):
+        def first_then_stop(rows):
+            sink(rows)
+            seen.append(rows[0].im_id)
+            raise KeyboardInterrupt
+        return real(*a, sink=first_then_stop, **kw)
+
+    monkeypatch.setattr(cli_estimate, "estimate_dataset", interrupted_after_one)
+    assert main(args) == 130
+    assert "interrupted" in capsys.readouterr().err and not out_csv.exists()
+    partial = read_results(str(out_csv) + ".partial")
+    assert {r.im_id for r in partial} == set(seen)
+    assert main(args) == 2  # a partial file is never overwritten without --resume
+    monkeypatch.setattr(cli_estimate, "estimate_dataset", real)
+    assert main(args + ["--resume"]) in (0, 1)
+    assert "resuming" in capsys.readouterr().err
+    rows = read_results(str(out_csv))
+    assert len({r.im_id for r in rows}) >= 2 and set(seen) <= {r.im_id for r in rows}
+    assert not os.path.exists(str(out_csv) + ".partial")

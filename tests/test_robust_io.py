@@ -7,6 +7,7 @@ import pytest
 import torch
 from hypothesis import HealthCheck, given, settings, strategies as st
 
+from _fuzz import edits, mutate
 from cir.data import results
 from cir.data.results import HEADER, PoseEstimate, read_results, write_results
 from cir.io import (EXIT_FAILED, EXIT_OK, EXIT_PARTIAL, Interrupts, OutputPathError, RunSummary, atomic_path,
@@ -147,22 +148,10 @@ def test_fuzz_results_reader_random_bytes(tmp_path, data):
 
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(edits=st.lists(st.tuples(st.integers(0, 10 ** 6), st.sampled_from(["insert", "delete", "replace"]),
-                                st.binary(min_size=1, max_size=4) | st.sampled_from(
-                                    [b",", b" ", b"\n", b"\r", b"nan", b"inf", b"-", b"e999999999", b"\xef\xbb\xbf",
-                                     b"1e-9999", b"sNaN", b"9" * 30, b"_", b"\x00"])),
-                      min_size=1, max_size=6))
-def test_fuzz_results_reader_mutations(tmp_path, edits):
-    data = bytearray(_valid_csv())
-    for pos, op, chunk in edits:
-        at = pos % (len(data) + 1)
-        if op == "insert":
-            data[at:at] = chunk
-        elif op == "delete":
-            del data[at:at + len(chunk)]
-        else:
-            data[at:at + len(chunk)] = chunk
-    _check_reader(tmp_path, bytes(data))
+@given(changes=edits([b",", b" ", b"\n", b"\r", b"nan", b"inf", b"-", b"e999999999", b"\xef\xbb\xbf", b"1e-9999",
+                      b"sNaN", b"9" * 30, b"_", b"\x00"]))
+def test_fuzz_results_reader_mutations(tmp_path, changes):
+    _check_reader(tmp_path, mutate(_valid_csv(), changes))
 
 
 # --- summary and interrupts --------------------------------------------------------------------------------

@@ -13,13 +13,16 @@ A broken image (unreadable, no depth in RGB-D mode) is reported and skipped; the
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, ContextManager
 
 import numpy as np
+
+from ..io import EXIT_INTERRUPTED, Interrupts, OutputPathError, check_output_file, describe_error
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
@@ -48,6 +51,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--models", default="models", help="models folder inside the dataset (default: models)")
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (default 0: torch's own; 1 on a busy machine)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue an interrupted run from OUT.partial, skipping the images it holds")
 
 
 def _stderr(msg: str) -> None:
@@ -97,8 +102,14 @@ def load_targets(path: str) -> list[dict]:
 
 def estimate_dataset(dataset: Any, detections: list, estimator: Any, *, mode: str = "rgbd",
                      report: Callable[[str], None] = _stderr, progress: bool = True,
-                     keep_outputs: bool = False) -> EstimateRun:
-    """Estimate poses for ``detections`` (already filtered) on a BopDataset, image by image."""
+                     keep_outputs: bool = False, done: set | None = None,
+                     sink: Callable[[list], None] | None = None,
+                     critical: Callable[[], ContextManager] = contextlib.nullcontext) -> EstimateRun:
+    """Estimate poses for ``detections`` (already filtered) on a BopDataset, image by image.
+
+    ``done``: (scene_id, im_id) to leave out (a resumed run's finished images). ``sink`` gets each
+    image's estimates as soon as they are ready, inside a ``critical()`` block (see ``cir.io``).
+    """
     from tqdm import tqdm
 
     from ..data.results import PoseEstimate
@@ -112,7 +123,7 @@ def estimate_dataset(dataset: Any, detections: list, estimator: Any, *, mode: st
         report(f"{groups[key][0].where}: scene {key[0]} image {key[1]} is not in {dataset.split_path}; "
                f"its {len(groups[key])} detection(s) skipped")
         run.skipped_detections += len(groups[key])
-    order = [k for k in dataset.image_keys if k in groups]
+    order = [k for k in dataset.image_keys if k in groups and k not in (done or ())]
     bar = tqdm(order, desc="cir estimate", unit="img", disable=not progress, file=sys.stderr)
     for scene_id, im_id in bar:
         start = time.perf_counter()
@@ -133,16 +144,20 @@ def estimate_dataset(dataset: Any, detections: list, estimator: Any, *, mode: st
             continue
         try:
             out = estimator.estimate(rgb, depth, image.K, dets)
-        except ValueError as err:
-            report(f"{where_im}: {err}; its {len(dets)} detection(s) skipped")
+        except Exception as err:  # one bad image never costs the others (Ctrl-C is not an Exception)
+            report(f"{where_im}: {describe_error(err)}; its {len(dets)} detection(s) skipped")
             run.skipped_images += 1
             run.skipped_detections += len(dets)
             continue
         elapsed = time.perf_counter() - start
         det_times = [d.time for d in dets if d.time is not None and d.time >= 0]
         total = elapsed + (max(det_times) if det_times else 0.0)
-        for det, pose, score in zip(dets, out.poses, out.scores):
-            run.estimates.append(PoseEstimate(scene_id, im_id, det.obj_id, pose, float(score), float(total)))
+        rows = [PoseEstimate(scene_id, im_id, det.obj_id, pose, float(score), float(total))
+                for det, pose, score in zip(dets, out.poses, out.scores)]
+        if sink is not None:
+            with critical():
+                sink(rows)
+        run.estimates.extend(rows)
         for k, v in out.timings.items():
             run.timings[k] = run.timings.get(k, 0.0) + v
         run.images += 1
@@ -156,17 +171,19 @@ def estimate_dataset(dataset: Any, detections: list, estimator: Any, *, mode: st
 def run(args: argparse.Namespace) -> int:
     from ..data.bop import BopDataset
     from ..data.objects import Objects
-    from ..data.results import write_results
+    from ..data.results import PartialResults
     from ..refine.cli_refine import make_refiner
     from .detections import filter_detections, read_detections
     from .estimator import Estimator
-
-    from ..io import OutputPathError, check_output_file
 
     try:  # before any work: a bad --out fails in the first second, not after the last image
         check_output_file(args.out, "--out")
     except OutputPathError as err:
         _stderr(f"error: {err}")
+        return 2
+    if os.path.exists(args.out + ".partial") and not args.resume:
+        _stderr(f"error: {args.out}.partial holds the finished images of an interrupted run: continue it with "
+                "--resume, or delete it to start again")
         return 2
     if args.hypotheses < 1:
         _stderr(f"error: --hypotheses must be at least 1, got {args.hypotheses}")
@@ -202,13 +219,31 @@ def run(args: argparse.Namespace) -> int:
         print(f"cir estimate: {len(kept)} of {len(dets)} detection(s) kept"
               + (" (targets)" if targets is not None else "") + f", {len(estimator.grid)} rotation hypotheses",
               file=sys.stderr)
-        result = estimate_dataset(ds, kept, estimator, mode=args.mode, progress=not args.quiet)
+        out = PartialResults(args.out, resume=args.resume)
     except (OSError, RuntimeError, ValueError, KeyError) as err:
-        _stderr(f"error: {err}")
+        _stderr(f"error: {describe_error(err)}")
         return 2
-    write_results(args.out, result.estimates)
+    if out.kept:
+        _stderr(f"resuming {out.partial}: {len(out.done)} image(s) already done, {len(out.kept)} pose(s)")
+    try:
+        with Interrupts() as interrupts:
+            result = estimate_dataset(ds, kept, estimator, mode=args.mode, progress=not args.quiet, done=out.done,
+                                      sink=out.append, critical=interrupts.critical)
+        out.finish()
+    except KeyboardInterrupt:
+        out.close()
+        _stderr(f"interrupted: the finished images are in {out.partial} (a valid results CSV); "
+                "continue with the same command and --resume")
+        return EXIT_INTERRUPTED
+    except (OSError, RuntimeError, ValueError, KeyError) as err:
+        out.close()
+        _stderr(f"error: {describe_error(err)}; the finished images are in {out.partial}")
+        return 2
     per_image = np.mean(result.image_seconds) if result.image_seconds else 0.0
     stages = ", ".join(f"{k} {v / max(result.images, 1):.2f}" for k, v in result.timings.items() if k != "total")
     print(f"cir estimate: {len(result.estimates)} pose(s) in {result.images} image(s) ({per_image:.2f} s/image: "
           f"{stages}), {result.skipped_images} image(s) skipped; wrote {args.out}")
-    return 0 if result.estimates or not kept else 1
+    # the exit codes of every command (README): 0 all done, 1 some skipped, 2 nothing done
+    if kept and not result.estimates and not out.kept:
+        return 2
+    return 1 if result.skipped_images or result.skipped_detections else 0

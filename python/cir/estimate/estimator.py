@@ -17,15 +17,14 @@ comes from the box only and scoring uses the masks only.
 """
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
 
-from .detections import Detection, as_detections
+from .detections import as_detections
 from .hypotheses import (DEFAULT_HYPOTHESES, grid_spacing, initial_translation, model_centre, reduce_by_symmetry,
                          rotation_angle, rotation_grid, symmetry_rotations)
 from .scoring import HypothesisScorer

@@ -49,16 +49,38 @@ def score_table(before, after, time_before: float | None = None, time_after: flo
     return "\n".join(lines)
 
 
+def _synthesise(args: argparse.Namespace, data: str):
+    """The demo's scene: a small synthetic BOP dataset written to ``data``."""
+    from ..data.bop import BopDataset
+    from ..data.synth import generate
+
+    print(f"cir demo: synthesising {args.images} image(s) into {data}")
+    generate(data, scenes=1, images=args.images, seed=args.seed, num_procedural=6, objects_per_image=(3, 5), progress=False)
+    return BopDataset(data)
+
+
+def _refiner(args: argparse.Namespace, objects):
+    """The refiner the options name, or None after printing why not."""
+    from .cli_refine import make_refiner
+
+    try:
+        if args.weights and args.flow:
+            raise ValueError("give --weights or --flow, not both")
+        return make_refiner(objects, weights=args.weights, flow=args.flow, preset=args.preset,
+                            threads=args.threads or None)
+    except (OSError, RuntimeError, ValueError) as err:
+        print(f"cir demo: error: {err}")
+        return None
+
+
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from ..data.bop import BopDataset
     from ..data.objects import Objects
     from ..data.results import write_results
-    from ..data.synth import generate
     from ..eval import score_estimates
     from ..render import Renderer
-    from .cli_refine import make_refiner, refine_estimates
+    from .cli_refine import refine_estimates
     from .noise import perturbed_ground_truth
     from .viz import overlay, write_png
 
@@ -67,21 +89,14 @@ def run(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     out = os.path.abspath(args.out)
     data = os.path.join(out, "dataset")
-    print(f"cir demo: synthesising {args.images} image(s) into {data}")
-    generate(data, scenes=1, images=args.images, seed=args.seed, num_procedural=6, objects_per_image=(3, 5), progress=False)
-    ds = BopDataset(data)
+    ds = _synthesise(args, data)
     init = perturbed_ground_truth(ds, seed=args.seed)
     write_results(os.path.join(out, "init.csv"), init)
     print(f"cir demo: {len(init)} ground-truth poses perturbed (Euler std 15 deg, translation std 1, 1, 5 cm)")
 
     objects = Objects(ds.load_objects())
-    try:
-        if args.weights and args.flow:
-            raise ValueError("give --weights or --flow, not both")
-        refiner = make_refiner(objects, weights=args.weights, flow=args.flow, preset=args.preset,
-                               threads=args.threads or None)
-    except (OSError, RuntimeError, ValueError) as err:
-        print(f"cir demo: error: {err}")
+    refiner = _refiner(args, objects)
+    if refiner is None:
         return 2
     what = "DIS flow" if args.flow == "dis" else f"learned model {args.weights or refiner.name}"
     print(f"cir demo: refining with {what}, {args.mode.upper()}, preset {args.preset!r}")
@@ -125,39 +140,29 @@ def run_from_detections(args: argparse.Namespace) -> int:
     import cv2
     import numpy as np
 
-    from ..data.bop import BopDataset
     from ..data.objects import Objects
     from ..data.results import PoseEstimate, write_results
-    from ..data.synth import generate
     from ..estimate.cli_estimate import estimate_dataset
     from ..estimate.detections import filter_detections, write_detections
     from ..estimate.estimator import Estimator
     from ..estimate.noisy_detections import noisy_detections
     from ..eval import score_estimates
     from ..render import Renderer
-    from .cli_refine import make_refiner
     from .viz import overlay, write_png
 
     start = time.perf_counter()
     out = os.path.abspath(args.out)
     data = os.path.join(out, "dataset")
-    print(f"cir demo: synthesising {args.images} image(s) into {data}")
-    generate(data, scenes=1, images=args.images, seed=args.seed, num_procedural=6, objects_per_image=(3, 5), progress=False)
-    ds = BopDataset(data)
+    ds = _synthesise(args, data)
     dets = filter_detections(noisy_detections(ds, seed=args.seed), targets=ds.targets)
     write_detections(os.path.join(out, "detections.json"), dets)
     print(f"cir demo: {len(dets)} noisy detection(s) from the ground truth (jittered boxes, eroded/dilated masks)")
     objects = Objects(ds.load_objects())
-    try:
-        if args.weights and args.flow:
-            raise ValueError("give --weights or --flow, not both")
-        refiner = make_refiner(objects, weights=args.weights, flow=args.flow, preset=args.preset,
-                               threads=args.threads or None)
-    except (OSError, RuntimeError, ValueError) as err:
-        print(f"cir demo: error: {err}")
+    refiner = _refiner(args, objects)
+    if refiner is None:
         return 2
     est = Estimator(objects=objects, refiner=refiner)
-    what = "DIS flow" if args.flow == "dis" else f"learned model {args.weights or refiner.flow}"
+    what = "DIS flow" if args.flow == "dis" else f"learned model {args.weights or refiner.name}"
     print(f"cir demo: estimating from the detections, {len(est.grid)} rotation hypotheses, refining the best "
           f"{est.refine_top} with {what}, {args.mode.upper()}")
     run = estimate_dataset(ds, dets, est, mode=args.mode, progress=False, keep_outputs=True)
