@@ -212,13 +212,18 @@ class BopScene:
             self._files[folder] = found
         return self._files[folder]
 
-    def image(self, im_id: int) -> BopImage:
+    def camera_of(self, im_id: int) -> tuple[np.ndarray, float | None]:
+        """(K, depth_scale or None) of an image, from scene_camera.json alone (no ground truth read)."""
         if im_id not in self.camera:
             raise KeyError(f"{self.camera_path}: no entry for im_id {im_id}")
         where = f"{self.camera_path}, im_id {im_id}"
         cam = self.camera[im_id]
         K = numbers(require(cam, "cam_K", where), 9, "cam_K", where).reshape(3, 3)
         depth_scale = number(cam["depth_scale"], "depth_scale", where) if "depth_scale" in cam else None
+        return K, depth_scale
+
+    def image(self, im_id: int) -> BopImage:
+        K, depth_scale = self.camera_of(im_id)
         gts = self.gt.get(im_id, [])
         infos = self.gt_info.get(im_id, [])
         if infos and len(infos) != len(gts):

@@ -74,15 +74,10 @@ class EstimateRun:
 
 def _image(dataset: Any, scene_id: int, im_id: int):
     """A BopImage with no instances: reads scene_camera.json and the pixels, never scene_gt*."""
-    from ..data.bop import BopImage, number, numbers, require
+    from ..data.bop import BopImage
 
     scene = dataset.scene(scene_id)
-    if im_id not in scene.camera:
-        raise KeyError(f"{scene.camera_path}: no entry for im_id {im_id}")
-    where = f"{scene.camera_path}, im_id {im_id}"
-    cam = scene.camera[im_id]
-    K = numbers(require(cam, "cam_K", where), 9, "cam_K", where).reshape(3, 3)
-    depth_scale = number(cam["depth_scale"], "depth_scale", where) if "depth_scale" in cam else None
+    K, depth_scale = scene.camera_of(im_id)
     return BopImage(scene, im_id, K, depth_scale, [])
 
 
