@@ -373,3 +373,44 @@ def write_detections(path: str | os.PathLike, detections: Iterable[Detection], *
         os.makedirs(parent, exist_ok=True)
     with open(path, "w") as f:
         json.dump(entries, f)
+
+
+MATCH_MIN_IOU = 0.1  # a pose's projected box and a detection's box overlap at least this much to pair them
+
+
+def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(A, B) intersection over union of (A, 4) and (B, 4) boxes given as (x1, y1, x2, y2) edges."""
+    a, b = np.asarray(a, np.float64).reshape(-1, 4), np.asarray(b, np.float64).reshape(-1, 4)
+    lo, hi = np.maximum(a[:, None, :2], b[None, :, :2]), np.minimum(a[:, None, 2:], b[None, :, 2:])
+    inter = np.prod(np.clip(hi - lo, 0, None), axis=-1)
+    area = lambda x: np.prod(np.clip(x[:, 2:] - x[:, :2], 0, None), axis=-1)  # noqa: E731
+    union = area(a)[:, None] + area(b)[None] - inter
+    return np.where(union > 0, inter / np.where(union > 0, union, 1), 0.0)
+
+
+def match_detections(detections: Sequence[Detection], obj_ids: Sequence[int], boxes: np.ndarray,
+                     min_iou: float = MATCH_MIN_IOU) -> list[Detection | None]:
+    """Pair each pose (its object and its projected box, (x1, y1, x2, y2)) with one detection of that object.
+
+    Greedy by IoU, each detection used once; a pose whose best free detection overlaps its box
+    less than ``min_iou`` gets None. Used to give ``cir refine`` a detector's mask for each
+    initial pose, as the authors' test does.
+    """
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+    if len(boxes) != len(obj_ids):
+        raise ValueError(f"match_detections: {len(obj_ids)} obj_ids but {len(boxes)} boxes")
+    out: list[Detection | None] = [None] * len(obj_ids)
+    if not detections or not len(boxes):
+        return out
+    iou = box_iou(boxes, np.stack([d.box_xyxy for d in detections]))
+    same = np.asarray(obj_ids)[:, None] == np.asarray([d.obj_id for d in detections])[None]
+    iou = np.where(same, iou, -1.0)
+    used: set[int] = set()
+    for flat in np.argsort(-iou, axis=None, kind="stable"):
+        i, j = divmod(int(flat), iou.shape[1])
+        if iou[i, j] < min_iou:
+            break
+        if out[i] is None and j not in used:
+            out[i] = detections[j]
+            used.add(j)
+    return out

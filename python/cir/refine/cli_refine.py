@@ -41,6 +41,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     source.add_argument("--flow", choices=("dis",), default=None, help="training-free DIS correspondences instead")
     parser.add_argument("--preset", choices=PRESET_NAMES, default="default", help="speed / accuracy trade-off")
     parser.add_argument("--targets-only", action="store_true", help="only images listed in test_targets_bop19.json")
+    parser.add_argument("--detections", metavar="DETS.json", default=None,
+                        help="a detector's BOP default-detections JSON: each initial pose gets the visible mask of the "
+                             "detection of its object whose box best overlaps its projected box (IoU >= 0.1), as the "
+                             "crops' object mask (the authors' test does this); poses with none refine without one")
     parser.add_argument("--models", default="models", help="models folder inside the dataset (default: models)")
     parser.add_argument("--threads", type=int, default=0,
                         help="torch CPU threads (default 0: torch's own setting, all cores; pass 1 on a machine "
@@ -73,7 +77,8 @@ def refine_estimates(dataset: Any, estimates: list, refiner: Any, *, mode: str =
                      report: Callable[[str], None] = _stderr, progress: bool = True, source: str = "init",
                      heatmaps: str | None = None, done: set | None = None,
                      sink: Callable[[list], None] | None = None,
-                     critical: Callable[[], ContextManager] = contextlib.nullcontext) -> DatasetRun:
+                     critical: Callable[[], ContextManager] = contextlib.nullcontext,
+                     detections: dict | None = None) -> DatasetRun:
     """Refine ``estimates`` (``PoseEstimate``, metres) on a ``BopDataset``, image by image.
 
     ``refiner.objects`` must hold every object named; rows that cannot be refined are passed to
@@ -83,6 +88,8 @@ def refine_estimates(dataset: Any, estimates: list, refiner: Any, *, mode: str =
     learned model gives them, for other estimators the images are reported without a file.
     ``done``: (scene_id, im_id) to leave out (a resumed run's finished images). ``sink`` gets each
     image's refined estimates as soon as they are ready, inside a ``critical()`` block.
+    ``detections``: ``{(scene_id, im_id): [Detection]}``; each pose is given the mask of its
+    matching detection (:func:`cir.data.detections.match_detections`).
     """
     from tqdm import tqdm
 
@@ -120,7 +127,8 @@ def refine_estimates(dataset: Any, estimates: list, refiner: Any, *, mode: str =
         where_im = f"scene {scene_id} image {im_id}"
         try:
             refined = _refine_image(dataset, scene_id, im_id, rows, refiner, mode, skip, report, heatmaps, run,
-                                    depth_units_problem)
+                                    depth_units_problem,
+                                    None if detections is None else detections.get((scene_id, im_id), []))
         except Exception as err:  # one bad image never costs the others
             skip(f"{where_im}: {describe_error(err)}; its {len(rows)} row(s) skipped", len(rows))
             continue
@@ -137,7 +145,8 @@ def refine_estimates(dataset: Any, estimates: list, refiner: Any, *, mode: str =
     return run
 
 
-def _refine_image(dataset, scene_id, im_id, rows, refiner, mode, skip, report, heatmaps, run, depth_units_problem):
+def _refine_image(dataset, scene_id, im_id, rows, refiner, mode, skip, report, heatmaps, run, depth_units_problem,
+                  detections=None):
     """The refined ``PoseEstimate`` of one image's rows (problem rows reported and left out)."""
     from ..data.results import PoseEstimate
     from .validate import check_depth, pose_problem
@@ -165,9 +174,12 @@ def _refine_image(dataset, scene_id, im_id, rows, refiner, mode, skip, report, h
             good.append((where, e))
     if not good:
         return []
+    masks = None if detections is None else _detection_masks(detections, good, objects, K, rgb.shape[:2], where_im,
+                                                            report)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        res = refiner.refine(rgb, depth, K, [e.obj_id for _, e in good], np.stack([e.pose for _, e in good]))
+        res = refiner.refine(rgb, depth, K, [e.obj_id for _, e in good], np.stack([e.pose for _, e in good]),
+                             masks=masks)
     for w in caught:  # reported with the image, and passed on to the caller's filters (the CLI ignores them)
         report(f"{where_im}: warning: {w.message}")
         warnings.warn(f"{where_im}: {w.message}", w.category, stacklevel=3)
@@ -194,6 +206,28 @@ def _refine_image(dataset, scene_id, im_id, rows, refiner, mode, skip, report, h
     for k, v in res.timings.items():
         run.timings[k] = run.timings.get(k, 0.0) + v
     return refined
+
+
+def _detection_masks(detections, good, objects, K, size, where_im, report):
+    """(M, H, W) masks for the rows ``good`` from the image's detections; all ones where none matches."""
+    from ..data.crops import project_points
+    from ..data.detections import match_detections
+
+    boxes = []
+    for _, e in good:
+        uv = project_points(np.asarray(objects[e.obj_id].points, np.float64), K, e.pose[None])[0].numpy()
+        boxes.append(np.concatenate([uv.min(0) - 0.5, uv.max(0) + 0.5]))
+    matched = match_detections(detections, [e.obj_id for _, e in good], np.stack(boxes))
+    masks = np.ones((len(good), *size), dtype=bool)
+    for k, ((where, e), det) in enumerate(zip(good, matched)):
+        if det is None:
+            report(f"{where}: {where_im}, obj_id {e.obj_id}: no detection of it overlaps its pose's box; "
+                   "refined without a mask")
+        else:
+            m = det.get_mask(size)
+            if m is not None:  # a box-only detection leaves the mask all ones
+                masks[k] = m
+    return masks
 
 
 def make_refiner(objects: Any, *, weights: str | None = None, flow: str | None = None, preset: str = "default",
@@ -237,6 +271,13 @@ def run(args: argparse.Namespace) -> int:
         used = sorted({e.obj_id for e in estimates if e.obj_id in known})
         objects = Objects(ds.load_objects(used))
         refiner = make_refiner(objects, weights=args.weights, flow=args.flow, preset=args.preset, threads=args.threads or None)
+        detections = None
+        if args.detections:
+            from ..data.detections import by_image, read_detections
+
+            size = ds.image_size  # (width, height) from camera.json, when there is one
+            detections = by_image(read_detections(args.detections, obj_ids=ds.obj_ids,
+                                                  image_size=None if size is None else (size[1], size[0])))
         out = PartialResults(args.out, resume=args.resume)
     except (OSError, RuntimeError, ValueError, KeyError) as err:
         _stderr(f"error: {describe_error(err)}")
@@ -248,7 +289,8 @@ def run(args: argparse.Namespace) -> int:
             warnings.simplefilter("ignore")  # each warning is reported already, with its image
             result = refine_estimates(ds, estimates, refiner, mode=args.mode, targets_only=args.targets_only,
                                       progress=not args.quiet, source=args.init, heatmaps=args.save_heatmaps,
-                                      done=out.done, sink=out.append, critical=interrupts.critical)
+                                      done=out.done, sink=out.append, critical=interrupts.critical,
+                                      detections=detections)
     except KeyboardInterrupt:
         out.close()
         _stderr(f"interrupted: the finished images are in {out.partial} (a valid results CSV); "
