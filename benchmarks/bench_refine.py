@@ -54,6 +54,10 @@ def main() -> None:
     ap.add_argument("--methods", default="dis", help="comma-separated: dis, a shipped model name, or a checkpoint")
     ap.add_argument("--views", type=int, default=None,
                     help="renders per object for every method (default: each preset's, 7 RGB-D / 13 RGB learned)")
+    ap.add_argument("--variants", default=None,
+                    help="schedule variants run side by side for every method, 'NAME=FIELD:VALUE,...;NAME=...' "
+                         "(RefineConfig fields; 'base=' is the preset as it is), e.g. "
+                         "'base=;fast=stop_mm:1,object_batch:1,crop_size:160x120'")
     ap.add_argument("--data", default=None, help="reuse/keep the synthetic dataset here")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1: the CPUs are shared, see below)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
@@ -70,12 +74,15 @@ def main() -> None:
     before = score_estimates(ds, init)
     score_s = time.perf_counter() - t0
     rows = []
-    for method, preset in ((m, p) for m in args.methods.split(",") for p in args.presets.split(",")):
+    variants = parse_variants(args.variants)
+    for method, preset, (variant, changes) in ((m, p, v) for m in args.methods.split(",")
+                                               for p in args.presets.split(",") for v in variants.items()):
         for mode in args.modes.split(","):
             refiner = (make_refiner(objects, flow="dis", preset=preset) if method == "dis"
                        else make_refiner(objects, weights=method, preset=preset))
             if args.views is not None:
                 refiner.configure(num_views=args.views)
+            refiner.configure(**changes)
             load0 = os.getloadavg()[0]
             start = time.perf_counter()
             run = refine_estimates(ds, init, refiner, mode=mode, progress=False, report=lambda m: None)
@@ -85,9 +92,12 @@ def main() -> None:
             n = max(run.objects, 1)
             used = refiner.setup(mode == "rgb")  # a shipped RGB-D model hands RGB images to DIS
             row = {
-                "method": os.path.basename(method) + (" (-> dis)" if used.fallback else ""), "mode": mode, "preset": preset, "objects": run.objects, "images": run.images, "skipped": run.skipped,
-                "config": {k: getattr(used.config, k) for k in ("outer_loops", "inner_loops", "solver_steps")}
+                "method": os.path.basename(method) + (" (-> dis)" if used.fallback else ""), "mode": mode, "preset": preset,
+                "variant": variant, "objects": run.objects, "images": run.images, "skipped": run.skipped,
+                "config": {k: getattr(used.config, k) for k in ("outer_loops", "inner_loops", "solver_steps",
+                                                                "crop_size", "stop_mm", "object_batch")}
                 | {"views": used.config.views_for(mode == "rgb")},
+                "iterations_per_object": run.iterations / n,
                 "ar_before": before.average_recall, "ar_after": after.average_recall,
                 **{f"ar_{m}_before": before.average_recall_of(m) for m in before.tables},
                 **{f"ar_{m}_after": after.average_recall_of(m) for m in after.tables},
@@ -97,18 +107,21 @@ def main() -> None:
                 "loadavg_start": load0, "loadavg_end": load1,
             }
             rows.append(row)
-            print(f"{row['method']:12s} {mode:5s} {preset:8s} AR {row['ar_before']:.3f} -> {row['ar_after']:.3f}  "
+            print(f"{row['method']:12s} {variant:8s} {mode:5s} {preset:8s} AR {row['ar_before']:.3f} -> {row['ar_after']:.3f}  "
                   f"{row['s_per_object']:.3f} s/object  (load {load0:.1f}-{load1:.1f})", flush=True)
 
-    header = ("| method | mode | preset | loops | objects | AR before | AR after | VSD | MSSD | MSPD | s/object | crop | render | flow | solve |\n"
-              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    header = ("| method | variant | mode | preset | loops | objects | AR before | AR after | VSD | MSSD | MSPD | s/object "
+              "| iterations/object | crop | render | flow | solve |\n"
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     lines = [header]
     for r in rows:
         lines.append(
-            f"| {r['method']} | {r['mode']} | {r['preset']} | {r['config']['outer_loops']}x{r['config']['inner_loops']}, "
-            f"{r['config']['views']} views | {r['objects']} | {r['ar_before']:.3f} | **{r['ar_after']:.3f}** | "
+            f"| {r['method']} | {r['variant']} | {r['mode']} | {r['preset']} | {r['config']['outer_loops']}x"
+            f"{r['config']['inner_loops']}, {r['config']['views']} views, {_size(r['config']['crop_size'])} | "
+            f"{r['objects']} | {r['ar_before']:.3f} | **{r['ar_after']:.3f}** | "
             f"{r['ar_vsd_before']:.2f}→{r['ar_vsd_after']:.2f} | {r['ar_mssd_before']:.2f}→{r['ar_mssd_after']:.2f} | "
-            f"{r['ar_mspd_before']:.2f}→{r['ar_mspd_after']:.2f} | {r['s_per_object']:.3f} | {r['s_crop_per_object']:.3f} | "
+            f"{r['ar_mspd_before']:.2f}→{r['ar_mspd_after']:.2f} | {r['s_per_object']:.3f} | "
+            f"{r['iterations_per_object']:.1f} | {r['s_crop_per_object']:.3f} | "
             f"{r['s_render_per_object']:.3f} | {r['s_flow_per_object']:.3f} | {r['s_solve_per_object']:.3f} |")
     table = "\n".join(lines)
     print(table)
@@ -122,6 +135,43 @@ def main() -> None:
         "rows": rows,
     }
     write_report(args.out, "bench_refine", result, "Refinement on a cir synth test set (held-out objects)", table)
+
+
+def _size(size) -> str:
+    return "x".join(str(v) for v in size) if size else "-"
+
+
+def _value(text: str):
+    if text.lower() == "none":
+        return None
+    if "x" in text:
+        return tuple(int(v) for v in text.split("x"))
+    try:
+        return int(text)
+    except ValueError:
+        return float(text)
+
+
+def parse_variants(spec: str | None) -> dict[str, dict]:
+    """``'base=;fast=stop_mm:1,crop_size:160x120'`` -> {"base": {}, "fast": {"stop_mm": 1, "crop_size": (160, 120)}}."""
+    if not spec:
+        return {"base": {}}
+    out = {}
+    for part in filter(None, (p.strip() for p in spec.split(";"))):
+        name, _, fields = part.partition("=")
+        if not name:
+            raise SystemExit(f"--variants: {part!r} has no name (NAME=FIELD:VALUE,...)")
+        changes = {}
+        for item in filter(None, fields.split(",")):
+            key, sep, value = item.partition(":")
+            if not sep:
+                raise SystemExit(f"--variants: {item!r} in {name!r} is not FIELD:VALUE")
+            try:
+                changes[key.strip()] = _value(value.strip())
+            except ValueError:
+                raise SystemExit(f"--variants: {item!r} in {name!r}: {value!r} is not a number, AxB or none") from None
+        out[name] = changes
+    return out
 
 
 if __name__ == "__main__":

@@ -175,3 +175,66 @@ def test_make_pairs_conventions_and_object_masks(scene):
     rgb_auth = make_pairs(s["rgb"], None, *args[2:], **kw, masks=masks, conventions="authors")
     assert torch.equal(rgb_cir.pairs.crop_mask, rgb_cir.pairs.render_mask[:, 0])
     assert torch.equal(rgb_auth.pairs.crop_mask, masked.pairs.crop_mask)
+
+
+def test_stop_mm_ends_the_loops_of_converged_objects(scene):
+    s = scene
+    est = OracleEstimator(s["gt"], s["renderer"], s["ids"])
+    cfg = RefineConfig(outer_loops=3, inner_loops=4, crop_size=CROP)
+    args = (s["rgb"], s["depth"], torch.from_numpy(K), s["ids"], s["points"], s["init"], s["renderer"], est)
+    full = refine_objects(*args, cfg)
+    assert full.iterations.tolist() == [12, 12] and len(full.history) == 3
+    early = refine_objects(*args, RefineConfig(outer_loops=3, inner_loops=4, crop_size=CROP, stop_mm=0.5))
+    # the oracle lands in one or two steps: each outer loop stops early, the last outer loops are skipped
+    assert (early.iterations < 6).all(), early.iterations
+    assert len(early.history) < 3
+    t_mm, deg = _errors(early.poses, s["gt"])
+    assert (t_mm < 1.0).all() and (deg < 0.1).all()
+
+
+class _Drift:
+    """Moves every object by 5 mm along x at each step: nothing ever converges."""
+
+    def begin(self, pairs):
+        return pairs
+
+    def revise(self, p, G, r2i, i2r):
+        from cir.correspondence import Revision
+        from cir.refine import induced as _induced
+
+        Gt = G.clone()
+        Gt[:, 0, 3] += 0.005
+        tgt_r2i = _induced.induced_r2i(Gt, p.Gr, p.K, p.render_invd)
+        tgt_i2r = _induced.induced_i2r(Gt, p.Gr, p.K, p.crop_invd)
+        ones = lambda t: torch.ones_like(t)  # noqa: E731
+        return Revision(tgt_r2i, ones(tgt_r2i), tgt_i2r, ones(tgt_i2r))
+
+
+def test_stop_mm_keeps_going_while_objects_move(scene):
+    s = scene
+    res = refine_objects(s["rgb"], s["depth"], torch.from_numpy(K), s["ids"], s["points"], s["init"], s["renderer"],
+                         _Drift(), RefineConfig(outer_loops=2, inner_loops=3, crop_size=CROP, stop_mm=1.0))
+    assert res.iterations.tolist() == [6, 6]
+    assert len(res.history) == 2
+
+
+def test_object_batch_refines_in_chunks_with_the_same_result(scene):
+    from cir.refine.estimators import make_estimator
+
+    s = scene
+    est = make_estimator("dis")
+    args = (s["rgb"], s["depth"], torch.from_numpy(K), s["ids"], s["points"], s["init"], s["renderer"], est)
+    together = refine_objects(*args, RefineConfig(outer_loops=2, inner_loops=2, crop_size=CROP))
+    apart = refine_objects(*args, RefineConfig(outer_loops=2, inner_loops=2, crop_size=CROP, object_batch=1))
+    assert torch.allclose(together.poses, apart.poses, atol=1e-9)
+    assert apart.scores.shape == (2,) and apart.boxes.shape == (2, 4) and apart.stalled.shape == (2,)
+    assert len(apart.history) == 2 and apart.history[0].shape == (2, 4, 4)
+    assert apart.iterations.tolist() == [4, 4]
+    assert set(apart.timings) == set(together.timings)
+
+
+@pytest.mark.parametrize("field, value", [("stop_mm", 0), ("stop_mm", -1.0), ("stop_mm", float("nan")),
+                                          ("stop_mm", True), ("object_batch", 0), ("object_batch", 1.5)])
+def test_adaptive_settings_are_checked(field, value):
+    with pytest.raises(ValueError, match=f"RefineConfig.{field}"):
+        RefineConfig(**{field: value}).validate()

@@ -82,17 +82,39 @@ class NetworkEstimator:
         corr_mode: ``"all_pairs"`` (one volume per pair, fastest lookups), ``"on_the_fly"``
             (no volume, flat memory) or ``"auto"`` (all pairs while the volume and its pooled levels
             stay under 2 GiB: one object of the paper config with 7 renders takes 1.7 GB in float32).
+        channels_last: run the convolutions on channels-last tensors (the network's weights are
+            converted on first use). None (default): at inference on the CPU, where it is about 1.4x
+            faster (benchmarks/bench_model.py); the results differ from channels-first in float
+            rounding only.
     """
 
-    def __init__(self, network: CIRNetwork, backend: str = "auto", corr_mode: str = "auto") -> None:
+    def __init__(self, network: CIRNetwork, backend: str = "auto", corr_mode: str = "auto",
+                 channels_last: bool | None = None) -> None:
         if not isinstance(network, CIRNetwork):
             raise TypeError(f"NetworkEstimator: network must be a CIRNetwork, got {type(network).__name__}")
         if backend not in ("auto", "native", "torch"):
             raise ValueError(f"NetworkEstimator: backend must be 'auto', 'native' or 'torch', got {backend!r}")
         if corr_mode not in CORR_MODES:
             raise ValueError(f"NetworkEstimator: corr_mode must be one of {CORR_MODES}, got {corr_mode!r}")
+        if channels_last not in (None, True, False):
+            raise ValueError(f"NetworkEstimator: channels_last must be None, True or False, got {channels_last!r}")
         self.network, self.backend, self.corr_mode = network, backend, corr_mode
+        self.channels_last = channels_last
         self.conventions: Conventions = conventions_of(network.config)
+
+    def _layout(self, device: torch.device) -> torch.memory_format:
+        """The memory format of this call's convolutions (see ``channels_last``)."""
+        use = self.channels_last
+        if use is None:
+            use = device.type == "cpu" and not (torch.is_grad_enabled() and self.network.training)
+        if not use:
+            return torch.contiguous_format
+        # the context encoder and the update block; the feature encoder's instance norms are slower so
+        for part in (self.network.cnet, self.network.update):
+            w = next(m.weight for m in part.modules() if isinstance(m, torch.nn.Conv2d))
+            if not w.is_contiguous(memory_format=torch.channels_last):
+                part.to(memory_format=torch.channels_last)
+        return torch.channels_last
 
     @classmethod
     def from_checkpoint(
@@ -194,6 +216,7 @@ class NetworkEstimator:
         dtype, device = net_.dtype, net_.device
         P = B * 2 * N
 
+        layout = self._layout(device)
         crop_rgb = pairs.crop_rgb.to(device, dtype)
         render_rgb = pairs.render_rgb.to(device, dtype)
         fmaps = net_.features(torch.cat([render_rgb, crop_rgb[:, None]], dim=1))  # (B, N+1, F, H, W)
@@ -232,8 +255,8 @@ class NetworkEstimator:
             batch=B,
             renders=N,
             corr=corr,
-            net=net.reshape(P, -1, H, W),
-            inp=inp.reshape(P, -1, H, W),
+            net=net.reshape(P, -1, H, W).contiguous(memory_format=layout),
+            inp=inp.reshape(P, -1, H, W).contiguous(memory_format=layout),
             src_valid=mask_src & (invd_src > 0),
             tgt_invd=torch.where(invd_tgt > 0, invd_tgt, torch.full_like(invd_tgt, MISSING_INVD)).reshape(P, 1, H, W),
             tgt_mask=mask_tgt.to(dtype).reshape(P, 1, H, W),
@@ -334,7 +357,10 @@ class NetworkEstimator:
         # the authors' flow encoder reads the (H, W, 3) memory as (3, H, W): a reshape, no permute
         resid = resid.reshape(P, 3, H, W) if self.conventions.raw_residual else resid.permute(0, 3, 1, 2)
 
-        net, delta, logits = self.network.update(state.net, state.inp, corr, resid, dz)
+        layout = self._layout(device)
+        corr, resid, dz = (t.contiguous(memory_format=layout) for t in (corr, resid, dz))
+        net, delta, logits = self.network.update(state.net.contiguous(memory_format=layout),
+                                                 state.inp.contiguous(memory_format=layout), corr, resid, dz)
         delta = delta.permute(0, 2, 3, 1).reshape(B, 2 * N, H, W, 3)
         logits = logits.permute(0, 2, 3, 1).reshape(B, 2 * N, H, W, 3)
 

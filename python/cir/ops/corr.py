@@ -91,8 +91,17 @@ class _WindowsNative(torch.autograd.Function):
 def _pooled_levels(x: torch.Tensor, num_levels: int) -> list[torch.Tensor]:
     levels = [x]
     for _ in range(num_levels - 1):
-        levels.append(F.avg_pool2d(levels[-1], 2, stride=2))
+        levels.append(_halve(levels[-1]))
     return levels
+
+
+def _halve(x: torch.Tensor) -> torch.Tensor:
+    # 2x2 average pooling (stride 2, odd edges dropped) as F.avg_pool2d, 1.6-3x faster on the
+    # one-channel volume levels: avg_pool2d's CPU kernel is slow for C=1
+    h, w = x.shape[-2] // 2, x.shape[-1] // 2
+    x = x[..., : 2 * h, : 2 * w]
+    rows = x[..., 0::2, :] + x[..., 1::2, :]
+    return (rows[..., 0::2] + rows[..., 1::2]) * 0.25
 
 
 def _otf_torch_forward(f1, f2_levels, coords, radius, scale):

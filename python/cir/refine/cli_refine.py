@@ -70,6 +70,7 @@ class DatasetRun:
     images: int = 0  # images refined
     timings: dict[str, float] = field(default_factory=dict)  # summed seconds per stage
     objects: int = 0
+    iterations: int = 0  # inner iterations run, summed over the objects
     summary: RunSummary = field(default_factory=RunSummary)  # images done, skip reasons, stalled objects
 
 
@@ -205,6 +206,8 @@ def _refine_image(dataset, scene_id, im_id, rows, refiner, mode, skip, report, h
                 report(f"{where_im}: could not write its heat map file ({err}); poses kept")
     for k, v in res.timings.items():
         run.timings[k] = run.timings.get(k, 0.0) + v
+    if getattr(res, "iterations", None) is not None:
+        run.iterations += int(np.asarray(res.iterations).sum())
     return refined
 
 

@@ -40,6 +40,7 @@ class LoopResult:
     confidence: dict[str, torch.Tensor] | None = None
     crop_size: tuple[int, int] | None = None  # (width, height) the crops were taken at
     stalled: torch.Tensor | None = None  # (B,) bool: BD-PnP found its system singular or empty at some step
+    iterations: torch.Tensor | None = None  # (B,) int: inner iterations each object ran (fewer with stop_mm)
 
 
 class _Clock:
@@ -95,6 +96,11 @@ def refine_objects(
         raise ValueError("refine_objects: config.crop_size is None; pass replace(config, "
                          "crop_size=config.crop_size_for(estimator))")
     config = config.validate()
+    if config.object_batch is not None and config.object_batch < len(poses):
+        chunks = [slice(i, i + config.object_batch) for i in range(0, len(poses), config.object_batch)]
+        return _joined([
+            refine_objects(rgb, depth, K, list(obj_ids)[c], points[c], poses[c], renderer, estimator, config,
+                           masks=None if masks is None else masks[c]) for c in chunks])
     rgb_only = depth is None
     solver = solver_settings(estimator, rgb_only)
     conventions = conventions_for(estimator)
@@ -104,19 +110,35 @@ def refine_objects(
     G = poses.detach().to(torch.float64).clone()
     history: list[torch.Tensor] = []
     stalled = torch.zeros(len(G), dtype=torch.bool)
+    iterations = torch.zeros(len(G), dtype=torch.long)
+    finished = torch.zeros(len(G), dtype=torch.bool)  # stop_mm: no further outer loop for these
     w_r2i = render_mask = None
     rev: Revision | None = None
     boxes = None
     for _ in range(config.outer_loops):
+        if finished.all():
+            break
         made = make_pairs(rgb, depth, K, G, points, obj_ids, renderer, crop_size=config.crop_size, num_views=N,
                           stride=config.stride, clock=clock, masks=masks, conventions=conventions)
         boxes, render_mask = made.boxes, made.pairs.render_mask
         state = begin(estimator, made.pairs, clock=clock)
+        G_outer, settled = G, finished.clone()
         for it in range(config.inner_loops):
             out = inner_step(estimator, state, G, solver_steps=config.solver_steps, solver=solver, renderer=renderer,
                              obj_ids=obj_ids, refresh_depth=it + 1 < config.inner_loops, clock=clock)
-            G, rev, w_r2i = out.G, out.revision, out.w_r2i
-            stalled |= out.stalled
+            rev, w_r2i = out.revision, out.w_r2i
+            stalled |= out.stalled & ~settled
+            iterations += (~settled).long()
+            if config.stop_mm is None:
+                G = out.G
+                continue
+            G_new = torch.where(settled[:, None, None], G, out.G)  # settled objects keep their pose
+            settled |= largest_motion_mm(G, G_new, points) < config.stop_mm
+            G = G_new
+            if settled.all():
+                break
+        if config.stop_mm is not None:
+            finished |= largest_motion_mm(G_outer, G, points) < config.stop_mm
         history.append(G.clone())
     scores = _score(w_r2i, render_mask) if w_r2i is not None else torch.zeros(len(G))
     timings = dict(clock.t)
@@ -124,7 +146,36 @@ def refine_objects(
     extras = None if rev is None else rev.extras
     return LoopResult(poses=G, scores=scores, timings=timings, history=history,
                       extras=extras, boxes=boxes, confidence=_confidence(extras), crop_size=tuple(config.crop_size),
-                      stalled=stalled)
+                      stalled=stalled, iterations=iterations)
+
+
+def largest_motion_mm(G0: torch.Tensor, G1: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """(B,) the largest distance in millimetres any model point (B, P, 3) moves from pose G0 to G1."""
+    dR = (G1[:, :3, :3] - G0[:, :3, :3]).to(points.dtype)
+    dt = (G1[:, :3, 3] - G0[:, :3, 3]).to(points.dtype)
+    return 1e3 * (points @ dR.transpose(1, 2) + dt[:, None]).norm(dim=-1).amax(dim=1)
+
+
+def _joined(parts: list[LoopResult]) -> LoopResult:
+    """One LoopResult from those of consecutive chunks of the objects (``object_batch``)."""
+    cat = lambda xs: torch.cat(xs) if all(x is not None for x in xs) else None  # noqa: E731
+    longest = max(len(p.history) for p in parts)
+    history = [torch.cat([p.history[min(k, len(p.history) - 1)] for p in parts]) for k in range(longest)]
+    timings = {k: sum(p.timings.get(k, 0.0) for p in parts) for k in parts[0].timings}
+    extras = None
+    if all(p.extras for p in parts):  # per-object tensors joined; other entries from the last chunk
+        extras = dict(parts[-1].extras)
+        for k, v in parts[-1].extras.items():
+            if isinstance(v, torch.Tensor) and all(isinstance(p.extras.get(k), torch.Tensor) for p in parts) \
+                    and all(p.extras[k].dim() > 0 and len(p.extras[k]) == len(p.poses) for p in parts):
+                extras[k] = torch.cat([p.extras[k] for p in parts])
+    confidence = None
+    if all(p.confidence is not None for p in parts):
+        confidence = {d: torch.cat([p.confidence[d] for p in parts]) for d in ("r2i", "i2r")}
+    return LoopResult(poses=cat([p.poses for p in parts]), scores=cat([p.scores for p in parts]), timings=timings,
+                      history=history, extras=extras, boxes=cat([p.boxes for p in parts]), confidence=confidence,
+                      crop_size=parts[0].crop_size, stalled=cat([p.stalled for p in parts]),
+                      iterations=cat([p.iterations for p in parts]))
 
 
 def _confidence(extras: dict[str, Any] | None) -> dict[str, torch.Tensor] | None:

@@ -29,6 +29,11 @@ class RefineConfig:
             network size (``estimator.config.crop_width/crop_height``, e.g. 224 x 160 for ``small``)
             and otherwise the authors' 320 x 240 (DIS, oracle). See :meth:`crop_size_for`.
         stride: the correspondence grid is the crop subsampled by this factor (1/4).
+        stop_mm: adaptive loops. An object stops its inner iterations once one moves no model
+            point by more than this many millimetres, and its outer loops once a whole outer loop
+            moved it less; None (default) runs every loop. It saves time per object when objects
+            refine one at a time (``object_batch=1``); in a batch they stop together.
+        object_batch: how many objects of an image go through the loop together; None: all.
     """
 
     outer_loops: int = 3
@@ -37,6 +42,8 @@ class RefineConfig:
     num_views: int | None = None
     crop_size: tuple[int, int] | None = None
     stride: int = 4
+    stop_mm: float | None = None
+    object_batch: int | None = None
 
     def crop_size_for(self, estimator: Any = None) -> tuple[int, int]:
         """(width, height) of the crops with this estimator: explicit, the network's, or 320 x 240."""
@@ -52,6 +59,12 @@ class RefineConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"RefineConfig.{name} must be an int >= 1, got {value!r}")
+        if self.stop_mm is not None and not (isinstance(self.stop_mm, (int, float)) and not isinstance(self.stop_mm, bool)
+                                             and self.stop_mm > 0 and self.stop_mm < float("inf")):
+            raise ValueError(f"RefineConfig.stop_mm must be None or a positive number of millimetres, got {self.stop_mm!r}")
+        if self.object_batch is not None and not (isinstance(self.object_batch, int)
+                                                  and not isinstance(self.object_batch, bool) and self.object_batch >= 1):
+            raise ValueError(f"RefineConfig.object_batch must be None or an int >= 1, got {self.object_batch!r}")
         if self.num_views is not None and not (isinstance(self.num_views, int) and 1 <= self.num_views <= 13):
             raise ValueError(f"RefineConfig.num_views must be None or 1..13, got {self.num_views!r}")
         if self.crop_size is None:

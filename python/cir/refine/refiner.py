@@ -53,6 +53,7 @@ class RefineOutput:
     extras: dict[str, Any] | None = None  # the estimator's last extras (e.g. confidence maps)
     confidence: ConfidenceMaps | None = None  # last iteration's maps, only from a learned model
     stalled: np.ndarray | None = None  # (M,) bool: BD-PnP met a singular or empty system (the pose kept its value)
+    iterations: np.ndarray | None = None  # (M,) inner iterations each object ran (fewer with RefineConfig.stop_mm)
 
 
 class Refiner:
@@ -169,7 +170,8 @@ class Refiner:
         if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) != len(obj_ids):
             raise ValueError(f"init_poses: expected ({len(obj_ids)}, 4, 4) for {len(obj_ids)} obj_ids, got {poses.shape}")
         if not obj_ids:
-            return RefineOutput(np.zeros((0, 4, 4)), np.zeros(0), {"total": 0.0}, stalled=np.zeros(0, bool))
+            return RefineOutput(np.zeros((0, 4, 4)), np.zeros(0), {"total": 0.0}, stalled=np.zeros(0, bool),
+                                iterations=np.zeros(0, np.int64))
         for i, o in enumerate(obj_ids):
             if o not in objects:
                 raise ValueError(f"obj_ids[{i}] = {o} is not among the objects {sorted(objects)}")
@@ -213,4 +215,5 @@ class Refiner:
                                         boxes=res.boxes.detach().cpu().numpy().astype(np.float64),
                                         crop_size=tuple(res.crop_size), stride=setup.config.stride, offset=GRID_OFFSET)
         return RefineOutput(res.poses.numpy(), res.scores.numpy().astype(np.float64), res.timings,
-                            [h.numpy() for h in res.history], res.extras, confidence, res.stalled.numpy())
+                            [h.numpy() for h in res.history], res.extras, confidence, res.stalled.numpy(),
+                            res.iterations.numpy())
