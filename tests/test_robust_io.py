@@ -202,6 +202,26 @@ def test_depth_in_wrong_units_is_found():
     assert "units" in depth_units_problem(eight_bit, _pose(0.8), K, CUBE)
 
 
+def test_depth_units_are_judged_per_image_not_per_object():
+    from cir.refine.validate import depth_units_problem, image_depth_units_problem
+
+    depth = np.full((240, 320), 0.5)
+    near, far = _pose(0.5), _pose(0.5)
+    far[0, 3] = 0.15
+    # the second object (its box: x 251..319, y 65..175) is mostly hidden: 70% of its box sees 1.6 m
+    depth[65:143, 240:] = 1.6
+    assert depth_units_problem(depth, far, K, CUBE) is None  # not the whole box: not wrong units
+    depth[65:176, 240:] = 1.6
+    assert "units" in depth_units_problem(depth, far, K, CUBE)  # all of it: that object alone says so
+    assert image_depth_units_problem(depth, [near, far], K, [CUBE, CUBE]) is None
+    wrong = np.full((240, 320), 0.05)
+    assert "depth_scale" in image_depth_units_problem(wrong, [near, far], K, [CUBE, CUBE])
+    # one object agrees: the image's units are right, the other object is just off
+    mixed = wrong.copy()
+    mixed[:, :150] = 0.5
+    assert image_depth_units_problem(mixed, [_pose(0.5), far], K, [CUBE, CUBE]) is None
+
+
 def test_refiner_refuses_depth_in_wrong_units_unless_told(tiny_objects):
     import cir
 

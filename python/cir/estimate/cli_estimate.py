@@ -99,11 +99,13 @@ def estimate_dataset(dataset: Any, detections: list, estimator: Any, *, mode: st
                      report: Callable[[str], None] = _stderr, progress: bool = True,
                      keep_outputs: bool = False, done: set | None = None,
                      sink: Callable[[list], None] | None = None,
-                     critical: Callable[[], ContextManager] = contextlib.nullcontext) -> EstimateRun:
+                     critical: Callable[[], ContextManager] = contextlib.nullcontext,
+                     unknown_images: bool = True) -> EstimateRun:
     """Estimate poses for ``detections`` (already filtered) on a BopDataset, image by image.
 
     ``done``: (scene_id, im_id) to leave out (a resumed run's finished images). ``sink`` gets each
     image's estimates as soon as they are ready, inside a ``critical()`` block (see ``cir.io``).
+    ``unknown_images=False``: detections of images the dataset lacks go unreported (ranks other than 0).
     """
     from tqdm import tqdm
 
@@ -114,7 +116,7 @@ def estimate_dataset(dataset: Any, detections: list, estimator: Any, *, mode: st
     run = EstimateRun([])
     all_images = set(dataset.image_keys)
     groups = by_image(detections)
-    for key in sorted(set(groups) - all_images):
+    for key in sorted(set(groups) - all_images) if unknown_images else ():
         report(f"{groups[key][0].where}: scene {key[0]} image {key[1]} is not in {dataset.split_path}; "
                f"its {len(groups[key])} detection(s) skipped")
         run.skipped_detections += len(groups[key])
@@ -166,19 +168,25 @@ def estimate_dataset(dataset: Any, detections: list, estimator: Any, *, mode: st
 def run(args: argparse.Namespace) -> int:
     from ..data.bop import BopDataset
     from ..data.objects import Objects
-    from ..data.results import PartialResults
+    from ..distributed import ShardedResults, from_environment, leftover_problem
     from ..refine.cli_refine import make_refiner
     from .detections import filter_detections, read_detections
     from .estimator import Estimator
 
+    try:
+        info = from_environment()
+    except ValueError as err:
+        _stderr(f"error: {err}")
+        return 2
+    say = _stderr if not info.enabled else (lambda m: _stderr(f"rank {info.rank}: {m}"))
     try:  # before any work: a bad --out fails in the first second, not after the last image
         check_output_file(args.out, "--out")
     except OutputPathError as err:
-        _stderr(f"error: {err}")
+        say(f"error: {err}")
         return 2
-    if os.path.exists(args.out + ".partial") and not args.resume:
-        _stderr(f"error: {args.out}.partial holds the finished images of an interrupted run: continue it with "
-                "--resume, or delete it to start again")
+    leftover = leftover_problem(args.out, info, args.resume)
+    if leftover:
+        say(f"error: {leftover}")
         return 2
     if args.hypotheses < 1:
         _stderr(f"error: --hypotheses must be at least 1, got {args.hypotheses}")
@@ -211,34 +219,47 @@ def run(args: argparse.Namespace) -> int:
 
             torch.set_num_threads(args.threads)
         estimator = Estimator(objects=objects, refiner=refiner, hypotheses=args.hypotheses, refine_top=args.refine_top)
-        print(f"cir estimate: {len(kept)} of {len(dets)} detection(s) kept"
-              + (" (targets)" if targets is not None else "") + f", {len(estimator.grid)} rotation hypotheses",
-              file=sys.stderr)
-        out = PartialResults(args.out, resume=args.resume)
+        if info.is_main:
+            print(f"cir estimate: {len(kept)} of {len(dets)} detection(s) kept"
+                  + (" (targets)" if targets is not None else "") + f", {len(estimator.grid)} rotation hypotheses",
+                  file=sys.stderr)
+        out = ShardedResults(args.out, info, resume=args.resume)
     except (OSError, RuntimeError, ValueError, KeyError) as err:
-        _stderr(f"error: {describe_error(err)}")
+        say(f"error: {describe_error(err)}")
         return 2
+    wanted = {(d.scene_id, d.im_id) for d in kept}
+    images = [k for k in ds.image_keys if k in wanted]  # with work, in dataset order: the shards and the merge
     if out.kept:
-        _stderr(f"resuming {out.partial}: {len(out.done)} image(s) already done, {len(out.kept)} pose(s)")
+        say(f"resuming {out.results.partial}: {len(out.results.done)} image(s) already done, {out.kept} pose(s)")
     try:
         with Interrupts() as interrupts:
-            result = estimate_dataset(ds, kept, estimator, mode=args.mode, progress=not args.quiet, done=out.done,
-                                      sink=out.append, critical=interrupts.critical)
-        out.finish()
+            result = estimate_dataset(ds, kept, estimator, mode=args.mode, progress=not args.quiet and info.is_main,
+                                      done=out.skip_others(images), sink=out.append, critical=interrupts.critical,
+                                      report=say, unknown_images=info.is_main)
     except KeyboardInterrupt:
         out.close()
-        _stderr(f"interrupted: the finished images are in {out.partial} (a valid results CSV); "
-                "continue with the same command and --resume")
+        say(f"interrupted: the finished images are in {out.results.partial} (a valid results CSV); "
+            "continue with the same command and --resume")
         return EXIT_INTERRUPTED
     except (OSError, RuntimeError, ValueError, KeyError) as err:
-        out.close()
-        _stderr(f"error: {describe_error(err)}; the finished images are in {out.partial}")
+        say(f"error: {describe_error(err)}; the finished images are in {out.results.partial}")
+        out.finish(images, ok=False, message=describe_error(err), report=say)
+        return 2
+    try:
+        written = out.finish(images, report=say)
+    except OSError as err:
+        say(f"error: could not write {args.out} ({err.strerror or err}); the results are in "
+            f"{', '.join(out.partial_files())}")
         return 2
     per_image = np.mean(result.image_seconds) if result.image_seconds else 0.0
     stages = ", ".join(f"{k} {v / max(result.images, 1):.2f}" for k, v in result.timings.items() if k != "total")
-    print(f"cir estimate: {len(result.estimates)} pose(s) in {result.images} image(s) ({per_image:.2f} s/image: "
-          f"{stages}), {result.skipped_images} image(s) skipped; wrote {args.out}")
+    print(f"cir estimate{'' if not info.enabled else f' (rank {info.rank})'}: {len(result.estimates)} pose(s) in "
+          f"{result.images} image(s) ({per_image:.2f} s/image: {stages}), {result.skipped_images} image(s) skipped"
+          + (f"; wrote {args.out}" if written else "" if info.enabled and not info.is_main
+             else f"; {args.out} not written"))
+    if info.is_main and not written:
+        return 2
     # the exit codes of every command (README): 0 all done, 1 some skipped, 2 nothing done
-    if kept and not result.estimates and not out.kept:
+    if kept and not result.estimates and not out.kept and not info.enabled:
         return 2
     return 1 if result.skipped_images or result.skipped_detections else 0

@@ -24,6 +24,7 @@ from typing import Any, Callable, ContextManager
 
 import numpy as np
 
+from ..distributed import ShardedResults, from_environment, leftover_problem
 from ..io import (EXIT_FAILED, EXIT_INTERRUPTED, Interrupts, OutputPathError, RunSummary, check_output_file,
                   check_output_dir, describe_error)
 from .presets import PRESET_NAMES
@@ -79,7 +80,7 @@ def refine_estimates(dataset: Any, estimates: list, refiner: Any, *, mode: str =
                      heatmaps: str | None = None, done: set | None = None,
                      sink: Callable[[list], None] | None = None,
                      critical: Callable[[], ContextManager] = contextlib.nullcontext,
-                     detections: dict | None = None) -> DatasetRun:
+                     detections: dict | None = None, unknown_images: bool = True) -> DatasetRun:
     """Refine ``estimates`` (``PoseEstimate``, metres) on a ``BopDataset``, image by image.
 
     ``refiner.objects`` must hold every object named; rows that cannot be refined are passed to
@@ -90,11 +91,13 @@ def refine_estimates(dataset: Any, estimates: list, refiner: Any, *, mode: str =
     ``done``: (scene_id, im_id) to leave out (a resumed run's finished images). ``sink`` gets each
     image's refined estimates as soon as they are ready, inside a ``critical()`` block.
     ``detections``: ``{(scene_id, im_id): [Detection]}``; each pose is given the mask of its
-    matching detection (:func:`cir.data.detections.match_detections`).
+    matching detection (:func:`cir.data.detections.match_detections`). Rows of images in ``done``
+    are left alone unchecked; ``unknown_images=False`` leaves rows naming images the dataset does
+    not have unreported too (a rank other than 0 under torchrun: rank 0 reports them).
     """
     from tqdm import tqdm
 
-    from .validate import depth_units_problem
+    from .validate import image_depth_units_problem
 
     objects = refiner.objects
     all_images = set(dataset.image_keys)
@@ -115,11 +118,14 @@ def refine_estimates(dataset: Any, estimates: list, refiner: Any, *, mode: str =
         where = f"{source}:{e.line}" if getattr(e, "line", None) else f"{source} entry {i}"
         key = (e.scene_id, e.im_id)
         if key not in all_images:
-            skip(f"{where}: scene {e.scene_id} image {e.im_id} is not in {dataset.split_path}; row skipped")
+            if unknown_images:
+                skip(f"{where}: scene {e.scene_id} image {e.im_id} is not in {dataset.split_path}; row skipped")
+        elif key not in image_set:
+            continue  # done already, another rank's, or not a target
         elif e.obj_id not in objects:
             skip(f"{where}: obj_id {e.obj_id} is not in {dataset.models_dir}/models_info.json "
                  f"(has {dataset.obj_ids}); row skipped")
-        elif key in image_set:
+        else:
             by_image.setdefault(key, []).append((where, e))
     order = [k for k in dataset.image_keys if k in by_image]  # dataset order
     bar = tqdm(order, desc="cir refine", unit="img", disable=not progress, file=sys.stderr)
@@ -128,7 +134,7 @@ def refine_estimates(dataset: Any, estimates: list, refiner: Any, *, mode: str =
         where_im = f"scene {scene_id} image {im_id}"
         try:
             refined = _refine_image(dataset, scene_id, im_id, rows, refiner, mode, skip, report, heatmaps, run,
-                                    depth_units_problem,
+                                    image_depth_units_problem,
                                     None if detections is None else detections.get((scene_id, im_id), []))
         except Exception as err:  # one bad image never costs the others
             skip(f"{where_im}: {describe_error(err)}; its {len(rows)} row(s) skipped", len(rows))
@@ -165,14 +171,18 @@ def _refine_image(dataset, scene_id, im_id, rows, refiner, mode, skip, report, h
     K = np.asarray(image.K, dtype=np.float64)
     good = []
     for where, e in rows:
-        points = np.asarray(objects[e.obj_id].points, np.float64)
-        problem = pose_problem(e.pose, K, rgb.shape[:2], points)
-        if problem is None and depth is not None:
-            problem = depth_units_problem(depth, e.pose, K, points)
+        problem = pose_problem(e.pose, K, rgb.shape[:2], np.asarray(objects[e.obj_id].points, np.float64))
         if problem:
             skip(f"{where}: {where_im}, obj_id {e.obj_id}: {problem}; row skipped")
         else:
             good.append((where, e))
+    if depth is not None and good:
+        problem = depth_units_problem(depth, [e.pose for _, e in good], K,
+                                      [np.asarray(objects[e.obj_id].points, np.float64) for _, e in good])
+        if problem:
+            for where, e in good:
+                skip(f"{where}: {where_im}, obj_id {e.obj_id}: {problem}; row skipped")
+            return []
     if not good:
         return []
     masks = None if detections is None else _detection_masks(detections, good, objects, K, rgb.shape[:2], where_im,
@@ -251,21 +261,23 @@ def _check_outputs(args: argparse.Namespace) -> str | None:
             check_output_dir(args.save_heatmaps, "--save-heatmaps")
     except OutputPathError as err:
         return str(err)
-    partial = args.out + ".partial"
-    if os.path.exists(partial) and not args.resume:
-        return (f"{partial} holds the finished images of an interrupted run: continue it with --resume, "
-                "or delete it to start again")
-    return None
+    return leftover_problem(args.out, from_environment(), args.resume)
 
 
 def run(args: argparse.Namespace) -> int:
     from ..data.bop import BopDataset
     from ..data.objects import Objects
-    from ..data.results import PartialResults, read_results
+    from ..data.results import read_results
 
+    try:
+        info = from_environment()
+    except ValueError as err:
+        _stderr(f"error: {err}")
+        return EXIT_FAILED
+    say = _stderr if not info.enabled else (lambda m: _stderr(f"rank {info.rank}: {m}"))
     problem = _check_outputs(args)
     if problem:
-        _stderr(f"error: {problem}")
+        say(f"error: {problem}")
         return EXIT_FAILED
     try:
         ds = BopDataset(args.dataset, args.split, models=args.models)
@@ -281,37 +293,44 @@ def run(args: argparse.Namespace) -> int:
             size = ds.image_size  # (width, height) from camera.json, when there is one
             detections = by_image(read_detections(args.detections, obj_ids=ds.obj_ids,
                                                   image_size=None if size is None else (size[1], size[0])))
-        out = PartialResults(args.out, resume=args.resume)
+        out = ShardedResults(args.out, info, resume=args.resume)
     except (OSError, RuntimeError, ValueError, KeyError) as err:
-        _stderr(f"error: {describe_error(err)}")
+        say(f"error: {describe_error(err)}")
         return EXIT_FAILED
+    wanted = {(e.scene_id, e.im_id) for e in estimates}
+    images = [k for k in ds.image_keys if k in wanted]  # with work, in dataset order: the shards and the merge
     if out.kept:
-        _stderr(f"resuming {out.partial}: {len(out.done)} image(s) already done, {len(out.kept)} pose(s)")
+        say(f"resuming {out.results.partial}: {len(out.results.done)} image(s) already done, {out.kept} pose(s)")
     try:
         with Interrupts() as interrupts, warnings.catch_warnings():
             warnings.simplefilter("ignore")  # each warning is reported already, with its image
             result = refine_estimates(ds, estimates, refiner, mode=args.mode, targets_only=args.targets_only,
-                                      progress=not args.quiet, source=args.init, heatmaps=args.save_heatmaps,
-                                      done=out.done, sink=out.append, critical=interrupts.critical,
-                                      detections=detections)
+                                      progress=not args.quiet and info.is_main, source=args.init,
+                                      heatmaps=args.save_heatmaps, done=out.skip_others(images), sink=out.append,
+                                      critical=interrupts.critical, detections=detections,
+                                      report=say, unknown_images=info.is_main)
     except KeyboardInterrupt:
         out.close()
-        _stderr(f"interrupted: the finished images are in {out.partial} (a valid results CSV); "
-                "continue with the same command and --resume")
+        say(f"interrupted: the finished images are in {out.results.partial} (a valid results CSV); "
+            "continue with the same command and --resume")
         return EXIT_INTERRUPTED
     except (OSError, RuntimeError, ValueError, KeyError) as err:  # e.g. --targets-only without the targets file
-        out.close()
-        _stderr(f"error: {describe_error(err)}; the finished images are in {out.partial}")
+        say(f"error: {describe_error(err)}; the finished images are in {out.results.partial}")
+        out.finish(images, ok=False, message=describe_error(err), report=say)
         return EXIT_FAILED
     try:
-        out.finish()
+        written = out.finish(images, report=say)
     except OSError as err:
-        _stderr(f"error: could not move {out.partial} to {args.out} ({err.strerror or err}); the results are in "
-                f"{out.partial}")
+        say(f"error: could not write {args.out} ({err.strerror or err}); the results are in "
+            f"{', '.join(out.partial_files())}")
         return EXIT_FAILED
     summary = result.summary
-    summary.done += len(out.done)
-    result.summary.print("cir refine")
-    print(f"cir refine: refined {result.objects} pose(s) in {result.images} image(s), "
-          f"{result.skipped} row(s) skipped; wrote {args.out}")
+    summary.done += len(out.results.done)
+    result.summary.print("cir refine" if not info.enabled else f"cir refine, rank {info.rank}")
+    print(f"cir refine{'' if not info.enabled else f' (rank {info.rank})'}: refined {result.objects} pose(s) in "
+          f"{result.images} image(s), {result.skipped} row(s) skipped"
+          + (f"; wrote {args.out}" if written else "" if info.enabled and not info.is_main
+             else f"; {args.out} not written"))
+    if info.is_main and not written:
+        return EXIT_FAILED
     return summary.exit_code()

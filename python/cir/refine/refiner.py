@@ -178,13 +178,15 @@ class Refiner:
             problem = _validate.pose_problem(poses[i], Kn, size, np.asarray(objects[o].points, np.float64))
             if problem:
                 raise ValueError(f"init_poses[{i}] (obj_id {o}): {problem}")
-            if d is not None and check_depth:
-                problem = _validate.depth_units_problem(d, poses[i], Kn, np.asarray(objects[o].points, np.float64))
-                if problem:
-                    raise ValueError(f"init_poses[{i}] (obj_id {o}): {problem} (or pass check_depth=False)")
             far = _validate.far_object_warning(poses[i], float(getattr(objects[o], "diameter", 0.0)))
             if far:
                 warnings.warn(f"init_poses[{i}] (obj_id {o}): {far}", stacklevel=2)
+        if d is not None and check_depth:
+            problem = _validate.image_depth_units_problem(
+                d, list(poses), Kn, [np.asarray(objects[o].points, np.float64) for o in obj_ids])
+            if problem:
+                raise ValueError(f"depth: {problem}; it disagrees with every one of the {len(obj_ids)} initial "
+                                 "pose(s) (or pass check_depth=False)")
         mask_t = None
         if masks is not None:
             m = np.asarray(masks.detach().cpu().numpy() if hasattr(masks, "detach") else masks)

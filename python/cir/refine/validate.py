@@ -1,13 +1,16 @@
 """Input checks of the refiner, each with a message that says what is wrong and how to fix it."""
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
 MAX_TRANSLATION_M = 20.0  # farther than this is almost surely a translation given in millimetres
 DEPTH_RATIO = 3.0  # observed / expected depth beyond this factor (either way) on most pixels: wrong units
 DEPTH_MIN_PIXELS = 20  # fewer valid depth pixels in the object's box than this: no verdict
+# wrong units put (nearly) every pixel off; occlusion or a poor initial pose only some (63% measured
+# on a held-out image, an object mostly hidden in front of a far background)
+DEPTH_OFF_FRACTION = 0.8
 FAR_DIAMETERS = 100.0  # an object farther than this many diameters gets a warning
 
 
@@ -127,11 +130,22 @@ def depth_units_problem(depth: np.ndarray, pose: np.ndarray, K: np.ndarray, poin
     expected = float(P[2, 3])
     ratio = observed / expected
     off = np.mean((ratio > DEPTH_RATIO) | (ratio < 1.0 / DEPTH_RATIO))
-    if off <= 0.5:
+    if off <= DEPTH_OFF_FRACTION:
         return None
     return (f"the depth inside the object's box (median {np.median(observed):.4g} m) disagrees with the initial pose's "
             f"depth ({expected:.4g} m) by more than a factor {DEPTH_RATIO:g} on {100 * off:.0f}% of its pixels: depth "
             "in the wrong units? Check depth_scale (depth PNG value x depth_scale = mm) and that depth is in metres")
+
+
+def image_depth_units_problem(depth: np.ndarray, poses: Sequence[np.ndarray], K: np.ndarray,
+                              points: Sequence[np.ndarray]) -> str | None:
+    """:func:`depth_units_problem` for a whole image: a message only when the depth disagrees with
+    every initial pose (wrong units spoil the whole image; one object that disagrees while another
+    agrees, or gives no verdict, is occluded or poorly initialised, and is refined). None otherwise."""
+    problems = [depth_units_problem(depth, P, K, pts) for P, pts in zip(poses, points)]
+    if not problems or not all(problems):
+        return None
+    return problems[0]
 
 
 def far_object_warning(pose: np.ndarray, diameter: float) -> str | None:

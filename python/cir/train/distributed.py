@@ -8,51 +8,14 @@ gradients, so K ranks with batch B step like one process with batch K*B.
 """
 from __future__ import annotations
 
-import os
-from dataclasses import dataclass
-
 import torch
 import torch.distributed as dist
 
+# ranks and shards are shared with cir refine / cir estimate
+from ..distributed import DistInfo, from_environment, shard as shard_items  # noqa: F401
 from ..io import NO_CUDA
 
-
-@dataclass(frozen=True)
-class DistInfo:
-    rank: int = 0
-    world_size: int = 1
-    local_rank: int = 0
-
-    @property
-    def enabled(self) -> bool:
-        return self.world_size > 1
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-
-def _env_int(name: str, default: int) -> int:
-    raw = os.environ.get(name)
-    if raw is None or raw == "":
-        return default
-    try:
-        return int(raw)
-    except ValueError:
-        raise ValueError(f"environment variable {name}={raw!r} is not an integer") from None
-
-
-def from_environment() -> DistInfo:
-    """Rank and world size as ``torchrun`` sets them (a single process otherwise)."""
-    info = DistInfo(_env_int("RANK", 0), _env_int("WORLD_SIZE", 1), _env_int("LOCAL_RANK", 0))
-    if info.world_size < 1 or not 0 <= info.rank < info.world_size:
-        raise ValueError(f"distributed: RANK={info.rank} must be in [0, WORLD_SIZE={info.world_size})")
-    return info
-
-
 DEVICES = ("auto", "cpu", "cuda")
-
-
 
 
 def resolve_device(name: str, info: DistInfo) -> torch.device:
@@ -83,11 +46,9 @@ def init(info: DistInfo, device: torch.device) -> None:
 
 
 def shard(items: list, info: DistInfo) -> list:
-    """This rank's share of ``items`` (every world_size-th, from its rank)."""
-    if not info.enabled:
-        return list(items)
-    part = list(items[info.rank::info.world_size])
-    if not part:
+    """This rank's share of the training instances (every world_size-th, from its rank); none is an error."""
+    part = shard_items(items, info)
+    if info.enabled and not part:
         raise ValueError(f"distributed: rank {info.rank} of {info.world_size} gets no training instance "
                          f"({len(items)} in all); use fewer processes")
     return part
