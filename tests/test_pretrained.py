@@ -86,3 +86,16 @@ def test_a_shipped_model_without_rgb_network_hands_rgb_images_to_dis(held_out, m
         run = refine_estimates(held_out, init, ref, mode="rgb", progress=False, report=lambda m: None)
     before, after = score_estimates(held_out, init), score_estimates(held_out, run.estimates)
     assert after.average_recall > before.average_recall, (before.average_recall, after.average_recall)
+
+
+def test_a_shipped_models_mode_options_reach_each_modes_schedule(monkeypatch):
+    from dataclasses import replace
+
+    from cir.refine import estimators
+
+    model = replace(PRETRAINED["small-synth"], rgbd_options={"object_batch": 2}, rgb_options={"num_views": 5})
+    monkeypatch.setitem(estimators.PRETRAINED, "small-synth", model)
+    modes = estimators.resolve_model("small-synth", preset="fast")
+    assert modes[False].config.object_batch == 2 and modes[False].config.views_for(False) == 7
+    assert modes[True].config.views_for(True) == 5 and modes[True].config.object_batch != 2  # RGB-D's only
+    assert (modes[True].config.outer_loops, modes[True].config.inner_loops) == model.schedules["fast"]

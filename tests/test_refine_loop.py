@@ -113,6 +113,8 @@ def test_presets():
     learned = preset("default", learned=True)
     assert learned.views_for(False) == 7 and learned.views_for(True) == 13
     assert preset("default").views_for(True) == 7  # DIS: the +-45 deg views do not help flow
+    assert all(preset(n, learned=True).object_batch == 1 for n in ("fast", "default", "accurate", "authors"))
+    assert preset("default").object_batch is None  # DIS batches
     assert preset("fast", inner_loops=5).inner_loops == 5
     with pytest.raises(ValueError, match="unknown preset"):
         preset("slow")

@@ -25,6 +25,9 @@ class PretrainedModel:
     rgb_file: str | None
     schedules: dict[str, tuple[int, int]] = field(default_factory=dict)  # preset -> (outer, inner) loops
     crop_size: tuple[int, int] | None = None  # (width, height) at test time; None: the size it trained at
+    # RefineConfig fields for every preset of one mode (e.g. the RGB network's number of views)
+    rgbd_options: dict[str, Any] = field(default_factory=dict)
+    rgb_options: dict[str, Any] = field(default_factory=dict)
 
     def path(self, rgb: bool = False) -> str:
         name = self.rgb_file if rgb else self.rgbd_file

@@ -55,11 +55,13 @@ def _dis(preset: str, config: RefineConfig | None) -> ModeSetup:
     return ModeSetup("dis", est, _final(config or named_preset(preset), est))
 
 
-def _shipped_schedule(model: PretrainedModel, preset: str) -> RefineConfig:
+def _shipped_schedule(model: PretrainedModel, preset: str, rgb_only: bool) -> RefineConfig:
     if preset not in model.schedules:
         return named_preset(preset, learned=True)  # names the valid presets in its error
     outer, inner = model.schedules[preset]
-    return named_preset(preset, learned=True, outer_loops=outer, inner_loops=inner, crop_size=model.crop_size)
+    options = model.rgb_options if rgb_only else model.rgbd_options
+    return named_preset(preset, learned=True, **({"outer_loops": outer, "inner_loops": inner,
+                                                   "crop_size": model.crop_size} | options))
 
 
 def resolve_model(model: str | os.PathLike | None = None, *, preset: str = "default", config: RefineConfig | None = None,
@@ -87,13 +89,13 @@ def resolve_model(model: str | os.PathLike | None = None, *, preset: str = "defa
         return {False: setup, True: setup}
     if isinstance(model, str) and model in PRETRAINED:
         shipped = PRETRAINED[model]
-        cfg = config or _shipped_schedule(shipped, preset)
         rgbd_est = make_estimator("network", path=shipped.path(False))
-        rgbd = ModeSetup(model, rgbd_est, _final(cfg, rgbd_est))
+        rgbd = ModeSetup(model, rgbd_est, _final(config or _shipped_schedule(shipped, preset, False), rgbd_est))
         if shipped.rgb_file is None:
             return {False: rgbd, True: replace(_dis(preset, None), fallback=True)}
         rgb_est = make_estimator("network", path=shipped.path(True))
-        return {False: rgbd, True: ModeSetup(model, rgb_est, _final(cfg, rgb_est))}
+        return {False: rgbd, True: ModeSetup(model, rgb_est, _final(config or _shipped_schedule(shipped, preset, True),
+                                                                      rgb_est))}
     path = os.fspath(model)
     if not os.path.exists(path):
         what = f"Refiner: model {path!r} is neither 'dis', a shipped model ({', '.join(sorted(PRETRAINED))}) nor"

@@ -90,15 +90,19 @@ _PRESETS = {
         # full-resolution flow did (0.644), see DIS_OPTIONS
         "accurate": RefineConfig(outer_loops=3, inner_loops=3, num_views=7),
     },
+    # Learned models refine one object at a time: on the CPU a batch of objects is slower per object
+    # (the 14 maps of one object's update fit the caches, 84 for six objects do not: 1.7x measured,
+    # benchmarks/profile_refine.py). A GPU user may set object_batch=None.
     "learned": {
-        "fast": RefineConfig(outer_loops=2, inner_loops=10),
-        "default": RefineConfig(outer_loops=4, inner_loops=40),  # the paper's test setting
-        "accurate": RefineConfig(outer_loops=6, inner_loops=40),  # more outer loops: the paper's speed/accuracy trade
+        "fast": RefineConfig(outer_loops=2, inner_loops=10, object_batch=1),
+        "default": RefineConfig(outer_loops=4, inner_loops=40, object_batch=1),  # the paper's test setting
+        "accurate": RefineConfig(outer_loops=6, inner_loops=40, object_batch=1),  # more outer loops: the paper's trade
         # the authors' test.py for their released checkpoints: 4 outer x 40 inner, 10 solver steps
         # (their RGB solver takes one per inner iteration: the network's conventions say so), 320 x 240
         # crops, 7 views (RGB-D) or 13 (RGB) at +-22.5 and +-45 deg. Picked for checkpoints with the
         # authors' conventions (cir.refine.estimators.resolve_model).
-        "authors": RefineConfig(outer_loops=4, inner_loops=40, solver_steps=10, num_views=None, crop_size=(320, 240)),
+        "authors": RefineConfig(outer_loops=4, inner_loops=40, solver_steps=10, num_views=None, crop_size=(320, 240),
+                                object_batch=1),
     },
 }
 
