@@ -155,3 +155,16 @@ def test_repeated_lookups_accumulate_gradients():
     assert not torch.allclose(single.grad, grads["torch"])
     for g in grads.values():
         assert torch.allclose(g, grads["torch"], atol=1e-11)
+
+
+@pytest.mark.parametrize("shape", [(5000, 1, 12, 16), (3, 2, 9, 13), (1, 1, 5, 7)])
+def test_pyramid_pooling_equals_avg_pool2d(shape):
+    import torch.nn.functional as F
+
+    from cir.ops.corr import _halve
+
+    x = torch.randn(*shape, dtype=torch.float64)
+    assert torch.allclose(_halve(x), F.avg_pool2d(x, 2, 2), atol=1e-15, rtol=0)  # chunked, no graph
+    g = x[:2].clone().requires_grad_(True)
+    assert torch.allclose(_halve(g), F.avg_pool2d(g, 2, 2), atol=1e-15, rtol=0)
+    assert torch.autograd.gradcheck(_halve, (g[:1, :1, :5, :7].detach().requires_grad_(True),))
