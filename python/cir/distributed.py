@@ -20,10 +20,10 @@ import json
 import os
 import time
 from dataclasses import dataclass
-from typing import Callable, Iterable, Sequence
+from typing import Any, Callable, ContextManager, Iterable, Sequence
 
 from .data.results import HEADER, PartialResults, read_results
-from .io import atomic_write
+from .io import EXIT_FAILED, EXIT_INTERRUPTED, Interrupts, atomic_write, describe_error
 
 ImageKey = tuple  # (scene_id, im_id)
 
@@ -94,6 +94,11 @@ def leftover_problem(path: str | os.PathLike, info: DistInfo, resume: bool) -> s
         return None
     return (f"{found[0]} holds the finished images of an interrupted run: continue it with --resume, "
             "or delete it to start again")
+
+
+def rank_reporter(info: DistInfo, say: Callable[[str], None]) -> Callable[[str], None]:
+    """``say``, with each message prefixed by this process's rank when there are several."""
+    return say if not info.enabled else (lambda m: say(f"rank {info.rank}: {m}"))
 
 
 class ShardedResults:
@@ -223,3 +228,51 @@ class ShardedResults:
         for p in files:
             os.remove(p)
         return True
+
+
+@dataclass
+class ShardedRun:
+    """What :func:`run_sharded` did: the work's result, whether ``OUT`` was written, and how to exit."""
+
+    result: Any = None  # the work's return value (None when it did not finish)
+    written: bool = False  # OUT written (rank 0, or the only process)
+    failed: int | None = None  # the exit code when the run stopped early (interrupted, an error); else None
+
+    def outcome(self, out: ShardedResults) -> str:
+        """The end of the command's last line: what became of ``OUT``."""
+        if self.written:
+            return f"; wrote {out.path}"
+        return "" if out.info.enabled and not out.info.is_main else f"; {out.path} not written"
+
+
+def run_sharded(out: ShardedResults, images: Sequence[ImageKey],
+                work: Callable[[set, Callable[[list], None], Callable[[], ContextManager]], Any],
+                say: Callable[[str], None]) -> ShardedRun:
+    """Run one command's work on this process's shard of ``images`` and write ``out``.
+
+    ``work(done, sink, critical)`` processes every image not in ``done``, hands each image's rows
+    to ``sink`` inside a ``critical()`` block (so Ctrl-C never cuts a row in half) and returns
+    its result. Ctrl-C keeps the finished images for ``--resume``; an error (OSError,
+    RuntimeError, ValueError, KeyError) is reported, marks this rank failed and keeps them too.
+    """
+    if out.kept:
+        say(f"resuming {out.results.partial}: {len(out.results.done)} image(s) already done, {out.kept} pose(s)")
+    try:
+        with Interrupts() as interrupts:
+            result = work(out.skip_others(images), out.append, interrupts.critical)
+    except KeyboardInterrupt:
+        out.close()
+        say(f"interrupted: the finished images are in {out.results.partial} (a valid results CSV); "
+            "continue with the same command and --resume")
+        return ShardedRun(failed=EXIT_INTERRUPTED)
+    except (OSError, RuntimeError, ValueError, KeyError) as err:  # e.g. --targets-only without the targets file
+        say(f"error: {describe_error(err)}; the finished images are in {out.results.partial}")
+        out.finish(images, ok=False, message=describe_error(err), report=say)
+        return ShardedRun(failed=EXIT_FAILED)
+    try:
+        written = out.finish(images, report=say)
+    except OSError as err:
+        say(f"error: could not write {out.path} ({err.strerror or err}); the results are in "
+            f"{', '.join(out.partial_files())}")
+        return ShardedRun(result, failed=EXIT_FAILED)
+    return ShardedRun(result, written)

@@ -22,7 +22,7 @@ from typing import Any, Callable, ContextManager
 
 import numpy as np
 
-from ..io import EXIT_INTERRUPTED, Interrupts, OutputPathError, check_output_file, describe_error
+from ..io import OutputPathError, check_output_file, describe_error
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
@@ -168,7 +168,7 @@ def estimate_dataset(dataset: Any, detections: list, estimator: Any, *, mode: st
 def run(args: argparse.Namespace) -> int:
     from ..data.bop import BopDataset
     from ..data.objects import Objects
-    from ..distributed import ShardedResults, from_environment, leftover_problem
+    from ..distributed import ShardedResults, from_environment, leftover_problem, rank_reporter, run_sharded
     from ..refine.cli_refine import make_refiner
     from .detections import filter_detections, read_detections
     from .estimator import Estimator
@@ -178,7 +178,7 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as err:
         _stderr(f"error: {err}")
         return 2
-    say = _stderr if not info.enabled else (lambda m: _stderr(f"rank {info.rank}: {m}"))
+    say = rank_reporter(info, _stderr)
     try:  # before any work: a bad --out fails in the first second, not after the last image
         check_output_file(args.out, "--out")
     except OutputPathError as err:
@@ -229,35 +229,21 @@ def run(args: argparse.Namespace) -> int:
         return 2
     wanted = {(d.scene_id, d.im_id) for d in kept}
     images = [k for k in ds.image_keys if k in wanted]  # with work, in dataset order: the shards and the merge
-    if out.kept:
-        say(f"resuming {out.results.partial}: {len(out.results.done)} image(s) already done, {out.kept} pose(s)")
-    try:
-        with Interrupts() as interrupts:
-            result = estimate_dataset(ds, kept, estimator, mode=args.mode, progress=not args.quiet and info.is_main,
-                                      done=out.skip_others(images), sink=out.append, critical=interrupts.critical,
-                                      report=say, unknown_images=info.is_main)
-    except KeyboardInterrupt:
-        out.close()
-        say(f"interrupted: the finished images are in {out.results.partial} (a valid results CSV); "
-            "continue with the same command and --resume")
-        return EXIT_INTERRUPTED
-    except (OSError, RuntimeError, ValueError, KeyError) as err:
-        say(f"error: {describe_error(err)}; the finished images are in {out.results.partial}")
-        out.finish(images, ok=False, message=describe_error(err), report=say)
-        return 2
-    try:
-        written = out.finish(images, report=say)
-    except OSError as err:
-        say(f"error: could not write {args.out} ({err.strerror or err}); the results are in "
-            f"{', '.join(out.partial_files())}")
-        return 2
+
+    def work(done, sink, critical):
+        return estimate_dataset(ds, kept, estimator, mode=args.mode, progress=not args.quiet and info.is_main,
+                                done=done, sink=sink, critical=critical, report=say, unknown_images=info.is_main)
+
+    sharded = run_sharded(out, images, work, say)
+    if sharded.failed is not None:
+        return sharded.failed
+    result = sharded.result
     per_image = np.mean(result.image_seconds) if result.image_seconds else 0.0
     stages = ", ".join(f"{k} {v / max(result.images, 1):.2f}" for k, v in result.timings.items() if k != "total")
     print(f"cir estimate{'' if not info.enabled else f' (rank {info.rank})'}: {len(result.estimates)} pose(s) in "
           f"{result.images} image(s) ({per_image:.2f} s/image: {stages}), {result.skipped_images} image(s) skipped"
-          + (f"; wrote {args.out}" if written else "" if info.enabled and not info.is_main
-             else f"; {args.out} not written"))
-    if info.is_main and not written:
+          + sharded.outcome(out))
+    if info.is_main and not sharded.written:
         return 2
     # the exit codes of every command (README): 0 all done, 1 some skipped, 2 nothing done
     if kept and not result.estimates and not out.kept and not info.enabled:

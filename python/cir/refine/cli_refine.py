@@ -24,9 +24,8 @@ from typing import Any, Callable, ContextManager
 
 import numpy as np
 
-from ..distributed import ShardedResults, from_environment, leftover_problem
-from ..io import (EXIT_FAILED, EXIT_INTERRUPTED, Interrupts, OutputPathError, RunSummary, check_output_file,
-                  check_output_dir, describe_error)
+from ..distributed import ShardedResults, from_environment, leftover_problem, rank_reporter, run_sharded
+from ..io import EXIT_FAILED, OutputPathError, RunSummary, check_output_file, check_output_dir, describe_error
 from .presets import PRESET_NAMES
 
 
@@ -274,7 +273,7 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as err:
         _stderr(f"error: {err}")
         return EXIT_FAILED
-    say = _stderr if not info.enabled else (lambda m: _stderr(f"rank {info.rank}: {m}"))
+    say = rank_reporter(info, _stderr)
     problem = _check_outputs(args)
     if problem:
         say(f"error: {problem}")
@@ -299,38 +298,25 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_FAILED
     wanted = {(e.scene_id, e.im_id) for e in estimates}
     images = [k for k in ds.image_keys if k in wanted]  # with work, in dataset order: the shards and the merge
-    if out.kept:
-        say(f"resuming {out.results.partial}: {len(out.results.done)} image(s) already done, {out.kept} pose(s)")
-    try:
-        with Interrupts() as interrupts, warnings.catch_warnings():
+
+    def work(done, sink, critical):
+        with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # each warning is reported already, with its image
-            result = refine_estimates(ds, estimates, refiner, mode=args.mode, targets_only=args.targets_only,
-                                      progress=not args.quiet and info.is_main, source=args.init,
-                                      heatmaps=args.save_heatmaps, done=out.skip_others(images), sink=out.append,
-                                      critical=interrupts.critical, detections=detections,
-                                      report=say, unknown_images=info.is_main)
-    except KeyboardInterrupt:
-        out.close()
-        say(f"interrupted: the finished images are in {out.results.partial} (a valid results CSV); "
-            "continue with the same command and --resume")
-        return EXIT_INTERRUPTED
-    except (OSError, RuntimeError, ValueError, KeyError) as err:  # e.g. --targets-only without the targets file
-        say(f"error: {describe_error(err)}; the finished images are in {out.results.partial}")
-        out.finish(images, ok=False, message=describe_error(err), report=say)
-        return EXIT_FAILED
-    try:
-        written = out.finish(images, report=say)
-    except OSError as err:
-        say(f"error: could not write {args.out} ({err.strerror or err}); the results are in "
-            f"{', '.join(out.partial_files())}")
-        return EXIT_FAILED
+            return refine_estimates(ds, estimates, refiner, mode=args.mode, targets_only=args.targets_only,
+                                    progress=not args.quiet and info.is_main, source=args.init,
+                                    heatmaps=args.save_heatmaps, done=done, sink=sink, critical=critical,
+                                    detections=detections, report=say, unknown_images=info.is_main)
+
+    sharded = run_sharded(out, images, work, say)
+    if sharded.failed is not None:
+        return sharded.failed
+    result = sharded.result
     summary = result.summary
     summary.done += len(out.results.done)
     result.summary.print("cir refine" if not info.enabled else f"cir refine, rank {info.rank}")
     print(f"cir refine{'' if not info.enabled else f' (rank {info.rank})'}: refined {result.objects} pose(s) in "
           f"{result.images} image(s), {result.skipped} row(s) skipped"
-          + (f"; wrote {args.out}" if written else "" if info.enabled and not info.is_main
-             else f"; {args.out} not written"))
-    if info.is_main and not written:
+          + sharded.outcome(out))
+    if info.is_main and not sharded.written:
         return EXIT_FAILED
     return summary.exit_code()
