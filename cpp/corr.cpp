@@ -56,16 +56,48 @@ CIR_CLONES void patch_dots_adjoint(const T* a, T* ga, const T* level, T* glevel,
   }
 }
 
+// The weights of the corners (x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1) of s:
+// w[0], w[stride], w[2 stride], w[3 stride].
+inline void bilinear_weights(const Bilinear& s, double* w, int64_t stride) {
+  w[0] = (1 - s.fx) * (1 - s.fy);
+  w[stride] = s.fx * (1 - s.fy);
+  w[2 * stride] = (1 - s.fx) * s.fy;
+  w[3 * stride] = s.fx * s.fy;
+}
+
 // Combines a (K+1)x(K+1) patch (row-major, rows = y) into K*K taps, x outer.
 template <typename T>
 inline void taps_from_patch(const double* patch, int K, const Bilinear& s, T* out, int64_t stride) {
   const int P = K + 1;
-  const double w00 = (1 - s.fx) * (1 - s.fy), w01 = s.fx * (1 - s.fy);
-  const double w10 = (1 - s.fx) * s.fy, w11 = s.fx * s.fy;
+  double w[4];
+  bilinear_weights(s, w, 1);
+  const double w00 = w[0], w01 = w[1], w10 = w[2], w11 = w[3];
   for (int ix = 0; ix < K; ++ix)
     for (int iy = 0; iy < K; ++iy) {
       const double* q = patch + iy * P + ix;
       out[(ix * K + iy) * stride] = static_cast<T>(w00 * q[0] + w01 * q[1] + w10 * q[P] + w11 * q[P + 1]);
+    }
+}
+
+constexpr int64_t kOutBlock = 16;  // source pixels whose windows are combined together (16 floats: one cache line)
+
+// taps_from_patch for kOutBlock windows at once, vectorised across them: patches[cell * kOutBlock + q],
+// weights[corner * kOutBlock + q], out[(ix * K + iy) * kOutBlock + q]. The same operations in the
+// same order per window, so the same values to the bit (no contraction into FMAs in the wide clone).
+template <typename T>
+CIR_CLONES CIR_NO_CONTRACT void taps_from_patches(const double* patches, const double* weights, int K, T* out) {
+  const int PS = K + 1;
+  const double *w00 = weights, *w01 = weights + kOutBlock, *w10 = weights + 2 * kOutBlock,
+               *w11 = weights + 3 * kOutBlock;
+  for (int ix = 0; ix < K; ++ix)
+    for (int iy = 0; iy < K; ++iy) {
+      const double* q00 = patches + (iy * PS + ix) * kOutBlock;
+      const double* q01 = q00 + kOutBlock;
+      const double* q10 = q00 + PS * kOutBlock;
+      const double* q11 = q10 + kOutBlock;
+      T* o = out + (ix * K + iy) * kOutBlock;
+      for (int64_t q = 0; q < kOutBlock; ++q)
+        o[q] = static_cast<T>(w00[q] * q00[q] + w01[q] * q01[q] + w10[q] * q10[q] + w11[q] * q11[q]);
     }
 }
 
@@ -74,8 +106,9 @@ template <typename T>
 inline void patch_grad_from_taps(const T* g, int64_t stride, int K, const Bilinear& s, double* gpatch) {
   const int P = K + 1;
   for (int i = 0; i < P * P; ++i) gpatch[i] = 0;
-  const double w00 = (1 - s.fx) * (1 - s.fy), w01 = s.fx * (1 - s.fy);
-  const double w10 = (1 - s.fx) * s.fy, w11 = s.fx * s.fy;
+  double w[4];
+  bilinear_weights(s, w, 1);
+  const double w00 = w[0], w01 = w[1], w10 = w[2], w11 = w[3];
   for (int ix = 0; ix < K; ++ix)
     for (int iy = 0; iy < K; ++iy) {
       const double gv = g[(ix * K + iy) * stride];
@@ -136,6 +169,23 @@ inline void for_each_patch_cell(const Window& w, int radius, Fn&& fn) {
   }
 }
 
+// Each source pixel reads its own row of the all-pairs volume, so no cache line is ever shared
+// between pixels: without prefetching, the lookup waits on DRAM latency one patch row after
+// another. Asks for the lines of source pixel i's window at level l (index H x W) ahead of use.
+template <typename T>
+inline void prefetch_window(const T* level, int64_t H, int64_t W, double x, double y, int64_t i, int radius) {
+  const Bilinear s = Bilinear::at(x, y, W, H, radius);
+  if (s.far_outside) return;
+  const int64_t PS = 2 * radius + 2;
+  const int64_t x_lo = std::max<int64_t>(0, s.x0 - radius), x_hi = std::min<int64_t>(W - 1, s.x0 - radius + PS - 1);
+  if (x_lo > x_hi) return;
+  const T* m = level + i * H * W;
+  for (int64_t jy = std::max<int64_t>(0, s.y0 - radius); jy < std::min<int64_t>(H, s.y0 - radius + PS); ++jy) {
+    __builtin_prefetch(m + jy * W + x_lo);
+    __builtin_prefetch(m + jy * W + x_hi);  // a row of the patch may straddle two lines
+  }
+}
+
 }  // namespace
 
 // levels[l]: (B*H1*W1, H_l, W_l) correlation volumes; coords (B, H1, W1, 2); out (B, L*K*K, H1, W1).
@@ -153,22 +203,50 @@ void corr_lookup_forward(py::list levels_l, py::array coords_a, py::array out_a,
   }
   auto out = view<T>(out_a, "out", 4, true);
   expect_shape(out, "out", {B, int64_t(L) * K * K, H1, W1});
-  auto size = [&](int l, int64_t& H, int64_t& W) { H = levels[l].dim(1), W = levels[l].dim(2); };
   py::gil_scoped_release release;
+  const int64_t KK = int64_t(K) * K, LKK = int64_t(L) * KK;
   parallel_for(B * P, 256, threads, [&](int64_t begin, int64_t end, int) {
-    double patch[kMaxPatch];
-    const int PP = (K + 1) * (K + 1);
-    for_each_window(coords.data, begin, end, P, L, radius, size, [&](int64_t i, int l, const Window& w) {
-      T* o = out.data + (w.b * L * K * K + int64_t(l) * K * K) * P + w.p;
-      if (w.s.far_outside) {
-        for (int c = 0; c < K * K; ++c) o[c * P] = T(0);
-        return;
+    const int PS = K + 1, PP = PS * PS;
+    // A block of consecutive source pixels goes through each level together: their patches
+    // side by side (cell-major), so the taps vectorise across the pixels and come out as runs
+    // of consecutive pixels per output channel, stored at once (out's channels lie P apart).
+    std::vector<double> patches(size_t(PP) * kOutBlock), weights(4 * kOutBlock);
+    std::vector<T> block(size_t(LKK) * kOutBlock);
+    for (int64_t i0 = begin; i0 < end;) {
+      const int64_t b = i0 / P, p0 = i0 % P;
+      const int64_t i1 = std::min({end, i0 + kOutBlock, (b + 1) * P});  // one batch element per block
+      for (int l = 0; l < L; ++l) {
+        const int64_t H = levels[l].dim(1), W = levels[l].dim(2);
+        const double inv = 1.0 / double(int64_t(1) << l);
+        std::fill(patches.begin(), patches.end(), 0.0);
+        std::fill(weights.begin(), weights.end(), 0.0);
+        for (int64_t i = i0; i < i1; ++i) {
+          const int64_t q = i - i0, ahead = i + kOutBlock;  // the same pixel of the next block
+          if (ahead < end)
+            prefetch_window(levels[l].data, H, W, coords.data[2 * ahead] * inv, coords.data[2 * ahead + 1] * inv, ahead,
+                            radius);
+          const Window w{b, i - b * P, Bilinear::at(coords.data[2 * i] * inv, coords.data[2 * i + 1] * inv, W, H, radius),
+                         H, W};
+          if (w.s.far_outside) continue;  // zero patch: zero taps
+          bilinear_weights(w.s, weights.data() + q, kOutBlock);
+          const T* m = levels[l].data + i * H * W;
+          double* cells = patches.data() + q;
+          const int64_t x_lo = w.s.x0 - radius, y_lo = w.s.y0 - radius;
+          if (x_lo >= 0 && y_lo >= 0 && x_lo + PS <= W && y_lo + PS <= H) {  // the whole patch is inside
+            for (int jy = 0; jy < PS; ++jy) {
+              const T* row = m + (y_lo + jy) * W + x_lo;
+              for (int jx = 0; jx < PS; ++jx) cells[(jy * PS + jx) * kOutBlock] = double(row[jx]);
+            }
+          } else {
+            for_each_patch_cell(w, radius, [&](int cell, int64_t off) { cells[cell * kOutBlock] = double(m[off]); });
+          }
+        }
+        taps_from_patches(patches.data(), weights.data(), K, block.data() + int64_t(l) * KK * kOutBlock);
       }
-      const T* m = levels[l].data + i * w.H * w.W;
-      std::fill(patch, patch + PP, 0.0);
-      for_each_patch_cell(w, radius, [&](int cell, int64_t off) { patch[cell] = double(m[off]); });
-      taps_from_patch(patch, K, w.s, o, P);
-    });
+      for (int64_t c = 0; c < LKK; ++c)
+        std::copy(block.data() + c * kOutBlock, block.data() + c * kOutBlock + (i1 - i0), out.data + (b * LKK + c) * P + p0);
+      i0 = i1;
+    }
   });
 }
 

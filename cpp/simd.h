@@ -12,3 +12,11 @@
 #else
 #define CIR_CLONES
 #endif
+
+// For kernels whose vector code must give the scalar code's values to the bit: a wide clone
+// would otherwise fuse a * b + c into one FMA, rounded once instead of twice.
+#if defined(__GNUC__) && !defined(__clang__)
+#define CIR_NO_CONTRACT __attribute__((optimize("fp-contract=off")))
+#else
+#define CIR_NO_CONTRACT
+#endif

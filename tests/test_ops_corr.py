@@ -130,6 +130,25 @@ def test_float32_native_close_to_torch():
         assert torch.allclose(a, b, atol=1e-5, rtol=1e-5)
 
 
+@requires_native
+def test_all_pairs_lookup_same_with_any_threads_and_blocking():
+    # The native forward combines runs of 16 consecutive source pixels and splits the work in
+    # chunks of 256: 3 x 11 x 13 (429 pixels, 143 each) puts block and chunk edges mid-image
+    # and mid-batch; with margin 6, many windows are partly or wholly outside their levels.
+    f1, f2, coords = random_case(3, 4, 11, 13, 14, 18, seed=5, margin=6.0)
+    want = slow_pyramid_lookup(f1, f2, coords, 3, 2, 1.0 / 16)
+    old = torch.get_num_threads()
+    try:
+        outs = []
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            outs.append(CorrPyramid(f1, f2, num_levels=3, radius=2, backend="native")(coords))
+    finally:
+        torch.set_num_threads(old)
+    assert torch.equal(outs[0], outs[1])
+    assert torch.allclose(outs[0], torch.as_tensor(want), atol=1e-12)
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_no_gradient_to_coords(backend):
     f1, f2, coords = random_case(1, 2, 4, 4, 4, 4)
