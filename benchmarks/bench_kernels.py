@@ -28,7 +28,8 @@ import cir
 from cir.ops import CorrPyramid, bdpnp, bilinear_sample
 from cir.testing import bdpnp_problem
 
-TARGETS = {  # native speed-up over torch required by the issue
+TARGETS = {  # native speed-up over torch required by the issues
+    "corr_all_pairs_fwd": 4.0,  # the lookup inference uses (speed issue)
     "corr_all_pairs_fwd_bwd": 4.0,
     "bilinear_fwd_bwd": 2.0,
     "bilinear_fwd_bwd_coords": 2.0,
