@@ -26,7 +26,11 @@ import torch
 
 import cir
 from cir.ops import CorrPyramid, bdpnp, bilinear_sample
-from cir.testing import bdpnp_problem
+
+try:
+    from cir.testing import bdpnp_problem
+except ImportError:  # installs before cir.testing (bench_kernels_ab.py runs this file against old installs)
+    from cir.ops.problems import bdpnp_problem
 
 TARGETS = {  # native speed-up over torch required by the issues
     "corr_all_pairs_fwd": 4.0,  # the lookup inference uses (speed issue)
@@ -240,7 +244,7 @@ def _row(name: str, native: float, torch_: float, lower_bound: float) -> dict:
     }
 
 
-def print_table(rows: list[dict], memory: dict, limits: dict) -> None:
+def print_table(rows: list[dict], memory: dict | None, limits: dict) -> None:
     print(f"machine: {limits['memory_bandwidth_GBps']:.1f} GB/s copy bandwidth, "
           f"{limits['matmul_GFLOPs_f32']:.1f} GFLOP/s float32 matmul, {torch.get_num_threads()} threads")
     head = f"{'kernel':26s} {'native ms':>10s} {'torch ms':>10s} {'speed-up':>9s} {'target':>7s} {'bound ms':>9s} {'x bound':>8s}"
@@ -252,6 +256,8 @@ def print_table(rows: list[dict], memory: dict, limits: dict) -> None:
         xb = f"{r['native_over_bound']:.1f}" if r["native_over_bound"] else "-"
         print(f"{r['name']:26s} {r['native_ms']:10.2f} {r['torch_ms']:10.2f} {r['speedup']:8.1f}x {target:>7s} "
               f"{r['machine_bound_ms']:9.2f} {xb:>8s}{verdict}")
+    if memory is None:
+        return
     print("\npeak memory added (B=14, C=128, 60x80, 4 levels, r=3):")
     for phase in ("forward", "forward_backward"):
         target = " (target < 0.1)" if phase == "forward" else ""
@@ -264,6 +270,7 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--out", default="benchmarks/results/kernels.json")
     parser.add_argument("--skip-on-the-fly-torch", action="store_true", help="skip the slow torch on-the-fly twin")
+    parser.add_argument("--skip-memory", action="store_true", help="skip the peak-memory probes")
     args = parser.parse_args(argv)
     if not cir.ops.backends()["native"]:
         print("the native extension is not built: nothing to compare", file=sys.stderr)
@@ -274,7 +281,7 @@ def main(argv=None) -> int:
         rows += bench_on_the_fly(max(1, args.repeats // 2), limits)
     rows += bench_bilinear(args.repeats, limits)
     rows += bench_bdpnp(args.repeats, limits)
-    memory = bench_memory()
+    memory = None if args.skip_memory else bench_memory()
     print_table(rows, memory, limits)
     result = {
         "machine": {**limits, "threads": torch.get_num_threads(), "cpu_count": os.cpu_count(),
@@ -282,7 +289,7 @@ def main(argv=None) -> int:
         "kernels": rows,
         "peak_memory_bytes": memory,
         "all_targets_met": all(r["speedup"] >= r["target"] for r in rows if r["target"])
-        and memory["forward_ratio"] < 0.1,
+        and (memory is None or memory["forward_ratio"] < 0.1),
     }
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

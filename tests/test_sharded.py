@@ -154,3 +154,8 @@ def test_estimate_under_torchrun_equals_one_process(dataset, tmp_path):
     proc = _torchrun(common + ["--out", str(tmp_path / "two.csv")], tmp_path)
     assert proc.returncode in (0, 1), proc.stdout[-3000:] + proc.stderr[-6000:]
     _same_rows(read_results(tmp_path / "one.csv"), read_results(tmp_path / "two.csv"))
+
+
+def test_messages_name_the_rank_only_when_there_are_several():
+    assert DistInfo().label("cir refine") == "cir refine"
+    assert DistInfo(rank=1, world_size=2).label("cir estimate") == "cir estimate (rank 1)"

@@ -42,6 +42,10 @@ class DistInfo:
     def is_main(self) -> bool:
         return self.rank == 0
 
+    def label(self, command: str) -> str:
+        """``command``, followed by ``(rank R)`` when there are several processes."""
+        return command if not self.enabled else f"{command} (rank {self.rank})"
+
 
 def _env_int(name: str, default: int) -> int:
     raw = os.environ.get(name)

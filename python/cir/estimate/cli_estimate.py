@@ -240,7 +240,7 @@ def run(args: argparse.Namespace) -> int:
     result = sharded.result
     per_image = np.mean(result.image_seconds) if result.image_seconds else 0.0
     stages = ", ".join(f"{k} {v / max(result.images, 1):.2f}" for k, v in result.timings.items() if k != "total")
-    print(f"cir estimate{'' if not info.enabled else f' (rank {info.rank})'}: {len(result.estimates)} pose(s) in "
+    print(f"{info.label('cir estimate')}: {len(result.estimates)} pose(s) in "
           f"{result.images} image(s) ({per_image:.2f} s/image: {stages}), {result.skipped_images} image(s) skipped"
           + sharded.outcome(out))
     if info.is_main and not sharded.written:

@@ -313,8 +313,8 @@ def run(args: argparse.Namespace) -> int:
     result = sharded.result
     summary = result.summary
     summary.done += len(out.results.done)
-    result.summary.print("cir refine" if not info.enabled else f"cir refine, rank {info.rank}")
-    print(f"cir refine{'' if not info.enabled else f' (rank {info.rank})'}: refined {result.objects} pose(s) in "
+    result.summary.print(info.label("cir refine"))
+    print(f"{info.label('cir refine')}: refined {result.objects} pose(s) in "
           f"{result.images} image(s), {result.skipped} row(s) skipped"
           + sharded.outcome(out))
     if info.is_main and not sharded.written:
