@@ -1,7 +1,7 @@
 """Two installs of cir timed against each other, interleaved: bench_kernels.py run alternately in each.
 
     python benchmarks/bench_kernels_ab.py --install old=/path/to/old/venv/bin/python \\
-        --install new=/path/to/new/venv/bin/python [--rounds 6] [--repeats 3] [--out DIR]
+        --install new=/path/to/new/venv/bin/python [--rounds 6] [--repeats 3] [--on-the-fly] [--out DIR]
 
 One bench_kernels run per install per round, in the order A B, then B A, so a slow phase of the
 machine falls on both. This file's bench_kernels.py runs in each install's interpreter (its
@@ -36,10 +36,11 @@ def parse_install(spec: str) -> tuple[str, str]:
     return name, python
 
 
-def run_once(python: str, repeats: int, tmp: Path, tag: str) -> dict:
+def run_once(python: str, repeats: int, tmp: Path, tag: str, on_the_fly: bool) -> dict:
     out = tmp / f"{tag}.json"
-    cmd = [python, str(HERE / "bench_kernels.py"), "--repeats", str(repeats), "--skip-on-the-fly-torch",
-           "--skip-memory", "--out", str(out)]
+    cmd = [python, str(HERE / "bench_kernels.py"), "--repeats", str(repeats), "--skip-memory", "--out", str(out)]
+    if not on_the_fly:
+        cmd.append("--skip-on-the-fly-torch")
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp)
     if done.returncode != 0:
         raise SystemExit(f"bench_kernels failed in {python} (rc {done.returncode}):\n{done.stderr[-2000:]}")
@@ -83,6 +84,8 @@ def main(argv=None) -> int:
     ap.add_argument("--install", action="append", required=True, help="NAME=PYTHON, twice: the old one first")
     ap.add_argument("--rounds", type=int, default=6)
     ap.add_argument("--repeats", type=int, default=3, help="bench_kernels --repeats of each run")
+    ap.add_argument("--on-the-fly", action="store_true",
+                    help="also the on-the-fly lookup (its torch twin takes ~20 s a run)")
     ap.add_argument("--out", default="benchmarks/results")
     args = ap.parse_args(argv)
     if len(args.install) != 2:
@@ -97,7 +100,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(args.rounds):
             for name in ((old, new) if i % 2 == 0 else (new, old)):
-                runs[name].append(run_once(installs[name], args.repeats, Path(tmp), f"{name}{i}"))
+                runs[name].append(run_once(installs[name], args.repeats, Path(tmp), f"{name}{i}", args.on_the_fly))
                 print(f"round {i + 1}/{args.rounds}: {name} done", flush=True)
     rows = summarise(runs, old, new)
     text = table(rows, old, new, args.rounds)
