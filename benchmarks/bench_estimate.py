@@ -125,7 +125,13 @@ def main() -> None:
             t = f"{row['s_per_image']:.2f} s/image" if measured else "(from the same run)"
             print(f"{method:12s} {mode:5s} {n_hyp:4d} hyp top-{k} {pick:18s} AR {row['ar']:.3f}  {t}  "
                   f"(load {load0:.1f}-{load1:.1f})", flush=True)
+        report(args, root, dets, keys, rows, final=False)
 
+    report(args, root, dets, keys, rows, final=True)
+
+
+def report(args, root: str, dets: list, keys: list, rows: list[dict], final: bool) -> None:
+    """Writes the JSON and table of the rows so far: a run stopped midway keeps its finished configs."""
     header = ("| method | mode | hypotheses | refined | pick | AR | VSD | MSSD | MSPD | s/image | hypotheses | scoring | "
               "refine | final |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     lines = [header]
@@ -140,7 +146,8 @@ def main() -> None:
         lines.append(f"| {r['method']} | {r['mode']} | {hyp} | top {r['refine_top']} | {r['pick']} | **{r['ar']:.3f}** | "
                      f"{r['ar_vsd']:.2f} | {r['ar_mssd']:.2f} | {r['ar_mspd']:.2f} | {times} |")
     table = "\n".join(lines)
-    print(table)
+    if final:
+        print(table)
     result = {
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(),
                     "torch": torch.__version__, "cir": cir.__version__},
