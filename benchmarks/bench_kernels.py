@@ -271,16 +271,26 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default="benchmarks/results/kernels.json")
     parser.add_argument("--skip-on-the-fly-torch", action="store_true", help="skip the slow torch on-the-fly twin")
     parser.add_argument("--skip-memory", action="store_true", help="skip the peak-memory probes")
+    parser.add_argument("--only", default=None,
+                        help="comma-separated subset of corr, on_the_fly, bilinear, bdpnp (default: all)")
     args = parser.parse_args(argv)
     if not cir.ops.backends()["native"]:
         print("the native extension is not built: nothing to compare", file=sys.stderr)
         return 1
+    groups = ("corr", "on_the_fly", "bilinear", "bdpnp")
+    only = set(groups if args.only is None else filter(None, args.only.split(",")))
+    if only - set(groups):
+        parser.error(f"--only: unknown {sorted(only - set(groups))}; choose from {', '.join(groups)}")
+    if args.skip_on_the_fly_torch:
+        only.discard("on_the_fly")
     limits = machine_limits(args.repeats)
-    rows = bench_corr(args.repeats, limits)
-    if not args.skip_on_the_fly_torch:
+    rows = bench_corr(args.repeats, limits) if "corr" in only else []
+    if "on_the_fly" in only:
         rows += bench_on_the_fly(max(1, args.repeats // 2), limits)
-    rows += bench_bilinear(args.repeats, limits)
-    rows += bench_bdpnp(args.repeats, limits)
+    if "bilinear" in only:
+        rows += bench_bilinear(args.repeats, limits)
+    if "bdpnp" in only:
+        rows += bench_bdpnp(args.repeats, limits)
     memory = None if args.skip_memory else bench_memory()
     print_table(rows, memory, limits)
     result = {

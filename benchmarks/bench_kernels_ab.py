@@ -36,11 +36,13 @@ def parse_install(spec: str) -> tuple[str, str]:
     return name, python
 
 
-def run_once(python: str, repeats: int, tmp: Path, tag: str, on_the_fly: bool) -> dict:
+def run_once(python: str, repeats: int, tmp: Path, tag: str, on_the_fly: bool, only: str | None) -> dict:
     out = tmp / f"{tag}.json"
     cmd = [python, str(HERE / "bench_kernels.py"), "--repeats", str(repeats), "--skip-memory", "--out", str(out)]
     if not on_the_fly:
         cmd.append("--skip-on-the-fly-torch")
+    if only:
+        cmd += ["--only", only]
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp)
     if done.returncode != 0:
         raise SystemExit(f"bench_kernels failed in {python} (rc {done.returncode}):\n{done.stderr[-2000:]}")
@@ -86,6 +88,7 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3, help="bench_kernels --repeats of each run")
     ap.add_argument("--on-the-fly", action="store_true",
                     help="also the on-the-fly lookup (its torch twin takes ~20 s a run)")
+    ap.add_argument("--only", default=None, help="bench_kernels --only: a subset of corr, on_the_fly, bilinear, bdpnp")
     ap.add_argument("--out", default="benchmarks/results")
     args = ap.parse_args(argv)
     if len(args.install) != 2:
@@ -100,7 +103,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(args.rounds):
             for name in ((old, new) if i % 2 == 0 else (new, old)):
-                runs[name].append(run_once(installs[name], args.repeats, Path(tmp), f"{name}{i}", args.on_the_fly))
+                runs[name].append(run_once(installs[name], args.repeats, Path(tmp), f"{name}{i}", args.on_the_fly, args.only))
                 print(f"round {i + 1}/{args.rounds}: {name} done", flush=True)
     rows = summarise(runs, old, new)
     text = table(rows, old, new, args.rounds)
