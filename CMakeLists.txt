@@ -36,7 +36,9 @@ pybind11_add_module(_native MODULE
 target_include_directories(_native PRIVATE cpp)
 target_link_libraries(_native PRIVATE Eigen3::Eigen OpenMP::OpenMP_CXX)
 # Portable optimisation: no -march=native, so a built wheel runs on any x86-64.
-target_compile_options(_native PRIVATE $<$<CXX_COMPILER_ID:GNU,Clang>:-O3 -fno-math-errno>)
+# No kernel inspects floating-point exceptions; -fno-trapping-math lets GCC
+# vectorise float-to-int conversions and branch-free selects (the sampler's taps).
+target_compile_options(_native PRIVATE $<$<CXX_COMPILER_ID:GNU,Clang>:-O3 -fno-math-errno -fno-trapping-math>)
 target_compile_definitions(_native PRIVATE EIGEN_NO_DEBUG)
 
 install(TARGETS _native LIBRARY DESTINATION cir)

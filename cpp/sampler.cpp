@@ -35,33 +35,36 @@ constexpr int32_t kPadBefore = 2, kPadAfter = 3;
 template <typename T>
 CIR_CLONES int64_t padded_taps(const T* __restrict coords, int64_t n, int32_t W, int32_t H, int32_t* __restrict pidx,
                                T* __restrict ax, T* __restrict ay) {
-  T nonfinite = 0;
+  int32_t nonfinite = 0;
   const T lo = T(-2), hx = T(W) + 1, hy = T(H) + 1, big = T(3e38);
-  const int32_t Wp = W + kPadBefore + kPadAfter, m = int32_t(n);
-#pragma omp simd reduction(+ : nonfinite)
-  for (int32_t q = 0; q < m; ++q) {
+  const int32_t Wp = W + kPadBefore + kPadAfter;
+  // Ternaries and std::floor, not std::min/max or a truncation trick: the form GCC vectorises
+  // (with -fno-trapping-math, see CMakeLists.txt).
+  for (int64_t q = 0; q < n; ++q) {
     T x = coords[2 * q], y = coords[2 * q + 1];
     const bool finite = (std::fabs(x) <= big) & (std::fabs(y) <= big);  // false for NaN and inf
-    nonfinite += finite ? T(0) : T(1);
-    x = std::min(std::max(finite ? x : lo, lo), hx);
-    y = std::min(std::max(finite ? y : lo, lo), hy);
-    const T xt = T(int32_t(x)), yt = T(int32_t(y));  // floor by truncation: x, y >= -2
-    const T xf = xt - T(xt > x), yf = yt - T(yt > y);
+    nonfinite += int32_t(!finite);
+    x = finite ? x : lo;
+    y = finite ? y : lo;
+    x = x < lo ? lo : (x > hx ? hx : x);
+    y = y < lo ? lo : (y > hy ? hy : y);
+    const T xf = std::floor(x), yf = std::floor(y);
     ax[q] = x - xf;
     ay[q] = y - yf;
     pidx[q] = (int32_t(yf) + kPadBefore) * Wp + int32_t(xf) + kPadBefore;
   }
-  return int64_t(nonfinite);
+  return nonfinite;
 }
 
 // out[q]: the bilinear sample of the padded map mp at the taps.
 template <typename T>
 CIR_CLONES void padded_blend(const T* __restrict mp, int32_t Wp, const int32_t* __restrict pidx,
                              const T* __restrict ax, const T* __restrict ay, int64_t n, T* __restrict out) {
+  const T *m01 = mp + 1, *m10 = mp + Wp, *m11 = mp + Wp + 1;
 #pragma omp simd
   for (int64_t q = 0; q < n; ++q) {
-    const T* p = mp + pidx[q];
-    const T top = p[0] + ax[q] * (p[1] - p[0]), bottom = p[Wp] + ax[q] * (p[Wp + 1] - p[Wp]);
+    const int32_t i = pidx[q];
+    const T top = mp[i] + ax[q] * (m01[i] - mp[i]), bottom = m10[i] + ax[q] * (m11[i] - m10[i]);
     out[q] = top + ay[q] * (bottom - top);
   }
 }
@@ -69,8 +72,7 @@ CIR_CLONES void padded_blend(const T* __restrict mp, int32_t Wp, const int32_t* 
 // g[q] times the derivatives of the sample at tap q along x and y.
 template <typename T>
 inline void tap_grad(const T* mp, int32_t Wp, int32_t i, T ax, T ay, T g, T& gx, T& gy) {
-  const T* p = mp + i;
-  const T v00 = p[0], v01 = p[1], v10 = p[Wp], v11 = p[Wp + 1];
+  const T v00 = mp[i], v01 = (mp + 1)[i], v10 = (mp + Wp)[i], v11 = (mp + Wp + 1)[i];
   gx = g * ((v01 - v00) * (1 - ay) + (v11 - v10) * ay);
   gy = g * ((v10 - v00) * (1 - ax) + (v11 - v01) * ax);
 }
