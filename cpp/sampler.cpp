@@ -101,9 +101,10 @@ CIR_CLONES void padded_coord_grad_xy(const T* __restrict mp, int32_t Wp, const i
 }
 
 // Map gradient into the padded map gp: each corner += its bilinear weight * g[q].
-// Scalar: neighbouring taps often share corners.
+// Scalar: neighbouring taps often share corners. Not contracted into FMAs, so the wide
+// clone gives the baseline's values.
 template <typename T>
-CIR_CLONES void padded_scatter(T* gp, int32_t Wp, const int32_t* pidx, const T* ax, const T* ay, const T* g,
+CIR_CLONES CIR_NO_CONTRACT void padded_scatter(T* gp, int32_t Wp, const int32_t* pidx, const T* ax, const T* ay, const T* g,
                                int64_t n) {
   for (int64_t q = 0; q < n; ++q) {
     const T gb = g[q] * ay[q], gt = g[q] - gb;  // bottom and top rows' shares

@@ -176,14 +176,17 @@ def test_repeated_lookups_accumulate_gradients():
         assert torch.allclose(g, grads["torch"], atol=1e-11)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("shape", [(5000, 1, 12, 16), (3, 2, 9, 13), (1, 1, 5, 7)])
-def test_pyramid_pooling_equals_avg_pool2d(shape):
+def test_pyramid_pooling_equals_avg_pool2d(shape, dtype):
     import torch.nn.functional as F
 
     from cir.ops.corr import _halve
 
-    x = torch.randn(*shape, dtype=torch.float64)
-    assert torch.allclose(_halve(x), F.avg_pool2d(x, 2, 2), atol=1e-15, rtol=0)  # chunked, no graph
+    # to the bit: the pyramid's coarse levels, and every lookup in them, are avg_pool2d's
+    x = torch.randn(*shape, dtype=dtype)
+    assert torch.equal(_halve(x), F.avg_pool2d(x, 2, 2))  # chunked, no graph
     g = x[:2].clone().requires_grad_(True)
-    assert torch.allclose(_halve(g), F.avg_pool2d(g, 2, 2), atol=1e-15, rtol=0)
+    assert torch.equal(_halve(g), F.avg_pool2d(g, 2, 2))
+    g = g.detach().double().requires_grad_(True)
     assert torch.autograd.gradcheck(_halve, (g[:1, :1, :5, :7].detach().requires_grad_(True),))

@@ -95,23 +95,23 @@ def _pooled_levels(x: torch.Tensor, num_levels: int) -> list[torch.Tensor]:
     return levels
 
 
-HALVE_CHUNK = 4096  # maps per step: the row sums' temporary stays small beside the volume
+HALVE_CHUNK = 4096  # maps per step
 
 
 def _halve(x: torch.Tensor) -> torch.Tensor:
-    # 2x2 average pooling (stride 2, odd edges dropped) as F.avg_pool2d, 1.6-3x faster on the
-    # one-channel volume levels: avg_pool2d's CPU kernel is slow for C=1
+    # 2x2 average pooling (stride 2, odd edges dropped), 1.6-3x faster than F.avg_pool2d on the
+    # one-channel volume levels (its CPU kernel is slow for C=1). It adds the four cells in
+    # avg_pool2d's order, ((x00 + x01) + x10) + x11, so its values are avg_pool2d's to the bit.
     h, w = x.shape[-2] // 2, x.shape[-1] // 2
     x = x[..., : 2 * h, : 2 * w]
     if x.requires_grad and torch.is_grad_enabled():
-        rows = x[..., 0::2, :] + x[..., 1::2, :]
-        return (rows[..., 0::2] + rows[..., 1::2]) * 0.25
+        return (x[..., 0::2, 0::2] + x[..., 0::2, 1::2] + x[..., 1::2, 0::2] + x[..., 1::2, 1::2]) * 0.25
     flat = x.reshape(-1, 2 * h, 2 * w)
     out = x.new_empty(flat.shape[0], h, w)
-    for s in range(0, flat.shape[0], HALVE_CHUNK):  # in chunks: no temporary half the size of the level
-        part = flat[s:s + HALVE_CHUNK]
-        rows = part[:, 0::2] + part[:, 1::2]
-        torch.add(rows[..., 0::2], rows[..., 1::2], out=out[s:s + HALVE_CHUNK]).mul_(0.25)
+    for s in range(0, flat.shape[0], HALVE_CHUNK):  # in chunks: the strided reads stay in cache
+        part, o = flat[s:s + HALVE_CHUNK], out[s:s + HALVE_CHUNK]
+        torch.add(part[:, 0::2, 0::2], part[:, 0::2, 1::2], out=o)
+        o.add_(part[:, 1::2, 0::2]).add_(part[:, 1::2, 1::2]).mul_(0.25)
     return out.reshape(*x.shape[:-2], h, w)
 
 
