@@ -5,6 +5,12 @@
 // loader picks the clone the CPU supports (ifunc). A built wheel thus stays
 // portable (no -march=native) while recent CPUs run the wide version. The
 // kernels themselves live beside their users (sampler.cpp, corr.cpp, bdpnp.cpp).
+// GCC vectorises a loop only in some forms (std::floor rather than a truncation
+// trick, ternaries rather than std::min/max, a[i] rather than *(a + i) for a
+// gather), and -fno-trapping-math (CMakeLists.txt) is needed for float-to-int
+// conversions. After changing a hot loop, look at the built library (objdump)
+// and run benchmarks/bench_kernels_ab.py: -fopt-info has reported the sampler's
+// taps loop vectorised while the built code stayed scalar.
 #pragma once
 
 #if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__)
