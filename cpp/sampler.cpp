@@ -104,8 +104,8 @@ CIR_CLONES void padded_coord_grad_xy(const T* __restrict mp, int32_t Wp, const i
 // Scalar: neighbouring taps often share corners. Not contracted into FMAs, so the wide
 // clone gives the baseline's values.
 template <typename T>
-CIR_CLONES CIR_NO_CONTRACT void padded_scatter(T* gp, int32_t Wp, const int32_t* pidx, const T* ax, const T* ay, const T* g,
-                               int64_t n) {
+CIR_CLONES CIR_NO_CONTRACT void padded_scatter(T* gp, int32_t Wp, const int32_t* pidx, const T* ax, const T* ay,
+                                               const T* g, int64_t n) {
   for (int64_t q = 0; q < n; ++q) {
     const T gb = g[q] * ay[q], gt = g[q] - gb;  // bottom and top rows' shares
     const T a = ax[q];

@@ -188,5 +188,4 @@ def test_pyramid_pooling_equals_avg_pool2d(shape, dtype):
     assert torch.equal(_halve(x), F.avg_pool2d(x, 2, 2))  # chunked, no graph
     g = x[:2].clone().requires_grad_(True)
     assert torch.equal(_halve(g), F.avg_pool2d(g, 2, 2))
-    g = g.detach().double().requires_grad_(True)
-    assert torch.autograd.gradcheck(_halve, (g[:1, :1, :5, :7].detach().requires_grad_(True),))
+    assert torch.autograd.gradcheck(_halve, (g[:1, :1, :5, :7].detach().double().requires_grad_(True),))
