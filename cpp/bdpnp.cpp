@@ -467,8 +467,10 @@ struct Grads {
 };
 
 // Adjoint of assemble() for items [begin, end) of one element, dL/d(H, g) given by adj.
+// Flattened and cloned for x86-64-v3, not contracted: the baseline code's values, as fast
+// as the replay before the residual was shared with assemble().
 template <typename T>
-void replay(const Element<T>& E, const ItemSpace& items, int64_t begin, int64_t end, const StepAdjoint& adj,
+CIR_FLATTEN CIR_CLONES CIR_NO_CONTRACT void replay(const Element<T>& E, const ItemSpace& items, int64_t begin, int64_t end, const StepAdjoint& adj,
             Grads<T>& g, BackwardAcc& acc) {
   const Problem<T>& p = E.p;
   const BdpnpOptions& o = E.o;

@@ -26,3 +26,12 @@
 #else
 #define CIR_NO_CONTRACT
 #endif
+
+// Inline every call in the function, the visitors' lambdas included. GCC otherwise keeps
+// some of them out of line in a large function (bdpnp.cpp's backward replay), and the
+// per-pixel values they share then travel through memory.
+#if defined(__GNUC__)
+#define CIR_FLATTEN __attribute__((flatten))
+#else
+#define CIR_FLATTEN
+#endif
