@@ -227,6 +227,20 @@ def test_demo_from_detections(tmp_path, capsys):
     assert len(read_results(out / "estimated.csv")) == len(read_detections(out / "detections.json"))
 
 
+def test_demo_refines_perturbed_ground_truth(tmp_path, capsys):
+    """`cir demo` without detections: perturb, refine with DIS, score; every output written."""
+    out = tmp_path / "demo"
+    rc = main(["demo", "--flow", "dis", "--images", "1", "--preset", "fast", "--threads", "1", "--out", str(out)])
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    assert "AR (mean)" in text
+    init, refined = read_results(out / "init.csv"), read_results(out / "refined.csv")
+    assert init and len(refined) == len(init)
+    scores = json.load(open(out / "scores.json"))
+    assert {"initial", "refined", "mode", "preset"} <= set(scores) and scores["mode"] == "rgbd"
+    assert sorted(p.name for p in out.iterdir() if p.suffix == ".png") == ["overlay_000001_000000.png"]
+
+
 def test_estimate_cli_keeps_finished_images_and_resumes(hidden_split, tmp_path, monkeypatch, capsys):
     """Ctrl-C after the first image leaves a valid OUT.partial (exit 130); --resume finishes the rest only."""
     from cir.data.results import read_results

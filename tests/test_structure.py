@@ -14,9 +14,9 @@ LAYERS = {
     "geometry": 0, "render": 0, "_native": 0, "io": 0,
     "ops": 1, "data": 1, "correspondence": 1, "distributed": 2,
     "model": 2, "eval": 2,
-    "refine": 3, "estimate": 3,
-    "train": 4, "testing": 4,
-    "cli": 5, "__init__": 5, "__main__": 5,
+    "refine": 3,
+    "estimate": 4, "train": 4, "testing": 4,  # the Estimator runs a Refiner
+    "cli": 5, "demo": 5, "__init__": 5, "__main__": 5,
 }
 
 

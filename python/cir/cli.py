@@ -19,7 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "viz": ("cir.refine.viz", "overlay PNGs: model contours at the initial and refined poses"),
     "train": ("cir.train.cli", "train the CIR network on a BOP-format dataset (checkpoints, --resume, CSV log)"),
     "plot-train": ("cir.train.plot", "PNG of a training run's loss, pose errors and validation AR"),
-    "demo": ("cir.refine.demo", "synthesise a scene, perturb, refine, score: the before/after table"),
+    "demo": ("cir.demo", "synthesise a scene, perturb, refine, score: the before/after table"),
 }
 
 

@@ -7,5 +7,5 @@
 * :mod:`.views` (render poses, renders, the 1/4 grid), :mod:`.induced` (pose-induced correspondences);
 * :mod:`.presets` (``RefineConfig``, ``fast`` / ``default`` / ``accurate``), :mod:`.validate` (input checks),
   :mod:`.noise` (the paper's pose perturbation);
-* command line: :mod:`.cli_refine` (``cir refine``), :mod:`.viz` (``cir viz``), :mod:`.demo` (``cir demo``).
+* command line: :mod:`.cli_refine` (``cir refine``), :mod:`.viz` (``cir viz``); ``cir demo`` is :mod:`cir.demo`, above refine and estimate.
 """

@@ -16,7 +16,7 @@ import json
 import os
 import time
 
-from .presets import PRESET_NAMES
+from .refine.presets import PRESET_NAMES
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
@@ -51,8 +51,8 @@ def score_table(before, after, time_before: float | None = None, time_after: flo
 
 def _synthesise(args: argparse.Namespace, data: str):
     """The demo's scene: a small synthetic BOP dataset written to ``data``."""
-    from ..data.bop import BopDataset
-    from ..data.synth import generate
+    from .data.bop import BopDataset
+    from .data.synth import generate
 
     print(f"cir demo: synthesising {args.images} image(s) into {data}")
     generate(data, scenes=1, images=args.images, seed=args.seed, num_procedural=6, objects_per_image=(3, 5), progress=False)
@@ -61,7 +61,7 @@ def _synthesise(args: argparse.Namespace, data: str):
 
 def _refiner(args: argparse.Namespace, objects):
     """The refiner the options name, or None after printing why not."""
-    from .cli_refine import make_refiner
+    from .refine.cli_refine import make_refiner
 
     try:
         if args.weights and args.flow:
@@ -76,13 +76,13 @@ def _refiner(args: argparse.Namespace, objects):
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from ..data.objects import Objects
-    from ..data.results import write_results
-    from ..eval import score_estimates
-    from ..render import Renderer
-    from .cli_refine import refine_estimates
-    from .noise import perturbed_ground_truth
-    from .viz import overlay, write_png
+    from .data.objects import Objects
+    from .data.results import write_results
+    from .eval import score_estimates
+    from .render import Renderer
+    from .refine.cli_refine import refine_estimates
+    from .refine.noise import perturbed_ground_truth
+    from .refine.viz import overlay, write_png
 
     if getattr(args, "from_detections", False):
         return run_from_detections(args)
@@ -140,15 +140,15 @@ def run_from_detections(args: argparse.Namespace) -> int:
     import cv2
     import numpy as np
 
-    from ..data.objects import Objects
-    from ..data.results import PoseEstimate, write_results
-    from ..estimate.cli_estimate import estimate_dataset
-    from ..estimate.detections import filter_detections, write_detections
-    from ..estimate.estimator import Estimator
-    from ..estimate.noisy_detections import noisy_detections
-    from ..eval import score_estimates
-    from ..render import Renderer
-    from .viz import overlay, write_png
+    from .data.objects import Objects
+    from .data.results import PoseEstimate, write_results
+    from .estimate.cli_estimate import estimate_dataset
+    from .estimate.detections import filter_detections, write_detections
+    from .estimate.estimator import Estimator
+    from .estimate.noisy_detections import noisy_detections
+    from .eval import score_estimates
+    from .render import Renderer
+    from .refine.viz import overlay, write_png
 
     start = time.perf_counter()
     out = os.path.abspath(args.out)
