@@ -244,3 +244,42 @@ def test_solver_settings_match_the_authors_damping():
     est = NetworkEstimator(CIRNetwork(NetworkConfig.small()))
     assert est.solver_settings(rgb_only=False) == {"lm": 1e-5, "ep": 1e4}
     assert est.solver_settings(rgb_only=True) == {"lm": 1e-4, "ep": 100.0, "depth_ep": 1e-4}
+
+
+def _gru_as_one_convolution(gru, h, x):
+    # the GRU written as the authors do: each gate one 3x3 convolution over [h, all inputs]
+    hx = torch.cat([h, x], dim=1)
+    z = torch.sigmoid(gru.convz(hx))
+    r = torch.sigmoid(gru.convr(hx))
+    q = torch.tanh(gru.convq(torch.cat([r * h, x], dim=1)))
+    return (1 - z) * h + z * q
+
+
+def test_gru_with_the_context_share_precomputed_equals_one_convolution_per_gate():
+    from cir.model.update import UpdateBlock
+
+    torch.manual_seed(0)
+    block = UpdateBlock(hidden_dim=8, context_dim=6, corr_planes=10, corr_hidden=5, motion_hidden=4,
+                        motion_dim=3, head_dim=7).double()
+    for p in block.parameters():  # larger than the init, so that every channel slice matters
+        p.data.normal_(0, 0.3)
+    P, H, W = 3, 5, 6
+    net, inp, corr = torch.randn(P, 8, H, W), torch.randn(P, 6, H, W), torch.randn(P, 10, H, W)
+    resid, dz = torch.randn(P, 3, H, W), torch.randn(P, 1, H, W)
+    net, inp, corr, resid, dz = (t.double().requires_grad_() for t in (net, inp, corr, resid, dz))
+    x = torch.cat([inp, block.corr_encoder(corr), block.flow_encoder(resid), block.dz_encoder(dz)], dim=1)
+    ref = _gru_as_one_convolution(block.gru, net, x)
+    new, delta, logits = block.step(net, block.context_gates(inp), corr, resid, dz)
+    assert torch.allclose(new, ref, rtol=0, atol=1e-12)
+    assert torch.allclose(block(net, inp, corr, resid, dz)[0], ref, rtol=0, atol=1e-12)
+    assert torch.allclose(delta, block.delta(ref), atol=1e-12) and torch.allclose(logits, block.weight(ref), atol=1e-12)
+    # the same gradients, to the inputs and to every parameter
+    params = [net, inp, corr, resid, dz, *block.parameters()]
+    g_ref = torch.autograd.grad(ref.square().sum(), params, allow_unused=True)
+    new = block.step(net, block.context_gates(inp), corr, resid, dz)[0]
+    g_new = torch.autograd.grad(new.square().sum(), params, allow_unused=True)
+    for a, b in zip(g_ref, g_new):  # the heads get none in both
+        assert (a is None) == (b is None)
+        assert a is None or torch.allclose(a, b, rtol=0, atol=1e-10)
+    with pytest.raises(ValueError, match="gates must be"):
+        block.step(net, torch.zeros(P, 5, H, W, dtype=torch.float64), corr, resid, dz)

@@ -2,7 +2,8 @@
 
 ``begin`` runs once per outer iteration: features of the crop and of every
 render, one correlation pyramid over all (source, target) pairs of both
-directions, and the context encoder's hidden state and context. ``revise``
+directions, the context encoder's hidden state and context, and the
+context's share of the GRU gates (fixed over the inner loop). ``revise``
 runs once per inner iteration: correlation lookup at the induced
 correspondences, depth residuals, the previous solver residuals, a GRU step,
 and revised targets with masked confidence weights for BD-PnP.
@@ -46,6 +47,7 @@ class NetworkState:
     corr: CorrPyramid  # over B * 2N pairs
     net: torch.Tensor  # (B * 2N, hidden, H4, W4), updated each step
     inp: torch.Tensor  # (B * 2N, context, H4, W4), fixed
+    gates: torch.Tensor  # (B * 2N, 3 hidden, H4, W4): the context's share of the GRU gates, fixed
     src_valid: torch.Tensor  # (B, 2N, H4, W4) source pixel has depth and lies on the object
     tgt_invd: torch.Tensor  # (B * 2N, 1, H4, W4) target inverse depth, missing filled with MISSING_INVD
     tgt_mask: torch.Tensor  # (B * 2N, 1, H4, W4) float target mask
@@ -250,13 +252,15 @@ class NetworkEstimator:
             _, tgt_full = _both(render_full, crop_full, N)
             authors = dict(src_mask=mask_src, invd_src=invd_src, invd_tgt=invd_tgt,
                            tgt_mask_full=tgt_full.to(dtype).reshape(P, 1, Hc, Wc))
+        inp = inp.reshape(P, -1, H, W).contiguous(memory_format=layout)
         return NetworkState(
             pairs=pairs,
             batch=B,
             renders=N,
             corr=corr,
             net=net.reshape(P, -1, H, W).contiguous(memory_format=layout),
-            inp=inp.reshape(P, -1, H, W).contiguous(memory_format=layout),
+            inp=inp,
+            gates=net_.update.context_gates(inp).contiguous(memory_format=layout),
             src_valid=mask_src & (invd_src > 0),
             tgt_invd=torch.where(invd_tgt > 0, invd_tgt, torch.full_like(invd_tgt, MISSING_INVD)).reshape(P, 1, H, W),
             tgt_mask=mask_tgt.to(dtype).reshape(P, 1, H, W),
@@ -359,8 +363,8 @@ class NetworkEstimator:
 
         layout = self._layout(device)
         corr, resid, dz = (t.contiguous(memory_format=layout) for t in (corr, resid, dz))
-        net, delta, logits = self.network.update(state.net.contiguous(memory_format=layout),
-                                                 state.inp.contiguous(memory_format=layout), corr, resid, dz)
+        net, delta, logits = self.network.update.step(state.net.contiguous(memory_format=layout),
+                                                      state.gates.contiguous(memory_format=layout), corr, resid, dz)
         delta = delta.permute(0, 2, 3, 1).reshape(B, 2 * N, H, W, 3)
         logits = logits.permute(0, 2, 3, 1).reshape(B, 2 * N, H, W, 3)
 

@@ -10,6 +10,7 @@ Clipping layers bound the gradients that reach the inputs and the heads.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from .clipping import GradientClip
@@ -35,22 +36,51 @@ def _head(in_dim: int, hidden: int, clip: float) -> nn.Sequential:
 
 
 class ConvGRU(nn.Module):
-    """Convolutional GRU with 3x3 gates over the hidden state and the concatenated inputs."""
+    """Convolutional GRU with 3x3 gates over the hidden state and the concatenated inputs.
 
-    def __init__(self, hidden_dim: int, input_dim: int) -> None:
+    The first input (the context) is fixed over an outer loop, and a convolution is linear in
+    its input channels: :meth:`context_gates` computes the context's share of the three gates'
+    pre-activations (with their biases) once, and :meth:`step` adds it to the share of the hidden
+    state and of the inputs that change every step. ``forward`` is the two in one call.
+    """
+
+    def __init__(self, hidden_dim: int, input_dim: int, context_dim: int = 0) -> None:
         super().__init__()
-        self.hidden_dim, self.input_dim = hidden_dim, input_dim
+        if not 0 <= context_dim <= input_dim:
+            raise ValueError(f"ConvGRU: context_dim must be in [0, input_dim={input_dim}], got {context_dim}")
+        self.hidden_dim, self.input_dim, self.context_dim = hidden_dim, input_dim, context_dim
         self.convz = nn.Conv2d(hidden_dim + input_dim, hidden_dim, 3, padding=1)
         self.convr = nn.Conv2d(hidden_dim + input_dim, hidden_dim, 3, padding=1)
         self.convq = nn.Conv2d(hidden_dim + input_dim, hidden_dim, 3, padding=1)
 
+    def _split(self, conv: nn.Conv2d) -> tuple[torch.Tensor, torch.Tensor]:
+        # (context channels, the hidden state's and the per-step inputs' channels) of one gate's kernel
+        h, c = self.hidden_dim, self.context_dim
+        w = conv.weight
+        return w[:, h:h + c], torch.cat([w[:, :h], w[:, h + c:]], dim=1)
+
+    def context_gates(self, context: torch.Tensor) -> torch.Tensor:
+        """(P, context_dim, H, W) -> (P, 3 hidden_dim, H, W): z, r, q pre-activations from the context and biases."""
+        convs = (self.convz, self.convr, self.convq)
+        if self.context_dim == 0:
+            bias = torch.cat([c.bias for c in convs])
+            return bias.view(1, -1, 1, 1).expand(context.shape[0], -1, *context.shape[2:])
+        weight = torch.cat([self._split(c)[0] for c in convs])
+        return F.conv2d(context, weight, torch.cat([c.bias for c in convs]), padding=1)
+
+    def step(self, h: torch.Tensor, gates: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """One update from the hidden state, :meth:`context_gates`' output and the other inputs concatenated."""
+        hd = self.hidden_dim
+        wz, wr, wq = (self._split(c)[1] for c in (self.convz, self.convr, self.convq))
+        zr = torch.sigmoid(F.conv2d(torch.cat([h, x], dim=1), torch.cat([wz, wr]), padding=1) + gates[:, :2 * hd])
+        z, r = zr[:, :hd], zr[:, hd:]
+        q = torch.tanh(F.conv2d(torch.cat([r * h, x], dim=1), wq, padding=1) + gates[:, 2 * hd:])
+        return (1 - z) * h + z * q
+
     def forward(self, h: torch.Tensor, *inputs: torch.Tensor) -> torch.Tensor:
         x = torch.cat(inputs, dim=1)
-        hx = torch.cat([h, x], dim=1)
-        z = torch.sigmoid(self.convz(hx))
-        r = torch.sigmoid(self.convr(hx))
-        q = torch.tanh(self.convq(torch.cat([r * h, x], dim=1)))
-        return (1 - z) * h + z * q
+        c = self.context_dim
+        return self.step(h, self.context_gates(x[:, :c]), x[:, c:])
 
 
 class UpdateBlock(nn.Module):
@@ -84,20 +114,36 @@ class UpdateBlock(nn.Module):
         self.dz_encoder = _input_encoder(1, motion_hidden, motion_dim, 7, grad_clip)
         self.weight = _head(hidden_dim, head_dim, grad_clip)
         self.delta = _head(hidden_dim, head_dim, grad_clip)
-        self.gru = ConvGRU(hidden_dim, context_dim + corr_hidden + 2 * motion_dim)
+        self.gru = ConvGRU(hidden_dim, context_dim + corr_hidden + 2 * motion_dim, context_dim=context_dim)
 
-    def forward(
-        self, net: torch.Tensor, inp: torch.Tensor, corr: torch.Tensor, resid: torch.Tensor, dz: torch.Tensor
+    def context_gates(self, inp: torch.Tensor) -> torch.Tensor:
+        """The context's fixed share of the GRU gates, once per outer loop: (P, context, H, W) -> (P, 3 hidden, H, W)."""
+        if inp.dim() != 4 or inp.shape[1] != self.context_dim:
+            raise ValueError(f"UpdateBlock: inp must be (P, {self.context_dim}, H, W), got {tuple(inp.shape)}")
+        return self.gru.context_gates(inp)
+
+    def step(
+        self, net: torch.Tensor, gates: torch.Tensor, corr: torch.Tensor, resid: torch.Tensor, dz: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """net (P, hidden, H, W), inp (P, context, H, W), corr (P, corr_planes, H, W),
-        resid (P, 3, H, W), dz (P, 1, H, W) -> new net, revisions (P, 3, H, W), weight logits (P, 3, H, W)."""
-        expected = {"net": self.hidden_dim, "inp": self.context_dim, "corr": self.corr_planes, "resid": 3, "dz": 1}
-        tensors = {"net": net, "inp": inp, "corr": corr, "resid": resid, "dz": dz}
+        """One GRU step with the context's share precomputed by :meth:`context_gates` (see ``forward``)."""
+        expected = {"net": self.hidden_dim, "gates": 3 * self.hidden_dim, "corr": self.corr_planes, "resid": 3, "dz": 1}
+        tensors = {"net": net, "gates": gates, "corr": corr, "resid": resid, "dz": dz}
         for name, t in tensors.items():
             if t.dim() != 4 or t.shape[1] != expected[name] or t.shape[0] != net.shape[0] or t.shape[2:] != net.shape[2:]:
                 raise ValueError(
                     f"UpdateBlock: {name} must be (P, {expected[name]}, H, W) with P, H, W of net "
                     f"{tuple(net.shape)}, got {tuple(t.shape)}"
                 )
-        net = self.gru(net, inp, self.corr_encoder(corr), self.flow_encoder(resid), self.dz_encoder(dz))
+        x = torch.cat([self.corr_encoder(corr), self.flow_encoder(resid), self.dz_encoder(dz)], dim=1)
+        net = self.gru.step(net, gates, x)
         return net, self.delta(net), self.weight(net)
+
+    def forward(
+        self, net: torch.Tensor, inp: torch.Tensor, corr: torch.Tensor, resid: torch.Tensor, dz: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """net (P, hidden, H, W), inp (P, context, H, W), corr (P, corr_planes, H, W),
+        resid (P, 3, H, W), dz (P, 1, H, W) -> new net, revisions (P, 3, H, W), weight logits (P, 3, H, W)."""
+        if inp.dim() != 4 or inp.shape[0] != net.shape[0] or inp.shape[2:] != net.shape[2:]:
+            raise ValueError(f"UpdateBlock: inp must be (P, {self.context_dim}, H, W) with P, H, W of net "
+                             f"{tuple(net.shape)}, got {tuple(inp.shape)}")
+        return self.step(net, self.context_gates(inp), corr, resid, dz)
