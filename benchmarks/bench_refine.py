@@ -11,7 +11,9 @@ Times are wall-clock seconds per object (all objects of an image refine as one
 batch), from ``cir.Refiner``'s stage timers. The machine's CPUs are shared with
 other work; the load average at the start and end of each run is recorded. On a
 loaded machine one torch thread was 4-5x faster than two in BD-PnP (spinning
-OpenMP threads), hence ``--threads 1`` by default.
+OpenMP threads), hence ``--threads 1`` by default; ``--threads 1,2`` runs every
+configuration at each count in turn and reports its time against the first count's
+(the two-thread scaling).
 
     python benchmarks/bench_refine.py [--scenes 2] [--images 5] [--modes rgbd,rgb] [--presets default]
                                       [--methods dis,small-synth]
@@ -59,10 +61,13 @@ def main() -> None:
                          "(RefineConfig fields; 'base=' is the preset as it is), e.g. "
                          "'base=;fast=stop_mm:1,object_batch:1,crop_size:160x120'")
     ap.add_argument("--data", default=None, help="reuse/keep the synthetic dataset here")
-    ap.add_argument("--threads", type=int, default=1, help="torch threads (1: the CPUs are shared, see below)")
+    ap.add_argument("--threads", default="1",
+                    help="torch threads (1: the CPUs are shared, see below); a list such as '1,2' runs every "
+                         "configuration at each count in turn and reports the time ratio to the first")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
+    threads = parse_threads(args.threads)
+    torch.set_num_threads(threads[0])
 
     root = args.data or os.path.join(tempfile.gettempdir(), f"cir_bench_refine_{args.scenes}x{args.images}_s{args.seed}")
     if not os.path.isfile(os.path.join(root, "test_targets_bop19.json")):
@@ -77,7 +82,8 @@ def main() -> None:
     variants = parse_variants(args.variants)
     for method, preset, (variant, changes) in ((m, p, v) for m in args.methods.split(",")
                                                for p in args.presets.split(",") for v in variants.items()):
-        for mode in args.modes.split(","):
+        for mode, nthreads in ((m, t) for m in args.modes.split(",") for t in threads):
+            torch.set_num_threads(nthreads)
             refiner = (make_refiner(objects, flow="dis", preset=preset) if method == "dis"
                        else make_refiner(objects, weights=method, preset=preset))
             if args.views is not None:
@@ -93,7 +99,7 @@ def main() -> None:
             used = refiner.setup(mode == "rgb")  # a shipped RGB-D model hands RGB images to DIS
             row = {
                 "method": os.path.basename(method) + (" (-> dis)" if used.fallback else ""), "mode": mode, "preset": preset,
-                "variant": variant, "objects": run.objects, "images": run.images, "skipped": run.skipped,
+                "variant": variant, "threads": nthreads, "objects": run.objects, "images": run.images, "skipped": run.skipped,
                 "config": {k: getattr(used.config, k) for k in ("outer_loops", "inner_loops", "solver_steps",
                                                                 "crop_size", "stop_mm", "object_batch")}
                 | {"views": used.config.views_for(mode == "rgb")},
@@ -107,16 +113,20 @@ def main() -> None:
                 "loadavg_start": load0, "loadavg_end": load1,
             }
             rows.append(row)
-            print(f"{row['method']:12s} {variant:8s} {mode:5s} {preset:8s} AR {row['ar_before']:.3f} -> {row['ar_after']:.3f}  "
+            print(f"{row['method']:12s} {variant:8s} {mode:5s} {preset:8s} {nthreads} thr AR {row['ar_before']:.3f} -> {row['ar_after']:.3f}  "
                   f"{row['s_per_object']:.3f} s/object  (load {load0:.1f}-{load1:.1f})", flush=True)
 
-    header = ("| method | variant | mode | preset | loops | objects | AR before | AR after | VSD | MSSD | MSPD | s/object "
+    for r in rows:  # time relative to the same configuration on the first thread count
+        first = next(q for q in rows if all(q[k] == r[k] for k in ("method", "variant", "mode", "preset")))
+        r["time_vs_first_threads"] = r["s_per_object"] / max(first["s_per_object"], 1e-12)
+    header = ("| method | variant | mode | preset | threads | time vs first | loops | objects | AR before | AR after | VSD | MSSD | MSPD | s/object "
               "| iterations/object | crop | render | flow | solve |\n"
-              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     lines = [header]
     for r in rows:
         lines.append(
-            f"| {r['method']} | {r['variant']} | {r['mode']} | {r['preset']} | {r['config']['outer_loops']}x"
+            f"| {r['method']} | {r['variant']} | {r['mode']} | {r['preset']} | {r['threads']} | "
+            f"{r['time_vs_first_threads']:.2f} | {r['config']['outer_loops']}x"
             f"{r['config']['inner_loops']}, {r['config']['views']} views, {_size(r['config']['crop_size'])} | "
             f"{r['objects']} | {r['ar_before']:.3f} | **{r['ar_after']:.3f}** | "
             f"{r['ar_vsd_before']:.2f}→{r['ar_vsd_after']:.2f} | {r['ar_mssd_before']:.2f}→{r['ar_mssd_after']:.2f} | "
@@ -126,7 +136,7 @@ def main() -> None:
     table = "\n".join(lines)
     print(table)
     result = {
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch_threads": threads,
                     "torch": torch.__version__, "cir": cir.__version__},
         "dataset": {"root": root, "scenes": args.scenes, "images_per_scene": args.images, "seed": args.seed,
                     "noise_seed": args.noise_seed, "targets": before.targets_count, "estimates": len(init)},
@@ -150,6 +160,17 @@ def _value(text: str):
         return int(text)
     except ValueError:
         return float(text)
+
+
+def parse_threads(spec: str) -> list[int]:
+    """``'1,2'`` -> [1, 2]: distinct positive thread counts, in the order given."""
+    try:
+        counts = [int(v) for v in spec.split(",") if v.strip()]
+    except ValueError:
+        raise SystemExit(f"--threads: {spec!r} is not a comma-separated list of ints") from None
+    if not counts or min(counts) < 1 or len(set(counts)) != len(counts):
+        raise SystemExit(f"--threads: {spec!r} must list distinct thread counts >= 1")
+    return counts
 
 
 def parse_variants(spec: str | None) -> dict[str, dict]:

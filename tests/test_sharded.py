@@ -143,6 +143,39 @@ def test_refine_under_torchrun_equals_one_process(dataset, tmp_path):
     assert not [p for p in os.listdir(tmp_path) if ".rank" in p]
 
 
+def test_a_rank_with_nothing_to_do_or_a_bad_image_does_not_stop_rank_0(dataset, tmp_path):
+    # a rank that exits nonzero makes torchrun stop the others: rank 1's empty shard (exit 2) or its
+    # skipped image (exit 1) used to cost rank 0 its work and the merged file
+    import shutil
+
+    from cir.cli import main
+    from cir.data.bop import BopDataset
+
+    init = perturbed_ground_truth(dataset, seed=0)
+    first = dataset.image_keys[0]
+    write_results(tmp_path / "one_image.csv", [e for e in init if (e.scene_id, e.im_id) == first])
+    common = ["refine", "--flow", "dis", "--preset", "fast", "--quiet", "--threads", "1"]
+    proc = _torchrun(common + ["--dataset", dataset.root, "--init", "one_image.csv", "--out", "two.csv"], tmp_path)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-6000:]
+    assert {(e.scene_id, e.im_id) for e in read_results(tmp_path / "two.csv")} == {first}
+
+    root = tmp_path / "bad"
+    shutil.copytree(dataset.root, root)
+    bad_ds = BopDataset(root)
+    bad = bad_ds.image_keys[1]  # the second image with work: rank 1's
+    with open(bad_ds.scene(bad[0]).files("rgb")[(bad[1],)], "wb") as f:
+        f.write(b"not an image")
+    write_results(tmp_path / "init.csv", init)
+    args = common + ["--dataset", str(root), "--init", str(tmp_path / "init.csv")]
+    assert main(args + ["--out", str(tmp_path / "one.csv")]) == 1
+    proc = _torchrun(args + ["--out", "two_bad.csv"], tmp_path)
+    assert proc.returncode == 1, proc.stdout[-3000:] + proc.stderr[-6000:]  # rank 0: some skipped
+    assert "scene %d image %d" % bad in proc.stdout + proc.stderr
+    _same_rows(read_results(tmp_path / "one.csv"), read_results(tmp_path / "two_bad.csv"))
+    assert bad not in {(e.scene_id, e.im_id) for e in read_results(tmp_path / "two_bad.csv")}
+    assert not [p for p in os.listdir(tmp_path) if ".rank" in p]
+
+
 def test_estimate_under_torchrun_equals_one_process(dataset, tmp_path):
     from cir.cli import main
 

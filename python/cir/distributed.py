@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from typing import Any, Callable, ContextManager, Iterable, Sequence
 
 from .data.results import HEADER, PartialResults, read_results
-from .io import EXIT_FAILED, EXIT_INTERRUPTED, Interrupts, atomic_write, describe_error
+from .io import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_PARTIAL, Interrupts, atomic_write, describe_error
 
 ImageKey = tuple  # (scene_id, im_id)
 
@@ -127,6 +127,7 @@ class ShardedResults:
         self.results = PartialResults(own, resume=resume)
         self.done: set[ImageKey] = set(self.results.done)
         self.kept = len(self.results.kept)
+        self.others_done = self.others_skipped = 0  # the other ranks' counts (rank 0, after finish)
         if resume:  # what other processes of earlier runs finished counts as done too
             for other in self.partial_files():
                 if other != self.results.partial:
@@ -154,12 +155,13 @@ class ShardedResults:
         self.results.close()
 
     def finish(self, images: Sequence[ImageKey], *, ok: bool = True, message: str = "",
-               report: Callable[[str], None] = print) -> bool:
+               report: Callable[[str], None] = print, done: int = 0, skipped: int = 0) -> bool:
         """Close this process's file; rank 0 (or the only process) writes ``path`` from every rank's.
 
         ``images``: every image with work, in dataset order (the merge's row order). ``ok`` /
-        ``message``: whether this rank got through its shard, and if not why. Returns True when
-        ``path`` was written (always False on ranks other than 0).
+        ``message``: whether this rank got through its shard, and if not why; ``done`` / ``skipped``:
+        how much it did and skipped, which rank 0 adds up (``others_done``, ``others_skipped``).
+        Returns True when ``path`` was written (always False on ranks other than 0).
         """
         self.close()
         if not self.info.enabled:
@@ -171,10 +173,14 @@ class ShardedResults:
                 return True
             return self._merge(images, report)
         with atomic_write(self.status_path(self.info.rank)) as f:
-            json.dump({"token": self.token, "ok": bool(ok), "message": message, "partial": self.results.partial}, f)
+            json.dump({"token": self.token, "ok": bool(ok), "message": message, "partial": self.results.partial,
+                       "done": int(done), "skipped": int(skipped)}, f)
         if not self.info.is_main:
             return False
         statuses = self._wait()
+        others = [s for r, s in statuses.items() if r != self.info.rank]
+        self.others_done = sum(int(s.get("done", 0)) for s in others)
+        self.others_skipped = sum(int(s.get("skipped", 0)) for s in others)
         failed = {r: s for r, s in statuses.items() if not s["ok"]}
         if failed:
             finished = set()
@@ -241,6 +247,26 @@ class ShardedRun:
     result: Any = None  # the work's return value (None when it did not finish)
     written: bool = False  # OUT written (rank 0, or the only process)
     failed: int | None = None  # the exit code when the run stopped early (interrupted, an error); else None
+    reported: bool = False  # a failed rank wrote its status, so rank 0 reports it and does not wait for it
+
+    def exit_code(self, out: ShardedResults, own: int, done: int, skipped: int) -> int:
+        """The process's exit code. ``own``: the one its work alone earns (one process: that is it).
+
+        Under torchrun a rank other than 0 exits 0 once its status is written: a nonzero exit makes
+        torchrun stop every other rank, so one rank's skipped image (or empty shard) would cost rank 0
+        its work. The status carries the rank's outcome, and rank 0 exits for the whole job: 2 when
+        ``OUT`` was not written or nothing was done anywhere, 1 when any rank skipped something.
+        """
+        if self.failed is not None:  # a rank whose status is missing exits nonzero: rank 0 would wait for it
+            quiet = out.info.enabled and not out.info.is_main and self.reported and self.failed != EXIT_INTERRUPTED
+            return EXIT_OK if quiet else self.failed
+        if not out.info.enabled:
+            return own
+        if not out.info.is_main:
+            return EXIT_OK
+        if not self.written or not done + out.others_done:
+            return EXIT_FAILED
+        return EXIT_PARTIAL if skipped or out.others_skipped else EXIT_OK
 
     def outcome(self, out: ShardedResults) -> str:
         """The end of the command's last line: what became of ``OUT``."""
@@ -251,13 +277,15 @@ class ShardedRun:
 
 def run_sharded(out: ShardedResults, images: Sequence[ImageKey],
                 work: Callable[[set, Callable[[list], None], Callable[[], ContextManager]], Any],
-                say: Callable[[str], None]) -> ShardedRun:
+                say: Callable[[str], None],
+                tally: Callable[[Any], tuple[int, int]] = lambda result: (0, 0)) -> ShardedRun:
     """Run one command's work on this process's shard of ``images`` and write ``out``.
 
     ``work(done, sink, critical)`` processes every image not in ``done``, hands each image's rows
     to ``sink`` inside a ``critical()`` block (so Ctrl-C never cuts a row in half) and returns
-    its result. Ctrl-C keeps the finished images for ``--resume``; an error (OSError,
-    RuntimeError, ValueError, KeyError) is reported, marks this rank failed and keeps them too.
+    its result; ``tally(result)`` says how much it did and skipped (for rank 0's exit code).
+    Ctrl-C keeps the finished images for ``--resume``; an error (OSError, RuntimeError,
+    ValueError, KeyError) is reported, marks this rank failed and keeps them too.
     """
     if out.kept:
         say(f"resuming {out.results.partial}: {len(out.results.done)} image(s) already done, {out.kept} pose(s)")
@@ -272,9 +300,10 @@ def run_sharded(out: ShardedResults, images: Sequence[ImageKey],
     except (OSError, RuntimeError, ValueError, KeyError) as err:  # e.g. --targets-only without the targets file
         say(f"error: {describe_error(err)}; the finished images are in {out.results.partial}")
         out.finish(images, ok=False, message=describe_error(err), report=say)
-        return ShardedRun(failed=EXIT_FAILED)
+        return ShardedRun(failed=EXIT_FAILED, reported=True)
     try:
-        written = out.finish(images, report=say)
+        done, skipped = tally(result)
+        written = out.finish(images, report=say, done=done, skipped=skipped)
     except OSError as err:
         say(f"error: could not write {out.path} ({err.strerror or err}); the results are in "
             f"{', '.join(out.partial_files())}")

@@ -234,18 +234,16 @@ def run(args: argparse.Namespace) -> int:
         return estimate_dataset(ds, kept, estimator, mode=args.mode, progress=not args.quiet and info.is_main,
                                 done=done, sink=sink, critical=critical, report=say, unknown_images=info.is_main)
 
-    sharded = run_sharded(out, images, work, say)
+    skipped = lambda r: r.skipped_images + r.skipped_detections  # noqa: E731
+    sharded = run_sharded(out, images, work, say, tally=lambda r: (len(r.estimates) + out.kept, skipped(r)))
     if sharded.failed is not None:
-        return sharded.failed
+        return sharded.exit_code(out, 2, 0, 0)
     result = sharded.result
     per_image = np.mean(result.image_seconds) if result.image_seconds else 0.0
     stages = ", ".join(f"{k} {v / max(result.images, 1):.2f}" for k, v in result.timings.items() if k != "total")
     print(f"{info.label('cir estimate')}: {len(result.estimates)} pose(s) in "
           f"{result.images} image(s) ({per_image:.2f} s/image: {stages}), {result.skipped_images} image(s) skipped"
           + sharded.outcome(out))
-    if info.is_main and not sharded.written:
-        return 2
     # the exit codes of every command (README): 0 all done, 1 some skipped, 2 nothing done
-    if kept and not result.estimates and not out.kept and not info.enabled:
-        return 2
-    return 1 if result.skipped_images or result.skipped_detections else 0
+    own = 2 if kept and not result.estimates and not out.kept else 1 if skipped(result) else 0
+    return sharded.exit_code(out, own, len(result.estimates) + out.kept, skipped(result))

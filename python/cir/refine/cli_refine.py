@@ -307,9 +307,10 @@ def run(args: argparse.Namespace) -> int:
                                     heatmaps=args.save_heatmaps, done=done, sink=sink, critical=critical,
                                     detections=detections, report=say, unknown_images=info.is_main)
 
-    sharded = run_sharded(out, images, work, say)
+    sharded = run_sharded(out, images, work, say,
+                          tally=lambda r: (r.summary.done + len(out.results.done), len(r.summary.skipped)))
     if sharded.failed is not None:
-        return sharded.failed
+        return sharded.exit_code(out, EXIT_FAILED, 0, 0)
     result = sharded.result
     summary = result.summary
     summary.done += len(out.results.done)
@@ -317,6 +318,4 @@ def run(args: argparse.Namespace) -> int:
     print(f"{info.label('cir refine')}: refined {result.objects} pose(s) in "
           f"{result.images} image(s), {result.skipped} row(s) skipped"
           + sharded.outcome(out))
-    if info.is_main and not sharded.written:
-        return EXIT_FAILED
-    return summary.exit_code()
+    return sharded.exit_code(out, summary.exit_code(), summary.done, len(summary.skipped))
