@@ -12,6 +12,7 @@ import torch
 from torch import nn
 
 from .clipping import GradientClip
+from .conv import Conv2d
 
 ETA_SCALE = 0.01  # the released models' output scale
 
@@ -22,10 +23,10 @@ class AggregationHead(nn.Module):
     def __init__(self, hidden_dim: int = 128, dim: int = 128, grad_clip: float = 0.01) -> None:
         super().__init__()
         self.hidden_dim = hidden_dim
-        self.conv1 = nn.Conv2d(hidden_dim, dim, 3, padding=1)
-        self.conv2 = nn.Conv2d(dim, dim, 3, padding=1)
+        self.conv1 = Conv2d(hidden_dim, dim, 3, padding=1)
+        self.conv2 = Conv2d(dim, dim, 3, padding=1)
         self.relu = nn.ReLU()
-        self.eta = nn.Sequential(nn.Conv2d(dim, 1, 3, padding=1), GradientClip(grad_clip), nn.Softplus())
+        self.eta = nn.Sequential(Conv2d(dim, 1, 3, padding=1), GradientClip(grad_clip), nn.Softplus())
 
     def forward(self, net: torch.Tensor) -> torch.Tensor:
         if net.dim() != 5 or net.shape[2] != self.hidden_dim:

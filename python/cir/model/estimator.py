@@ -22,6 +22,7 @@ import torch
 from ..correspondence import PairBatch, Revision
 from ..ops import CorrPyramid, bilinear_sample
 from .config import NetworkConfig
+from .conv import winograd, winograd_available
 from .conventions import Conventions, conventions_of
 from .network import CIRNetwork
 
@@ -86,12 +87,17 @@ class NetworkEstimator:
             stay under 2 GiB: one object of the paper config with 7 renders takes 1.7 GB in float32).
         channels_last: run the convolutions on channels-last tensors (the network's weights are
             converted on first use). None (default): at inference on the CPU, where it is about 1.4x
-            faster (benchmarks/bench_model.py); the results differ from channels-first in float
-            rounding only.
+            faster (benchmarks/bench_model.py), unless ``winograd`` is on (NNPACK convolves
+            channels-first); the results differ from channels-first in float rounding only.
+        winograd: run the 3x3 convolutions through NNPACK's Winograd transform (see
+            :mod:`cir.model.conv`). None (default): at inference on the CPU in float32 where this
+            torch build has NNPACK, about 0.7x the time of a GRU step (benchmarks/bench_conv.py);
+            the results differ from the direct convolution's in float32 rounding only. Never
+            where gradients are recorded.
     """
 
     def __init__(self, network: CIRNetwork, backend: str = "auto", corr_mode: str = "auto",
-                 channels_last: bool | None = None) -> None:
+                 channels_last: bool | None = None, winograd: bool | None = None) -> None:
         if not isinstance(network, CIRNetwork):
             raise TypeError(f"NetworkEstimator: network must be a CIRNetwork, got {type(network).__name__}")
         if backend not in ("auto", "native", "torch"):
@@ -100,23 +106,39 @@ class NetworkEstimator:
             raise ValueError(f"NetworkEstimator: corr_mode must be one of {CORR_MODES}, got {corr_mode!r}")
         if channels_last not in (None, True, False):
             raise ValueError(f"NetworkEstimator: channels_last must be None, True or False, got {channels_last!r}")
+        if winograd not in (None, True, False):
+            raise ValueError(f"NetworkEstimator: winograd must be None, True or False, got {winograd!r}")
         self.network, self.backend, self.corr_mode = network, backend, corr_mode
-        self.channels_last = channels_last
+        self.channels_last, self.winograd = channels_last, winograd
         self.conventions: Conventions = conventions_of(network.config)
 
+    def _inference_on_cpu(self) -> bool:
+        return self.network.device.type == "cpu" and not (torch.is_grad_enabled() and self.network.training)
+
+    def _winograd(self) -> bool:
+        """Whether this call's 3x3 convolutions go through NNPACK (see ``winograd``)."""
+        if self.winograd is None:
+            return self._inference_on_cpu() and self.network.dtype == torch.float32 and winograd_available()
+        return self.winograd
+
     def _layout(self, device: torch.device) -> torch.memory_format:
-        """The memory format of this call's convolutions (see ``channels_last``)."""
+        """The update block's memory format in this call (see ``channels_last`` and ``winograd``).
+
+        Converts the weights of the context encoder and the update block to match: the update
+        block stays channels-first under NNPACK, which takes channels-first input only (a
+        channels-last input falls back to oneDNN, which is what the context encoder's 16-channel
+        full-resolution maps want). The feature encoder's instance norms are slower channels-last.
+        """
         use = self.channels_last
         if use is None:
-            use = device.type == "cpu" and not (torch.is_grad_enabled() and self.network.training)
-        if not use:
-            return torch.contiguous_format
-        # the context encoder and the update block; the feature encoder's instance norms are slower so
-        for part in (self.network.cnet, self.network.update):
+            use = self._inference_on_cpu()
+        cnet_format = torch.channels_last if use else torch.contiguous_format
+        update_format = torch.contiguous_format if self._winograd() and self.channels_last is None else cnet_format
+        for part, fmt in ((self.network.cnet, cnet_format), (self.network.update, update_format)):
             w = next(m.weight for m in part.modules() if isinstance(m, torch.nn.Conv2d))
-            if not w.is_contiguous(memory_format=torch.channels_last):
-                part.to(memory_format=torch.channels_last)
-        return torch.channels_last
+            if not w.is_contiguous(memory_format=fmt):
+                part.to(memory_format=fmt)
+        return update_format
 
     @classmethod
     def from_checkpoint(
@@ -208,7 +230,7 @@ class NetworkEstimator:
 
         Gradients are recorded only when the network is in training mode (and grad is enabled).
         """
-        with self._grad():
+        with self._grad(), winograd(self._winograd()):
             return self._begin(pairs)
 
     def _begin(self, pairs: PairBatch) -> NetworkState:
@@ -320,7 +342,7 @@ class NetworkEstimator:
         masked (u, v) weight, for heat maps; in RGB mode also ``depth_damping`` (B, H4, W4) from
         the aggregation head.
         """
-        with self._grad():
+        with self._grad(), winograd(self._winograd()):
             return self._revise(state, G, induced_r2i, induced_i2r)
 
     def _revise(

@@ -12,6 +12,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from .conv import Conv2d
+
 NORMS = ("instance", "none")
 
 
@@ -25,15 +27,15 @@ class ResidualBlock(nn.Module):
 
     def __init__(self, in_dim: int, out_dim: int, norm: str = "instance", stride: int = 1) -> None:
         super().__init__()
-        self.conv1 = nn.Conv2d(in_dim, out_dim, 3, padding=1, stride=stride)
-        self.conv2 = nn.Conv2d(out_dim, out_dim, 3, padding=1)
+        self.conv1 = Conv2d(in_dim, out_dim, 3, padding=1, stride=stride)
+        self.conv2 = Conv2d(out_dim, out_dim, 3, padding=1)
         self.norm1 = _norm(norm, out_dim)
         self.norm2 = _norm(norm, out_dim)
         self.relu = nn.ReLU(inplace=True)
         if stride == 1 and in_dim == out_dim:
             self.downsample = None
         else:
-            self.downsample = nn.Sequential(nn.Conv2d(in_dim, out_dim, 1, stride=stride), _norm(norm, out_dim))
+            self.downsample = nn.Sequential(Conv2d(in_dim, out_dim, 1, stride=stride), _norm(norm, out_dim))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = self.relu(self.norm1(self.conv1(x)))
@@ -56,13 +58,13 @@ class Encoder(nn.Module):
         if norm not in NORMS:
             raise ValueError(f"Encoder: norm must be one of {NORMS}, got {norm!r}")
         self.in_dim, self.out_dim = in_dim, out_dim
-        self.conv1 = nn.Conv2d(in_dim, width, 7, padding=3)
+        self.conv1 = Conv2d(in_dim, width, 7, padding=3)
         self.norm1 = _norm(norm, width)
         self.relu1 = nn.ReLU(inplace=True)
         self.layer1 = self._stage(width, width, norm, stride=1)
         self.layer2 = self._stage(width, 2 * width, norm, stride=2)
         self.layer3 = self._stage(2 * width, 4 * width, norm, stride=2)
-        self.conv2 = nn.Conv2d(4 * width, out_dim, 1)
+        self.conv2 = Conv2d(4 * width, out_dim, 1)
         for m in self.modules():  # the authors' initialisation, for training from scratch
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")

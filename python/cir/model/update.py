@@ -10,17 +10,17 @@ Clipping layers bound the gradients that reach the inputs and the heads.
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from .clipping import GradientClip
+from .conv import Conv2d, conv2d
 
 
 def _input_encoder(in_dim: int, hidden: int, out_dim: int, kernel: int, clip: float) -> nn.Sequential:
     return nn.Sequential(
-        nn.Conv2d(in_dim, hidden, kernel, padding=kernel // 2),
+        Conv2d(in_dim, hidden, kernel, padding=kernel // 2),
         nn.ReLU(),
-        nn.Conv2d(hidden, out_dim, 3, padding=1),
+        Conv2d(hidden, out_dim, 3, padding=1),
         GradientClip(clip),
         nn.ReLU(),
     )
@@ -28,9 +28,9 @@ def _input_encoder(in_dim: int, hidden: int, out_dim: int, kernel: int, clip: fl
 
 def _head(in_dim: int, hidden: int, clip: float) -> nn.Sequential:
     return nn.Sequential(
-        nn.Conv2d(in_dim, hidden, 3, padding=1),
+        Conv2d(in_dim, hidden, 3, padding=1),
         nn.ReLU(),
-        nn.Conv2d(hidden, 3, 3, padding=1),
+        Conv2d(hidden, 3, 3, padding=1),
         GradientClip(clip),
     )
 
@@ -49,9 +49,9 @@ class ConvGRU(nn.Module):
         if not 0 <= context_dim <= input_dim:
             raise ValueError(f"ConvGRU: context_dim must be in [0, input_dim={input_dim}], got {context_dim}")
         self.hidden_dim, self.input_dim, self.context_dim = hidden_dim, input_dim, context_dim
-        self.convz = nn.Conv2d(hidden_dim + input_dim, hidden_dim, 3, padding=1)
-        self.convr = nn.Conv2d(hidden_dim + input_dim, hidden_dim, 3, padding=1)
-        self.convq = nn.Conv2d(hidden_dim + input_dim, hidden_dim, 3, padding=1)
+        self.convz = Conv2d(hidden_dim + input_dim, hidden_dim, 3, padding=1)
+        self.convr = Conv2d(hidden_dim + input_dim, hidden_dim, 3, padding=1)
+        self.convq = Conv2d(hidden_dim + input_dim, hidden_dim, 3, padding=1)
 
     def _split(self, conv: nn.Conv2d) -> tuple[torch.Tensor, torch.Tensor]:
         # (context channels, the hidden state's and the per-step inputs' channels) of one gate's kernel
@@ -66,15 +66,15 @@ class ConvGRU(nn.Module):
             bias = torch.cat([c.bias for c in convs])
             return bias.view(1, -1, 1, 1).expand(context.shape[0], -1, *context.shape[2:])
         weight = torch.cat([self._split(c)[0] for c in convs])
-        return F.conv2d(context, weight, torch.cat([c.bias for c in convs]), padding=1)
+        return conv2d(context, weight, torch.cat([c.bias for c in convs]), padding=1)
 
     def step(self, h: torch.Tensor, gates: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """One update from the hidden state, :meth:`context_gates`' output and the other inputs concatenated."""
         hd = self.hidden_dim
         wz, wr, wq = (self._split(c)[1] for c in (self.convz, self.convr, self.convq))
-        zr = torch.sigmoid(F.conv2d(torch.cat([h, x], dim=1), torch.cat([wz, wr]), padding=1) + gates[:, :2 * hd])
+        zr = torch.sigmoid(conv2d(torch.cat([h, x], dim=1), torch.cat([wz, wr]), padding=1) + gates[:, :2 * hd])
         z, r = zr[:, :hd], zr[:, hd:]
-        q = torch.tanh(F.conv2d(torch.cat([r * h, x], dim=1), wq, padding=1) + gates[:, 2 * hd:])
+        q = torch.tanh(conv2d(torch.cat([r * h, x], dim=1), wq, padding=1) + gates[:, 2 * hd:])
         return (1 - z) * h + z * q
 
     def forward(self, h: torch.Tensor, *inputs: torch.Tensor) -> torch.Tensor:
@@ -104,9 +104,9 @@ class UpdateBlock(nn.Module):
         super().__init__()
         self.hidden_dim, self.context_dim, self.corr_planes = hidden_dim, context_dim, corr_planes
         self.corr_encoder = nn.Sequential(
-            nn.Conv2d(corr_planes, corr_hidden, 1),
+            Conv2d(corr_planes, corr_hidden, 1),
             nn.ReLU(),
-            nn.Conv2d(corr_hidden, corr_hidden, 3, padding=1),
+            Conv2d(corr_hidden, corr_hidden, 3, padding=1),
             GradientClip(grad_clip),
             nn.ReLU(),
         )

@@ -1,0 +1,101 @@
+"""Convolutions with a faster inference path on the CPU: NNPACK's Winograd transform.
+
+Most of the refiner's time is 3x3 convolutions on small maps (the GRU gates, the heads,
+the encoders). oneDNN, torch's CPU default, convolves them directly; NNPACK's Winograd
+transform needs several times fewer multiply-adds for a 3x3 kernel and runs the update
+block's convolutions in about 0.6x the time here (``benchmarks/bench_conv.py``). Its
+results differ from the direct convolution's in float32 rounding (relative errors of
+about 1e-5 against 1e-6), so it is used only where the caller asks for it, inside
+:func:`winograd`, and never where gradients are recorded: training, and every
+gradient test, see the direct convolution.
+
+torch creates NNPACK's thread pool once, at the first call, with ``torch.get_num_threads()``
+threads. A later call under another thread count, or in a process forked after that first
+call (whose pool has no threads), falls back to the direct convolution, so NNPACK never runs
+with threads the caller did not ask for.
+"""
+from __future__ import annotations
+
+import contextlib
+import contextvars
+import functools
+import os
+from typing import Iterator, Optional
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+_ENABLED: contextvars.ContextVar[bool] = contextvars.ContextVar("cir_winograd", default=False)
+# (pid, thread count) of NNPACK's first use in this process: its thread pool is fixed from then on
+_POOL: Optional[tuple[int, int]] = None
+MIN_OUT_CHANNELS = 16  # below this (the heads' 3-channel outputs) NNPACK is no faster
+
+
+@functools.lru_cache(maxsize=None)
+def winograd_available() -> bool:
+    """Whether this torch build has NNPACK and it runs on this CPU (the check also initialises it)."""
+    try:
+        return bool(torch._nnpack_available())
+    except (AttributeError, RuntimeError):
+        return False
+
+
+@contextlib.contextmanager
+def winograd(enabled: bool = True) -> Iterator[bool]:
+    """Within the block, eligible convolutions of :class:`Conv2d` and :func:`conv2d` use NNPACK.
+
+    Eligible: CPU float32 4-D channels-first input, a 3x3 kernel with stride 1, padding 1, no dilation or groups,
+    at least ``MIN_OUT_CHANNELS`` outputs, and no gradient recorded. Yields whether NNPACK is on.
+    """
+    if not isinstance(enabled, bool):
+        raise TypeError(f"winograd: enabled must be a bool, got {type(enabled).__name__}")
+    token = _ENABLED.set(enabled and winograd_available())
+    try:
+        yield _ENABLED.get()
+    finally:
+        _ENABLED.reset(token)
+
+
+def _pool_matches() -> bool:
+    global _POOL
+    now = (os.getpid(), torch.get_num_threads())
+    if _POOL is None:
+        _POOL = now
+    return _POOL == now
+
+
+def _eligible(x: torch.Tensor, weight: torch.Tensor, stride, padding, dilation, groups) -> bool:
+    if not _ENABLED.get() or x.device.type != "cpu" or x.dtype != torch.float32 or x.dim() != 4:
+        return False
+    if not x.is_contiguous():  # channels-last input stays with oneDNN, which convolves it in place
+        return False
+    if torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad):
+        return False
+    if weight.dtype != torch.float32 or tuple(weight.shape[2:]) != (3, 3) or weight.shape[0] < MIN_OUT_CHANNELS:
+        return False
+    if _pair(stride) != (1, 1) or _pair(padding) != (1, 1) or _pair(dilation) != (1, 1) or groups != 1:
+        return False
+    return x.numel() > 0 and _pool_matches()
+
+
+def _pair(v) -> tuple:
+    return tuple(v) if isinstance(v, (tuple, list)) else (v, v)
+
+
+def conv2d(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor] = None, stride=1, padding=0,
+           dilation=1, groups: int = 1) -> torch.Tensor:
+    """``torch.nn.functional.conv2d``, through NNPACK where :func:`winograd` allows it (output channels-first)."""
+    if _eligible(x, weight, stride, padding, dilation, groups):
+        b = None if bias is None else bias.contiguous()
+        return torch._nnpack_spatial_convolution(x, weight.contiguous(), b, [1, 1])
+    return F.conv2d(x, weight, bias, stride, padding, dilation, groups)
+
+
+class Conv2d(nn.Conv2d):
+    """``torch.nn.Conv2d`` (same parameters and state-dict keys) that runs through :func:`conv2d`."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.padding_mode != "zeros" or isinstance(self.padding, str):
+            return super().forward(x)
+        return conv2d(x, self.weight, self.bias, self.stride, self.padding, self.dilation, self.groups)

@@ -1,0 +1,179 @@
+"""cir.model.conv: NNPACK's Winograd convolutions at inference, the direct convolution everywhere else."""
+import pytest
+import torch
+import torch.nn.functional as F
+
+from cir.model import conv as conv_mod
+from cir.model.conv import Conv2d, conv2d, winograd, winograd_available
+
+needs_nnpack = pytest.mark.skipif(not winograd_available(), reason="this torch build has no NNPACK")
+
+
+@pytest.fixture
+def nnpack_calls(monkeypatch):
+    """Counts the calls that reach NNPACK."""
+    calls = []
+    real = torch._nnpack_spatial_convolution
+
+    def counted(*args, **kwargs):
+        calls.append(args[0].shape)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(torch, "_nnpack_spatial_convolution", counted)
+    return calls
+
+
+def _inputs(c=32, k=24, seed=0, dtype=torch.float32):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(3, c, 13, 17, generator=g, dtype=dtype)
+    w = torch.randn(k, c, 3, 3, generator=g, dtype=dtype) / (3 * c**0.5)
+    b = torch.randn(k, generator=g, dtype=dtype)
+    return x, w, b
+
+
+@needs_nnpack
+def test_winograd_matches_the_direct_convolution(nnpack_calls):
+    x, w, b = _inputs()
+    ref = F.conv2d(x.double(), w.double(), b.double(), padding=1)
+    with torch.no_grad(), winograd() as on:
+        y = conv2d(x, w, b, padding=1)
+        y_nobias = conv2d(x, w, None, padding=1)
+    assert on and len(nnpack_calls) == 2
+    assert y.shape == ref.shape and y.is_contiguous()
+    scale = ref.abs().max()
+    assert (y.double() - ref).abs().max() < 1e-4 * scale
+    assert (y_nobias.double() - (ref - b.double().view(1, -1, 1, 1))).abs().max() < 1e-4 * scale
+    # a different function in rounding only: it is not the direct convolution's float32 result bit for bit
+    assert not torch.equal(y, F.conv2d(x, w, b, padding=1))
+
+
+@needs_nnpack
+def test_module_uses_winograd_only_inside_the_block(nnpack_calls):
+    m = Conv2d(32, 24, 3, padding=1)
+    x = torch.randn(2, 32, 9, 11)
+    with torch.no_grad():
+        direct = m(x)
+        assert nnpack_calls == []
+        with winograd():
+            fast = m(x)
+        assert len(nnpack_calls) == 1
+        with winograd(False):
+            assert torch.equal(m(x), direct)
+    assert len(nnpack_calls) == 1
+    assert torch.allclose(fast, direct, rtol=1e-4, atol=1e-4)
+    assert set(m.state_dict()) == {"weight", "bias"}  # an nn.Conv2d's keys: checkpoints load unchanged
+
+
+@needs_nnpack
+@pytest.mark.parametrize(
+    "case",
+    ["grad", "channels_last", "stride", "kernel5", "few_outputs", "float64", "dilation", "groups", "padding0", "empty"],
+)
+def test_ineligible_convolutions_are_the_direct_one_bit_for_bit(case, nnpack_calls):
+    x, w, b = _inputs(dtype=torch.float64 if case == "float64" else torch.float32)
+    kw = dict(stride=1, padding=1, dilation=1, groups=1)
+    if case == "channels_last":
+        x = x.contiguous(memory_format=torch.channels_last)
+    elif case == "stride":
+        kw["stride"] = 2
+    elif case == "kernel5":
+        w = torch.randn(24, 32, 5, 5)
+        kw["padding"] = 2
+    elif case == "few_outputs":
+        w, b = w[:3], b[:3]
+    elif case == "dilation":
+        kw.update(dilation=2, padding=2)
+    elif case == "groups":
+        w = w[:, :16].contiguous()
+        kw["groups"] = 2
+    elif case == "padding0":
+        kw["padding"] = 0
+    elif case == "empty":
+        x = x[:0]
+    if case == "grad":
+        w = w.clone().requires_grad_(True)
+        with winograd():
+            y = conv2d(x, w, b, **kw)
+        y.sum().backward()
+        assert w.grad is not None
+    else:
+        with torch.no_grad(), winograd():
+            y = conv2d(x, w, b, **kw)
+    assert nnpack_calls == []
+    assert torch.equal(y.detach(), F.conv2d(x, w.detach(), b, **kw))
+
+
+@needs_nnpack
+def test_another_thread_count_or_process_falls_back(monkeypatch, nnpack_calls):
+    x, w, b = _inputs()
+    with torch.no_grad(), winograd():
+        conv2d(x, w, b, padding=1)  # fixes the pool of this process, if no earlier call did
+        first = len(nnpack_calls)
+        pid, threads = conv_mod._POOL
+        real = torch.get_num_threads
+        monkeypatch.setattr(torch, "get_num_threads", lambda: threads + 1)
+        assert torch.equal(conv2d(x, w, b, padding=1), F.conv2d(x, w, b, padding=1))
+        monkeypatch.setattr(torch, "get_num_threads", real)
+        monkeypatch.setattr(conv_mod.os, "getpid", lambda: pid + 1)  # as in a child forked after the pool started
+        assert torch.equal(conv2d(x, w, b, padding=1), F.conv2d(x, w, b, padding=1))
+    assert first >= 1 and len(nnpack_calls) == first
+
+
+def test_winograd_rejects_a_non_bool():
+    with pytest.raises(TypeError, match="enabled must be a bool"):
+        with winograd(1):
+            pass
+
+
+def test_without_nnpack_the_block_is_off(monkeypatch):
+    monkeypatch.setattr(conv_mod, "winograd_available", lambda: False)
+    x, w, b = _inputs()
+    with torch.no_grad(), winograd() as on:
+        assert not on
+        assert torch.equal(conv2d(x, w, b, padding=1), F.conv2d(x, w, b, padding=1))
+
+
+def _float32_estimator(**kw):
+    import dataclasses
+
+    from _model_scene import TINY
+    from cir.model import CIRNetwork, NetworkEstimator
+
+    # wide enough that the GRU's and the heads' 3x3 convolutions have MIN_OUT_CHANNELS outputs
+    cfg = dataclasses.replace(TINY, feature_dim=16, hidden_dim=16, context_dim=16, corr_hidden=16, motion_hidden=16,
+                              motion_dim=16, head_dim=16)
+    torch.manual_seed(0)
+    return NetworkEstimator(CIRNetwork(cfg).eval(), backend="torch", **kw)
+
+
+def _run(est, steps=2):
+    from _model_scene import scene
+
+    pairs, G, r2i, i2r = scene(dtype=torch.float32)
+    state = est.begin(pairs)
+    return [est.revise(state, G, r2i, i2r) for _ in range(steps)]
+
+
+@needs_nnpack
+def test_estimator_runs_winograd_at_float32_inference_only(nnpack_calls):
+    with torch.no_grad():
+        fast = _run(_float32_estimator())
+    assert len(nnpack_calls) > 0  # the default at CPU inference
+    n = len(nnpack_calls)
+    with torch.no_grad():
+        direct = _run(_float32_estimator(winograd=False))
+    assert len(nnpack_calls) == n
+    for a, b in zip(fast, direct):
+        for name in ("tgt_r2i", "w_r2i", "tgt_i2r", "w_i2r"):
+            torch.testing.assert_close(getattr(a, name), getattr(b, name), rtol=1e-3, atol=1e-4)
+    train = _float32_estimator()
+    train.network.train()
+    _run(train)  # training with gradients recorded: the direct convolution, as the gradient tests see it
+    assert len(nnpack_calls) == n
+
+
+def test_estimator_rejects_a_bad_winograd_setting():
+    from cir.model import CIRNetwork, NetworkConfig, NetworkEstimator
+
+    with pytest.raises(ValueError, match="winograd must be None, True or False"):
+        NetworkEstimator(CIRNetwork(NetworkConfig.small()), winograd="yes")
