@@ -30,6 +30,7 @@ find_package(OpenMP REQUIRED COMPONENTS CXX)
 
 pybind11_add_module(_native MODULE
   cpp/module.cpp
+  cpp/buffer.cpp
   cpp/corr.cpp
   cpp/sampler.cpp
   cpp/bdpnp.cpp)

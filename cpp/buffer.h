@@ -71,4 +71,11 @@ void expect_shape(const View<T>& v, const char* name, const std::vector<int64_t>
   }
 }
 
+// Asks Linux to back the 2 MiB-aligned interior of a writable buffer with transparent huge pages
+// (where THP is "madvise", the default of many distributions, nothing else does). For the
+// correlation volume, hundreds of MB written once and read at scattered windows, that makes
+// the first write fault 512x fewer pages and the lookups miss the TLB less. Returns the bytes
+// advised: 0 off Linux, for a small buffer, or when the kernel refuses (nothing changes then).
+std::size_t advise_huge_pages(py::array a);
+
 }  // namespace cir

@@ -12,6 +12,7 @@
 #include <string>
 #include <vector>
 
+#include "buffer.h"
 #include "kernels.h"
 
 namespace py = pybind11;
@@ -67,6 +68,8 @@ PYBIND11_MODULE(_native, m) {
     }
   });
 
+  m.def("advise_huge_pages", &advise_huge_pages, py::arg("array"),
+        "madvise(MADV_HUGEPAGE) on the 2 MiB-aligned interior of a writable array; returns the bytes advised");
   m.def(
       "bilinear_forward",
       [](py::array image, py::array coords, py::array out, int threads) {

@@ -189,3 +189,50 @@ def test_pyramid_pooling_equals_avg_pool2d(shape, dtype):
     g = x[:2].clone().requires_grad_(True)
     assert torch.equal(_halve(g), F.avg_pool2d(g, 2, 2))
     assert torch.autograd.gradcheck(_halve, (g[:1, :1, :5, :7].detach().double().requires_grad_(True),))
+
+
+@requires_native
+def test_native_volume_levels_are_advised_huge_pages(monkeypatch):
+    import cir.ops._backend as backend_mod
+
+    native = backend_mod._native
+    real = native.advise_huge_pages
+    advised = []
+
+    def spy(array):
+        advised.append(array.nbytes)
+        return real(array)
+
+    monkeypatch.setattr(native, "advise_huge_pages", spy)
+    g = torch.Generator().manual_seed(0)
+    f1, f2 = torch.randn(2, 8, 12, 16, generator=g), torch.randn(2, 8, 12, 16, generator=g)
+    native_pyr = CorrPyramid(f1, f2, num_levels=3, radius=2, mode="all_pairs", backend="native")
+    # the volume and each pooled level, each once
+    assert advised == [v.numel() * v.element_size() for v in native_pyr.volume_levels]
+    torch_pyr = CorrPyramid(f1, f2, num_levels=3, radius=2, mode="all_pairs", backend="torch")
+    assert len(advised) == 3  # the torch twin allocates as torch does
+    for a, b in zip(native_pyr.volume_levels, torch_pyr.volume_levels):
+        assert torch.equal(a, b)
+
+
+@requires_native
+def test_advise_huge_pages_covers_the_aligned_interior_only():
+    import os
+    import sys
+
+    from cir.ops import _backend
+
+    native = _backend._native
+    assert native.advise_huge_pages(np.zeros(1000, np.float32)) == 0  # smaller than one huge page
+    big = np.zeros((9 << 20) // 4, np.float32)  # 9 MiB: at least 3 aligned 2 MiB pages inside
+    n = native.advise_huge_pages(big)
+    if sys.platform.startswith("linux") and os.path.isdir("/sys/kernel/mm/transparent_hugepage"):
+        assert n % (2 << 20) == 0 and 6 << 20 <= n <= 9 << 20
+    else:
+        assert n == 0
+    read_only = np.zeros(10)
+    read_only.flags.writeable = False
+    with pytest.raises(ValueError, match="advise_huge_pages: array must be writable"):
+        native.advise_huge_pages(read_only)
+    t = _backend.empty_huge((3, 5), torch.zeros(1, dtype=torch.float64))
+    assert t.shape == (3, 5) and t.dtype == torch.float64

@@ -39,6 +39,19 @@ def native_module():
     return _native
 
 
+def empty_huge(shape: Sequence[int], like: torch.Tensor) -> torch.Tensor:
+    """``torch.empty`` with ``like``'s dtype and device; on the CPU with the native extension built,
+    backed by transparent huge pages where Linux allows it (``cir._native.advise_huge_pages``).
+
+    For the native correlation volume: its first write faults 512x fewer pages, and its lookups
+    miss the TLB less. The values are those of any tensor; only the page size differs.
+    """
+    t = torch.empty(tuple(shape), dtype=like.dtype, device=like.device)
+    if _native is not None and t.device.type == "cpu" and t.numel() > 0:
+        _native.advise_huge_pages(t.numpy())
+    return t
+
+
 def num_threads() -> int:
     """Thread count for native kernels: follows torch.get_num_threads()."""
     return max(1, torch.get_num_threads())
