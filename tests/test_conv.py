@@ -177,3 +177,15 @@ def test_estimator_rejects_a_bad_winograd_setting():
 
     with pytest.raises(ValueError, match="winograd must be None, True or False"):
         NetworkEstimator(CIRNetwork(NetworkConfig.small()), winograd="yes")
+
+
+@needs_nnpack
+def test_estimator_goes_back_to_channels_last_when_the_thread_count_changed(monkeypatch):
+    est = _float32_estimator()
+    with torch.no_grad():
+        _run(est, steps=1)  # starts the pool, if no earlier test did
+        assert est._winograd() and est._layout(torch.device("cpu")) == torch.contiguous_format
+        threads = conv_mod._POOL[1]
+        monkeypatch.setattr(torch, "get_num_threads", lambda: threads + 1)
+        assert not conv_mod.winograd_usable()
+        assert not est._winograd() and est._layout(torch.device("cpu")) == torch.channels_last

@@ -57,6 +57,12 @@ def winograd(enabled: bool = True) -> Iterator[bool]:
         _ENABLED.reset(token)
 
 
+def winograd_usable() -> bool:
+    """Whether NNPACK would run here now: available, and its pool (if started) has this process's
+    current thread count."""
+    return winograd_available() and _POOL in (None, (os.getpid(), torch.get_num_threads()))
+
+
 def _pool_matches() -> bool:
     global _POOL
     now = (os.getpid(), torch.get_num_threads())

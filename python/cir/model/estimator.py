@@ -22,7 +22,7 @@ import torch
 from ..correspondence import PairBatch, Revision
 from ..ops import CorrPyramid, bilinear_sample
 from .config import NetworkConfig
-from .conv import winograd, winograd_available
+from .conv import winograd, winograd_usable
 from .conventions import Conventions, conventions_of
 from .network import CIRNetwork
 
@@ -93,7 +93,8 @@ class NetworkEstimator:
             :mod:`cir.model.conv`). None (default): at inference on the CPU in float32 where this
             torch build has NNPACK, about 0.7x the time of a GRU step (benchmarks/bench_conv.py);
             the results differ from the direct convolution's in float32 rounding only. Never
-            where gradients are recorded.
+            where gradients are recorded, and not after ``torch.set_num_threads`` changed the
+            thread count NNPACK's pool started with (then channels-last oneDNN, as with False).
     """
 
     def __init__(self, network: CIRNetwork, backend: str = "auto", corr_mode: str = "auto",
@@ -118,7 +119,7 @@ class NetworkEstimator:
     def _winograd(self) -> bool:
         """Whether this call's 3x3 convolutions go through NNPACK (see ``winograd``)."""
         if self.winograd is None:
-            return self._inference_on_cpu() and self.network.dtype == torch.float32 and winograd_available()
+            return self._inference_on_cpu() and self.network.dtype == torch.float32 and winograd_usable()
         return self.winograd
 
     def _layout(self, device: torch.device) -> torch.memory_format:
