@@ -13,7 +13,10 @@ other work; the load average at the start and end of each run is recorded. On a
 loaded machine one torch thread was 4-5x faster than two in BD-PnP (spinning
 OpenMP threads), hence ``--threads 1`` by default; ``--threads 1,2`` runs every
 configuration at each count in turn and reports its time against the first count's
-(the two-thread scaling).
+(the two-thread scaling). NNPACK, which runs the learned refiner's 3x3 convolutions
+(``cir.model.conv``), fixes its thread pool at its first call: in one run, later thread
+counts fall back to channels-last oneDNN. To time NNPACK at each count, run one count per
+invocation.
 
     python benchmarks/bench_refine.py [--scenes 2] [--images 5] [--modes rgbd,rgb] [--presets default]
                                       [--methods dis,small-synth]
@@ -41,6 +44,12 @@ from cir.data.synth import generate
 from cir.eval import score_estimates
 from cir.refine.cli_refine import make_refiner, refine_estimates
 from cir.refine.noise import perturbed_ground_truth
+
+try:  # an install from before cir.model.conv (old against new, side by side)
+    from cir.model.conv import winograd_available
+except ImportError:
+    def winograd_available() -> bool:
+        return False
 
 STAGES = ("crop", "render", "flow", "solve")
 
@@ -137,7 +146,8 @@ def main() -> None:
     print(table)
     result = {
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch_threads": threads,
-                    "torch": torch.__version__, "cir": cir.__version__},
+                    "torch": torch.__version__, "cir": cir.__version__,
+                    "nnpack": winograd_available()},  # the learned refiner's 3x3 convolutions (cir.model.conv)
         "dataset": {"root": root, "scenes": args.scenes, "images_per_scene": args.images, "seed": args.seed,
                     "noise_seed": args.noise_seed, "targets": before.targets_count, "estimates": len(init)},
         "noise": {"euler_std_deg": 15.0, "translation_std_m": [0.01, 0.01, 0.05]},
