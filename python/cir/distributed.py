@@ -248,8 +248,10 @@ class ShardedRun:
     written: bool = False  # OUT written (rank 0, or the only process)
     failed: int | None = None  # the exit code when the run stopped early (interrupted, an error); else None
     reported: bool = False  # a failed rank wrote its status, so rank 0 reports it and does not wait for it
+    done: int = 0  # what this process did and skipped, as the command's tally counted them
+    skipped: int = 0
 
-    def exit_code(self, out: ShardedResults, own: int, done: int, skipped: int) -> int:
+    def exit_code(self, out: ShardedResults, own: int) -> int:
         """The process's exit code. ``own``: the one its work alone earns (one process: that is it).
 
         Under torchrun a rank other than 0 exits 0 once its status is written: a nonzero exit makes
@@ -264,9 +266,9 @@ class ShardedRun:
             return own
         if not out.info.is_main:
             return EXIT_OK
-        if not self.written or not done + out.others_done:
+        if not self.written or not self.done + out.others_done:
             return EXIT_FAILED
-        return EXIT_PARTIAL if skipped or out.others_skipped else EXIT_OK
+        return EXIT_PARTIAL if self.skipped or out.others_skipped else EXIT_OK
 
     def outcome(self, out: ShardedResults) -> str:
         """The end of the command's last line: what became of ``OUT``."""
@@ -308,4 +310,4 @@ def run_sharded(out: ShardedResults, images: Sequence[ImageKey],
         say(f"error: could not write {out.path} ({err.strerror or err}); the results are in "
             f"{', '.join(out.partial_files())}")
         return ShardedRun(result, failed=EXIT_FAILED)
-    return ShardedRun(result, written)
+    return ShardedRun(result, written, done=done, skipped=skipped)

@@ -237,7 +237,7 @@ def run(args: argparse.Namespace) -> int:
     skipped = lambda r: r.skipped_images + r.skipped_detections  # noqa: E731
     sharded = run_sharded(out, images, work, say, tally=lambda r: (len(r.estimates) + out.kept, skipped(r)))
     if sharded.failed is not None:
-        return sharded.exit_code(out, 2, 0, 0)
+        return sharded.exit_code(out, 2)
     result = sharded.result
     per_image = np.mean(result.image_seconds) if result.image_seconds else 0.0
     stages = ", ".join(f"{k} {v / max(result.images, 1):.2f}" for k, v in result.timings.items() if k != "total")
@@ -246,4 +246,4 @@ def run(args: argparse.Namespace) -> int:
           + sharded.outcome(out))
     # the exit codes of every command (README): 0 all done, 1 some skipped, 2 nothing done
     own = 2 if kept and not result.estimates and not out.kept else 1 if skipped(result) else 0
-    return sharded.exit_code(out, own, len(result.estimates) + out.kept, skipped(result))
+    return sharded.exit_code(out, own)

@@ -310,7 +310,7 @@ def run(args: argparse.Namespace) -> int:
     sharded = run_sharded(out, images, work, say,
                           tally=lambda r: (r.summary.done + len(out.results.done), len(r.summary.skipped)))
     if sharded.failed is not None:
-        return sharded.exit_code(out, EXIT_FAILED, 0, 0)
+        return sharded.exit_code(out, EXIT_FAILED)
     result = sharded.result
     summary = result.summary
     summary.done += len(out.results.done)
@@ -318,4 +318,4 @@ def run(args: argparse.Namespace) -> int:
     print(f"{info.label('cir refine')}: refined {result.objects} pose(s) in "
           f"{result.images} image(s), {result.skipped} row(s) skipped"
           + sharded.outcome(out))
-    return sharded.exit_code(out, summary.exit_code(), summary.done, len(summary.skipped))
+    return sharded.exit_code(out, summary.exit_code())
