@@ -4,7 +4,8 @@
 
 Shapes are the refiner's: correlation B=14 image-render pairs, C=128 features
 on a 60x80 grid, 4 levels, radius 3; BD-PnP B=1 object, N=7 renders, 60x80,
-10 Gauss-Newton steps. Every figure is the median of ``--repeats`` timed runs
+10 Gauss-Newton steps. ``corr_all_pairs_build`` builds the pyramid (volume and pooled
+levels) at the shipped model's shapes instead: 14 pairs, C=64, 36x48. Every figure is the median of ``--repeats`` timed runs
 after a warm-up. Beside each native time: the lower bound this machine allows,
 max(bytes / measured memory bandwidth, flops / measured matmul rate), and the
 native time as a multiple of it.
@@ -77,6 +78,24 @@ def feature_maps(shape, seed: int):
     f2 = torch.randn(B, C, H, W, generator=g).requires_grad_(True)
     coords = torch.rand(B, H, W, 2, generator=g) * torch.tensor([W - 1.0, H - 1.0])
     return f1, f2, coords
+
+
+def bench_corr_build(repeats: int, limits: dict, shape=(14, 64, 36, 48), levels=4) -> dict:
+    """Building the all-pairs pyramid (volume and pooled levels) at the shipped model's shapes
+    (``small``, 192 x 144 crops, 7 views): the native side's buffers are on huge pages."""
+    B, C, H, W = shape
+    f1, f2, _ = feature_maps(shape, seed=1)
+    f1, f2 = f1.detach(), f2.detach()
+    times = {}
+    for backend in ("native", "torch"):
+        def build():
+            with torch.no_grad():
+                return CorrPyramid(f1, f2, num_levels=levels, radius=1, backend=backend).volume_levels
+        times[backend] = median_time(build, repeats)
+    P = H * W
+    volume_bytes = B * P * P * 4 * sum(4.0**-l for l in range(levels))
+    return _row("corr_all_pairs_build", times["native"], times["torch"],
+                bound(volume_bytes, 2.0 * B * P * P * C, limits))
 
 
 def bench_corr(repeats: int, limits: dict, shape=(14, 128, 60, 80), levels=4, radius=3) -> list[dict]:
@@ -284,7 +303,7 @@ def main(argv=None) -> int:
     if args.skip_on_the_fly_torch:
         only.discard("on_the_fly")
     limits = machine_limits(args.repeats)
-    rows = bench_corr(args.repeats, limits) if "corr" in only else []
+    rows = bench_corr(args.repeats, limits) + [bench_corr_build(args.repeats, limits)] if "corr" in only else []
     if "on_the_fly" in only:
         rows += bench_on_the_fly(max(1, args.repeats // 2), limits)
     if "bilinear" in only:
