@@ -2,12 +2,12 @@
 
 Most of the refiner's time is 3x3 convolutions on small maps (the GRU gates, the heads,
 the encoders). oneDNN, torch's CPU default, convolves them directly; NNPACK's Winograd
-transform needs several times fewer multiply-adds for a 3x3 kernel and runs the update
-block's convolutions in about 0.6x the time here (``benchmarks/bench_conv.py``). Its
-results differ from the direct convolution's in float32 rounding (relative errors of
-about 1e-5 against 1e-6), so it is used only where the caller asks for it, inside
-:func:`winograd`, and never where gradients are recorded: training, and every
-gradient test, see the direct convolution.
+transform needs several times fewer multiplies for a 3x3 kernel; on this project's CPU it
+runs a revise's convolutions in about 0.77x the time (0.68x for the GRU's z and r,
+``benchmarks/bench_conv.py``). Its results differ from the direct convolution's in float32
+rounding (about 1e-5 of the output's scale, 10x the direct one's), so it is used only
+where the caller asks for it, inside :func:`winograd`, and never where gradients are
+recorded: training, and every gradient test, see the direct convolution.
 
 torch creates NNPACK's thread pool once, at the first call, with ``torch.get_num_threads()``
 threads. A later call under another thread count, or in a process forked after that first

@@ -91,7 +91,7 @@ class NetworkEstimator:
             channels-first); the results differ from channels-first in float rounding only.
         winograd: run the 3x3 convolutions through NNPACK's Winograd transform (see
             :mod:`cir.model.conv`). None (default): at inference on the CPU in float32 where this
-            torch build has NNPACK, about 0.7x the time of a GRU step (benchmarks/bench_conv.py);
+            torch build has NNPACK, about 0.76x the time of a revise (benchmarks/bench_conv.py);
             the results differ from the direct convolution's in float32 rounding only. Never
             where gradients are recorded, and not after ``torch.set_num_threads`` changed the
             thread count NNPACK's pool started with (then channels-last oneDNN, as with False).
