@@ -29,6 +29,7 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
+from torch.nn.modules.utils import _pair
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _report import write_report  # noqa: E402
@@ -58,10 +59,6 @@ def record(est: NetworkEstimator, case) -> Counter:
     finally:
         F.conv2d = real
     return seen
-
-
-def _pair(v) -> tuple:
-    return tuple(v) if isinstance(v, (tuple, list)) else (v, v)
 
 
 def _time(fn, repeats: int) -> float:

@@ -25,6 +25,7 @@ from typing import Iterator, Optional
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.nn.modules.utils import _pair
 
 _ENABLED: contextvars.ContextVar[bool] = contextvars.ContextVar("cir_winograd", default=False)
 # (pid, thread count) of NNPACK's first use in this process: its thread pool is fixed from then on
@@ -60,15 +61,18 @@ def winograd(enabled: bool = True) -> Iterator[bool]:
 def winograd_usable() -> bool:
     """Whether NNPACK would run here now: available, and its pool (if started) has this process's
     current thread count."""
-    return winograd_available() and _POOL in (None, (os.getpid(), torch.get_num_threads()))
+    return winograd_available() and _POOL in (None, _here())
+
+
+def _here() -> tuple[int, int]:
+    return os.getpid(), torch.get_num_threads()
 
 
 def _pool_matches() -> bool:
     global _POOL
-    now = (os.getpid(), torch.get_num_threads())
     if _POOL is None:
-        _POOL = now
-    return _POOL == now
+        _POOL = _here()
+    return _POOL == _here()
 
 
 def _eligible(x: torch.Tensor, weight: torch.Tensor, stride, padding, dilation, groups) -> bool:
@@ -83,10 +87,6 @@ def _eligible(x: torch.Tensor, weight: torch.Tensor, stride, padding, dilation, 
     if _pair(stride) != (1, 1) or _pair(padding) != (1, 1) or _pair(dilation) != (1, 1) or groups != 1:
         return False
     return x.numel() > 0 and _pool_matches()
-
-
-def _pair(v) -> tuple:
-    return tuple(v) if isinstance(v, (tuple, list)) else (v, v)
 
 
 def conv2d(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor] = None, stride=1, padding=0,

@@ -89,7 +89,11 @@ class _WindowsNative(torch.autograd.Function):
         return (None, None, None, None, g1, *g2)
 
 
-def _pooled_levels(x: torch.Tensor, num_levels: int, empty=None) -> list[torch.Tensor]:
+def _new_empty(shape: tuple, like: torch.Tensor) -> torch.Tensor:
+    return like.new_empty(shape)
+
+
+def _pooled_levels(x: torch.Tensor, num_levels: int, empty=_new_empty) -> list[torch.Tensor]:
     levels = [x]
     for _ in range(num_levels - 1):
         levels.append(_halve(levels[-1], empty))
@@ -99,7 +103,7 @@ def _pooled_levels(x: torch.Tensor, num_levels: int, empty=None) -> list[torch.T
 HALVE_CHUNK = 4096  # maps per step
 
 
-def _halve(x: torch.Tensor, empty=None) -> torch.Tensor:
+def _halve(x: torch.Tensor, empty=_new_empty) -> torch.Tensor:
     # 2x2 average pooling (stride 2, odd edges dropped), 1.6-3x faster than F.avg_pool2d on the
     # one-channel volume levels (its CPU kernel is slow for C=1). It adds the four cells in
     # avg_pool2d's order, ((x00 + x01) + x10) + x11, so its values are avg_pool2d's to the bit.
@@ -108,7 +112,7 @@ def _halve(x: torch.Tensor, empty=None) -> torch.Tensor:
     if x.requires_grad and torch.is_grad_enabled():
         return (x[..., 0::2, 0::2] + x[..., 0::2, 1::2] + x[..., 1::2, 0::2] + x[..., 1::2, 1::2]) * 0.25
     flat = x.reshape(-1, 2 * h, 2 * w)
-    out = x.new_empty(flat.shape[0], h, w) if empty is None else empty((flat.shape[0], h, w), x)
+    out = empty((flat.shape[0], h, w), x)
     for s in range(0, flat.shape[0], HALVE_CHUNK):  # in chunks: the strided reads stay in cache
         part, o = flat[s:s + HALVE_CHUNK], out[s:s + HALVE_CHUNK]
         torch.add(part[:, 0::2, 0::2], part[:, 0::2, 1::2], out=o)
@@ -212,10 +216,10 @@ class CorrPyramid:
                 with torch.no_grad():
                     volume = torch.matmul(f1s, fmap2.reshape(B, C, H2 * W2),
                                           out=empty_huge((B, H1 * W1, H2 * W2), f1s))
-                self.volume_levels = _pooled_levels(volume.reshape(B * H1 * W1, 1, H2, W2), num_levels, empty_huge)
+                empty = empty_huge
             else:
-                volume = torch.matmul(f1s, fmap2.reshape(B, C, H2 * W2))
-                self.volume_levels = _pooled_levels(volume.reshape(B * H1 * W1, 1, H2, W2), num_levels)
+                volume, empty = torch.matmul(f1s, fmap2.reshape(B, C, H2 * W2)), _new_empty
+            self.volume_levels = _pooled_levels(volume.reshape(B * H1 * W1, 1, H2, W2), num_levels, empty)
 
     @property
     def channels(self) -> int:
