@@ -109,8 +109,9 @@ def main() -> None:
             row = {
                 "method": os.path.basename(method) + (" (-> dis)" if used.fallback else ""), "mode": mode, "preset": preset,
                 "variant": variant, "threads": nthreads, "objects": run.objects, "images": run.images, "skipped": run.skipped,
-                "config": {k: getattr(used.config, k) for k in ("outer_loops", "inner_loops", "solver_steps",
-                                                                "crop_size", "stop_mm", "object_batch")}
+                "config": {k: getattr(used.config, k, None) for k in ("outer_loops", "inner_loops", "solver_steps",
+                                                                "crop_size", "stop_mm", "skip_mm", "skip_window",
+                                                                "object_batch")}
                 | {"views": used.config.views_for(mode == "rgb")},
                 "iterations_per_object": run.iterations / n,
                 "ar_before": before.average_recall, "ar_after": after.average_recall,

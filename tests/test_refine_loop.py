@@ -220,6 +220,58 @@ def test_stop_mm_keeps_going_while_objects_move(scene):
     assert len(res.history) == 2
 
 
+class _Schedule:
+    """Moves object b by steps_mm[b][k] mm along x at inner iteration k of every outer loop."""
+
+    def __init__(self, steps_mm):
+        self.steps_mm, self.calls = steps_mm, 0
+
+    def begin(self, pairs):
+        self.calls = 0
+        return pairs
+
+    def revise(self, p, G, r2i, i2r):
+        from cir.correspondence import Revision
+        from cir.refine import induced as _induced
+
+        Gt = G.clone()
+        for b, steps in enumerate(self.steps_mm):
+            Gt[b, 0, 3] += 1e-3 * steps[self.calls]
+        self.calls += 1
+        tgt_r2i = _induced.induced_r2i(Gt, p.Gr, p.K, p.render_invd)
+        tgt_i2r = _induced.induced_i2r(Gt, p.Gr, p.K, p.crop_invd)
+        ones = lambda t: torch.ones_like(t)  # noqa: E731
+        return Revision(tgt_r2i, ones(tgt_r2i), tgt_i2r, ones(tgt_i2r))
+
+
+def test_skip_mm_measures_the_last_iterations_of_an_outer_loop(scene):
+    s = scene
+    args = (s["rgb"], s["depth"], torch.from_numpy(K), s["ids"], s["points"], s["init"], s["renderer"])
+    # object 0 moves 5 mm in the first two steps of each loop and 0.1 mm in the last two; object 1 always 5 mm
+    steps = [[5.0, 5.0, 0.1, 0.1], [5.0] * 4]
+    cfg = dict(outer_loops=3, inner_loops=4, crop_size=CROP)
+    full = refine_objects(*args, _Schedule(steps), RefineConfig(**cfg))
+    last2 = refine_objects(*args, _Schedule(steps), RefineConfig(**cfg, skip_mm=1.0, skip_window=2))
+    assert last2.iterations.tolist() == [4, 12]  # object 0 skips loops 2 and 3
+    assert len(last2.history) == 3
+    assert torch.equal(last2.poses[0], full.history[0][0])  # its pose after loop 1, to the bit
+    assert torch.equal(last2.history[2][0], full.history[0][0])  # and it stays there
+    assert torch.equal(last2.poses[1], full.poses[1])  # the other object runs the full schedule
+    last3 = refine_objects(*args, _Schedule(steps), RefineConfig(**cfg, skip_mm=1.0, skip_window=3))
+    assert last3.iterations.tolist() == [12, 12]  # a 5 mm step inside the window: no skip
+    assert torch.equal(last3.poses, full.poses)
+
+
+def test_skip_mm_with_a_large_threshold_runs_one_outer_loop(scene):
+    s = scene
+    est = OracleEstimator(s["gt"], s["renderer"], s["ids"])
+    args = (s["rgb"], s["depth"], torch.from_numpy(K), s["ids"], s["points"], s["init"], s["renderer"], est)
+    full = refine_objects(*args, RefineConfig(outer_loops=3, inner_loops=2, crop_size=CROP))
+    one = refine_objects(*args, RefineConfig(outer_loops=3, inner_loops=2, crop_size=CROP, skip_mm=1e6, skip_window=5))
+    assert one.iterations.tolist() == [2, 2] and len(one.history) == 1  # a window longer than the loop: all of it
+    assert torch.equal(one.poses, full.history[0])
+
+
 def test_object_batch_refines_in_chunks_with_the_same_result(scene):
     from cir.refine.estimators import make_estimator
 
@@ -236,7 +288,9 @@ def test_object_batch_refines_in_chunks_with_the_same_result(scene):
 
 
 @pytest.mark.parametrize("field, value", [("stop_mm", 0), ("stop_mm", -1.0), ("stop_mm", float("nan")),
-                                          ("stop_mm", True), ("object_batch", 0), ("object_batch", 1.5)])
+                                          ("stop_mm", True), ("skip_mm", 0), ("skip_mm", float("inf")),
+                                          ("skip_mm", "5"), ("skip_window", 0), ("skip_window", 2.0),
+                                          ("skip_window", True), ("object_batch", 0), ("object_batch", 1.5)])
 def test_adaptive_settings_are_checked(field, value):
     with pytest.raises(ValueError, match=f"RefineConfig.{field}"):
         RefineConfig(**{field: value}).validate()

@@ -14,6 +14,7 @@ object-to-crop-camera pose is the object-to-camera pose itself.
 from __future__ import annotations
 
 import time
+from collections import deque
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, Hashable, Sequence
@@ -111,7 +112,8 @@ def refine_objects(
     history: list[torch.Tensor] = []
     stalled = torch.zeros(len(G), dtype=torch.bool)
     iterations = torch.zeros(len(G), dtype=torch.long)
-    finished = torch.zeros(len(G), dtype=torch.bool)  # stop_mm: no further outer loop for these
+    finished = torch.zeros(len(G), dtype=torch.bool)  # stop_mm / skip_mm: no further outer loop for these
+    adaptive = config.stop_mm is not None or config.skip_mm is not None
     w_r2i = render_mask = None
     rev: Revision | None = None
     boxes = None
@@ -123,22 +125,27 @@ def refine_objects(
         boxes, render_mask = made.boxes, made.pairs.render_mask
         state = begin(estimator, made.pairs, clock=clock)
         G_outer, settled = G, finished.clone()
+        window = deque(maxlen=config.skip_window)  # the poses before the loop's last skip_window iterations
         for it in range(config.inner_loops):
+            window.append(G)
             out = inner_step(estimator, state, G, solver_steps=config.solver_steps, solver=solver, renderer=renderer,
                              obj_ids=obj_ids, refresh_depth=it + 1 < config.inner_loops, clock=clock)
             rev, w_r2i = out.revision, out.w_r2i
             stalled |= out.stalled & ~settled
             iterations += (~settled).long()
-            if config.stop_mm is None:
+            if not adaptive:
                 G = out.G
                 continue
-            G_new = torch.where(settled[:, None, None], G, out.G)  # settled objects keep their pose
-            settled |= largest_motion_mm(G, G_new, points) < config.stop_mm
+            G_new = torch.where(settled[:, None, None], G, out.G)  # settled and finished objects keep their pose
+            if config.stop_mm is not None:
+                settled |= largest_motion_mm(G, G_new, points) < config.stop_mm
             G = G_new
             if settled.all():
                 break
         if config.stop_mm is not None:
             finished |= largest_motion_mm(G_outer, G, points) < config.stop_mm
+        if config.skip_mm is not None:
+            finished |= largest_motion_mm(window[0], G, points) < config.skip_mm
         history.append(G.clone())
     scores = _score(w_r2i, render_mask) if w_r2i is not None else torch.zeros(len(G))
     timings = dict(clock.t)

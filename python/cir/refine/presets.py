@@ -33,6 +33,13 @@ class RefineConfig:
             point by more than this many millimetres, and its outer loops once a whole outer loop
             moved it less; None (default) runs every loop. It saves time per object when objects
             refine one at a time (``object_batch=1``); in a batch they stop together.
+        skip_mm: adaptive outer loops. An object skips its remaining outer loops once the last
+            ``skip_window`` inner iterations of an outer loop moved no model point by more than this
+            many millimetres (their net motion: a learned update jitters by a few mm from step to
+            step, so one step's motion rarely falls below a small ``stop_mm``). The loops it runs
+            are those of the full schedule, to the bit; None (default) runs every outer loop.
+        skip_window: how many of an outer loop's last inner iterations ``skip_mm`` measures (all of
+            them in a loop with fewer).
         object_batch: how many objects of an image go through the loop together; None: all.
     """
 
@@ -43,6 +50,8 @@ class RefineConfig:
     crop_size: tuple[int, int] | None = None
     stride: int = 4
     stop_mm: float | None = None
+    skip_mm: float | None = None
+    skip_window: int = 3
     object_batch: int | None = None
 
     def crop_size_for(self, estimator: Any = None) -> tuple[int, int]:
@@ -59,9 +68,13 @@ class RefineConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"RefineConfig.{name} must be an int >= 1, got {value!r}")
-        if self.stop_mm is not None and not (isinstance(self.stop_mm, (int, float)) and not isinstance(self.stop_mm, bool)
-                                             and self.stop_mm > 0 and self.stop_mm < float("inf")):
-            raise ValueError(f"RefineConfig.stop_mm must be None or a positive number of millimetres, got {self.stop_mm!r}")
+        for name in ("stop_mm", "skip_mm"):
+            value = getattr(self, name)
+            if value is not None and not (isinstance(value, (int, float)) and not isinstance(value, bool)
+                                          and 0 < value < float("inf")):
+                raise ValueError(f"RefineConfig.{name} must be None or a positive number of millimetres, got {value!r}")
+        if not (isinstance(self.skip_window, int) and not isinstance(self.skip_window, bool) and self.skip_window >= 1):
+            raise ValueError(f"RefineConfig.skip_window must be an int >= 1, got {self.skip_window!r}")
         if self.object_batch is not None and not (isinstance(self.object_batch, int)
                                                   and not isinstance(self.object_batch, bool) and self.object_batch >= 1):
             raise ValueError(f"RefineConfig.object_batch must be None or an int >= 1, got {self.object_batch!r}")
