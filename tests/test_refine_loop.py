@@ -194,32 +194,6 @@ def test_stop_mm_ends_the_loops_of_converged_objects(scene):
     assert (t_mm < 1.0).all() and (deg < 0.1).all()
 
 
-class _Drift:
-    """Moves every object by 5 mm along x at each step: nothing ever converges."""
-
-    def begin(self, pairs):
-        return pairs
-
-    def revise(self, p, G, r2i, i2r):
-        from cir.correspondence import Revision
-        from cir.refine import induced as _induced
-
-        Gt = G.clone()
-        Gt[:, 0, 3] += 0.005
-        tgt_r2i = _induced.induced_r2i(Gt, p.Gr, p.K, p.render_invd)
-        tgt_i2r = _induced.induced_i2r(Gt, p.Gr, p.K, p.crop_invd)
-        ones = lambda t: torch.ones_like(t)  # noqa: E731
-        return Revision(tgt_r2i, ones(tgt_r2i), tgt_i2r, ones(tgt_i2r))
-
-
-def test_stop_mm_keeps_going_while_objects_move(scene):
-    s = scene
-    res = refine_objects(s["rgb"], s["depth"], torch.from_numpy(K), s["ids"], s["points"], s["init"], s["renderer"],
-                         _Drift(), RefineConfig(outer_loops=2, inner_loops=3, crop_size=CROP, stop_mm=1.0))
-    assert res.iterations.tolist() == [6, 6]
-    assert len(res.history) == 2
-
-
 class _Schedule:
     """Moves object b by steps_mm[b][k] mm along x at inner iteration k of every outer loop."""
 
@@ -242,6 +216,14 @@ class _Schedule:
         tgt_i2r = _induced.induced_i2r(Gt, p.Gr, p.K, p.crop_invd)
         ones = lambda t: torch.ones_like(t)  # noqa: E731
         return Revision(tgt_r2i, ones(tgt_r2i), tgt_i2r, ones(tgt_i2r))
+
+
+def test_stop_mm_keeps_going_while_objects_move(scene):
+    s = scene
+    res = refine_objects(s["rgb"], s["depth"], torch.from_numpy(K), s["ids"], s["points"], s["init"], s["renderer"],
+                         _Schedule([[5.0] * 3] * 2), RefineConfig(outer_loops=2, inner_loops=3, crop_size=CROP, stop_mm=1.0))
+    assert res.iterations.tolist() == [6, 6]
+    assert len(res.history) == 2
 
 
 def test_skip_mm_measures_the_last_iterations_of_an_outer_loop(scene):
