@@ -64,7 +64,7 @@ def main() -> None:
     ap.add_argument("--presets", default="default")
     ap.add_argument("--methods", default="dis", help="comma-separated: dis, a shipped model name, or a checkpoint")
     ap.add_argument("--views", type=int, default=None,
-                    help="renders per object for every method (default: each preset's, 7 RGB-D / 13 RGB learned)")
+                    help="renders per object for every method (default: each preset's; small-synth 7 RGB-D and RGB, a checkpoint 7 / 13)")
     ap.add_argument("--variants", default=None,
                     help="schedule variants run side by side for every method, 'NAME=FIELD:VALUE,...;NAME=...' "
                          "(RefineConfig fields; 'base=' is the preset as it is), e.g. "
@@ -126,18 +126,19 @@ def main() -> None:
             print(f"{row['method']:12s} {variant:8s} {mode:5s} {preset:8s} {nthreads} thr AR {row['ar_before']:.3f} -> {row['ar_after']:.3f}  "
                   f"{row['s_per_object']:.3f} s/object  (load {load0:.1f}-{load1:.1f})", flush=True)
 
-    for r in rows:  # time relative to the same configuration on the first thread count
-        first = next(q for q in rows if all(q[k] == r[k] for k in ("method", "variant", "mode", "preset")))
-        r["time_vs_first_threads"] = r["s_per_object"] / max(first["s_per_object"], 1e-12)
-    header = ("| method | variant | mode | preset | threads | time vs first | loops | objects | AR before | AR after | VSD | MSSD | MSPD | s/object "
-              "| iterations/object | crop | render | flow | solve |\n"
-              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:  # time against the same configuration on the first thread count, and the first variant
+        for key, same in (("time_vs_first_threads", ("method", "variant", "mode", "preset")),
+                          ("time_vs_first_variant", ("method", "threads", "mode", "preset"))):
+            first = next(q for q in rows if all(q[k] == r[k] for k in same))
+            r[key] = r["s_per_object"] / max(first["s_per_object"], 1e-12)
+    header = ("| method | variant | mode | preset | threads | time vs 1st variant | time vs 1st thread count | loops | objects "
+              "| AR before | AR after | VSD | MSSD | MSPD | s/object | iterations/object | crop | render | flow | solve |\n"
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     lines = [header]
     for r in rows:
         lines.append(
             f"| {r['method']} | {r['variant']} | {r['mode']} | {r['preset']} | {r['threads']} | "
-            f"{r['time_vs_first_threads']:.2f} | {r['config']['outer_loops']}x"
-            f"{r['config']['inner_loops']}, {r['config']['views']} views, {_size(r['config']['crop_size'])} | "
+            f"{r['time_vs_first_variant']:.2f} | {r['time_vs_first_threads']:.2f} | {_loops(r['config'])} | "
             f"{r['objects']} | {r['ar_before']:.3f} | **{r['ar_after']:.3f}** | "
             f"{r['ar_vsd_before']:.2f}→{r['ar_vsd_after']:.2f} | {r['ar_mssd_before']:.2f}→{r['ar_mssd_after']:.2f} | "
             f"{r['ar_mspd_before']:.2f}→{r['ar_mspd_after']:.2f} | {r['s_per_object']:.3f} | "
@@ -160,6 +161,16 @@ def main() -> None:
 
 def _size(size) -> str:
     return "x".join(str(v) for v in size) if size else "-"
+
+
+def _loops(config: dict) -> str:
+    """The schedule a row ran: loops, views, crop and the adaptive stops that were on."""
+    text = f"{config['outer_loops']}x{config['inner_loops']}, {config['views']} views, {_size(config['crop_size'])}"
+    if config.get("stop_mm") is not None:
+        text += f", stop {config['stop_mm']:g} mm"
+    if config.get("skip_mm") is not None:
+        text += f", skip {config['skip_mm']:g} mm / last {config['skip_window']}"
+    return text
 
 
 def _value(text: str):
