@@ -32,7 +32,8 @@ def test_from_pretrained_small_synth():
     assert isinstance(rgbd.estimator, NetworkEstimator) and not rgbd.estimator.config.rgb_only
     assert isinstance(rgb.estimator, NetworkEstimator) and rgb.estimator.config.rgb_only
     assert rgbd.config.crop_size == rgb.config.crop_size == model.crop_size
-    assert rgbd.config.views_for(False) == 7 and rgb.config.views_for(True) == 13
+    assert rgbd.config.views_for(False) == 7 and rgb.config.views_for(True) == 7  # 7 measured as good as 13
+    assert (rgbd.config.skip_mm, rgbd.config.skip_window) == (3.0, 3) and rgb.config.skip_mm is None  # RGB-D's only
     for preset, (outer, inner) in model.schedules.items():
         cfg = cir.Refiner.from_pretrained("small-synth", preset=preset).config
         assert (cfg.outer_loops, cfg.inner_loops) == (outer, inner)

@@ -45,6 +45,11 @@ PRETRAINED: dict[str, PretrainedModel] = {
         # default measured on a validation set (cir synth --seed 11); fast / accurate are not tuned
         schedules={"fast": (2, 6), "default": (3, 10), "accurate": (4, 10)},
         crop_size=(192, 144),  # trained at 128 x 96; larger test crops measured better (AR 0.573 vs 0.551 at 160 x 120)
+        # measured on seeds 11, 7, 13 and 17 (README, "Adaptive outer loops and 7 RGB views"):
+        # RGB-D objects skip their last outer loops once the last 3 inner steps moved them < 3 mm
+        # (benchmarks/sweep_stop.py; 5 mm lost 0.017 on seed 7); RGB at 7 views, not the paper's 13
+        rgbd_options={"skip_mm": 3.0, "skip_window": 3},
+        rgb_options={"num_views": 7},
     ),
 }
 # The model Refiner() uses when no weights are named (None: DIS flow).
