@@ -70,6 +70,9 @@ def main() -> None:
                          "(RefineConfig fields; 'base=' is the preset as it is), e.g. "
                          "'base=;fast=stop_mm:1,object_batch:1,crop_size:160x120'")
     ap.add_argument("--data", default=None, help="reuse/keep the synthetic dataset here")
+    ap.add_argument("--winograd", choices=("auto", "on", "off"), default="auto",
+                    help="the learned estimators' NNPACK 3x3 convolutions (NetworkEstimator.winograd; "
+                         "auto: the estimator's default, on at float32 CPU inference)")
     ap.add_argument("--threads", default="1",
                     help="torch threads (1: the CPUs are shared, see below); a list such as '1,2' runs every "
                          "configuration at each count in turn and reports the time ratio to the first")
@@ -98,6 +101,10 @@ def main() -> None:
             if args.views is not None:
                 refiner.configure(num_views=args.views)
             refiner.configure(**changes)
+            if args.winograd != "auto":
+                for rgb in (False, True):
+                    if hasattr(refiner.setup(rgb).estimator, "winograd"):
+                        refiner.setup(rgb).estimator.winograd = args.winograd == "on"
             load0 = os.getloadavg()[0]
             start = time.perf_counter()
             run = refine_estimates(ds, init, refiner, mode=mode, progress=False, report=lambda m: None)
@@ -112,6 +119,7 @@ def main() -> None:
                 "config": {k: getattr(used.config, k, None) for k in ("outer_loops", "inner_loops", "solver_steps",
                                                                 "crop_size", "stop_mm", "skip_mm", "skip_window",
                                                                 "object_batch")}
+                | {"winograd": args.winograd}
                 | {"views": used.config.views_for(mode == "rgb")},
                 "iterations_per_object": run.iterations / n,
                 "ar_before": before.average_recall, "ar_after": after.average_recall,
