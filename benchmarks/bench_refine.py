@@ -102,9 +102,9 @@ def main() -> None:
                 refiner.configure(num_views=args.views)
             refiner.configure(**changes)
             if args.winograd != "auto":
-                for rgb in (False, True):
-                    if hasattr(refiner.setup(rgb).estimator, "winograd"):
-                        refiner.setup(rgb).estimator.winograd = args.winograd == "on"
+                for estimator in (refiner.setup(False).estimator, refiner.setup(True).estimator):
+                    if hasattr(estimator, "winograd"):
+                        estimator.winograd = args.winograd == "on"
             load0 = os.getloadavg()[0]
             start = time.perf_counter()
             run = refine_estimates(ds, init, refiner, mode=mode, progress=False, report=lambda m: None)
