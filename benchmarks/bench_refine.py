@@ -52,6 +52,8 @@ except ImportError:
         return False
 
 STAGES = ("crop", "render", "flow", "solve")
+# variant fields set on the learned estimators (NetworkEstimator attributes), not on RefineConfig
+ESTIMATOR_FIELDS = ("precision",)
 
 
 def main() -> None:
@@ -100,11 +102,14 @@ def main() -> None:
                        else make_refiner(objects, weights=method, preset=preset))
             if args.views is not None:
                 refiner.configure(num_views=args.views)
-            refiner.configure(**changes)
+            config_changes, estimator_changes = split_estimator_fields(changes)
+            refiner.configure(**config_changes)
             if args.winograd != "auto":
-                for estimator in (refiner.setup(False).estimator, refiner.setup(True).estimator):
-                    if hasattr(estimator, "winograd"):
-                        estimator.winograd = args.winograd == "on"
+                estimator_changes["winograd"] = args.winograd == "on"
+            for estimator in (refiner.setup(False).estimator, refiner.setup(True).estimator):
+                for key, value in estimator_changes.items():
+                    if hasattr(estimator, key):  # DIS has none of them
+                        setattr(estimator, key, value)
             load0 = os.getloadavg()[0]
             start = time.perf_counter()
             run = refine_estimates(ds, init, refiner, mode=mode, progress=False, report=lambda m: None)
@@ -119,7 +124,7 @@ def main() -> None:
                 "config": {k: getattr(used.config, k, None) for k in ("outer_loops", "inner_loops", "solver_steps",
                                                                 "crop_size", "stop_mm", "skip_mm", "skip_window",
                                                                 "object_batch")}
-                | {"winograd": args.winograd}
+                | {"winograd": args.winograd, "precision": getattr(used.estimator, "precision", None)}
                 | {"views": used.config.views_for(mode == "rgb")},
                 "iterations_per_object": run.iterations / n,
                 "ar_before": before.average_recall, "ar_after": after.average_recall,
@@ -203,8 +208,16 @@ def parse_threads(spec: str) -> list[int]:
     return counts
 
 
+def split_estimator_fields(changes: dict) -> tuple[dict, dict]:
+    """A variant's (RefineConfig fields, learned-estimator attributes such as ``precision``)."""
+    return ({k: v for k, v in changes.items() if k not in ESTIMATOR_FIELDS},
+            {k: v for k, v in changes.items() if k in ESTIMATOR_FIELDS})
+
+
 def parse_variants(spec: str | None) -> dict[str, dict]:
-    """``'base=;fast=stop_mm:1,crop_size:160x120'`` -> {"base": {}, "fast": {"stop_mm": 1, "crop_size": (160, 120)}}."""
+    """``'base=;fast=stop_mm:1,crop_size:160x120'`` -> {"base": {}, "fast": {"stop_mm": 1, "crop_size": (160, 120)}}.
+
+    ``precision:bfloat16`` (an ESTIMATOR_FIELDS entry) keeps its value as text."""
     if not spec:
         return {"base": {}}
     out = {}
@@ -217,6 +230,9 @@ def parse_variants(spec: str | None) -> dict[str, dict]:
             key, sep, value = item.partition(":")
             if not sep:
                 raise SystemExit(f"--variants: {item!r} in {name!r} is not FIELD:VALUE")
+            if key.strip() in ESTIMATOR_FIELDS:
+                changes[key.strip()] = value.strip()
+                continue
             try:
                 changes[key.strip()] = _value(value.strip())
             except ValueError:

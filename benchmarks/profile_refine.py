@@ -7,8 +7,8 @@ Refines the first ``--images`` images of a ``cir synth`` test set (the paper's n
 ground truth) once to warm up and once under ``torch.profiler``. Prints the loop's stage
 timings, the network's phases (``begin``: features, pyramids and context once per outer loop;
 ``revise``: one GRU step per inner iteration, of which ``update`` is the update block) and the
-top operators by self CPU time. ``--set`` changes schedule fields as ``bench_refine.py
---variants`` does. Writes benchmarks/results/profile_refine.json and .md.
+top operators by self CPU time. ``--set`` changes schedule fields (and the estimator's ``precision``) as
+``bench_refine.py --variants`` does; ``--shapes`` splits the operators by input shape. Writes benchmarks/results/profile_refine.json and .md.
 """
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ import time
 
 import torch
 from _report import write_report
-from bench_refine import parse_variants
+from bench_refine import parse_variants, split_estimator_fields
 
 import cir
 from cir.data.bop import BopDataset
@@ -67,6 +67,7 @@ def main() -> None:
                     help="the network estimator's convolution layout (auto: channels-last on the CPU)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--top", type=int, default=12)
+    ap.add_argument("--shapes", action="store_true", help="group the operators by their input shapes too")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -75,30 +76,34 @@ def main() -> None:
     keys = set(ds.image_keys[: args.images])
     init = [e for e in perturbed_ground_truth(ds, seed=0) if (e.scene_id, e.im_id) in keys]
     refiner = make_refiner(cir.Objects(ds.load_objects()), weights=args.model)
-    refiner.configure(**parse_variants(f"set={args.set}")["set"])
+    config_changes, estimator_changes = split_estimator_fields(parse_variants(f"set={args.set}")["set"])
+    refiner.configure(**config_changes)
     for rgb_only in (False, True):
         est = refiner.setup(rgb_only).estimator
         if isinstance(est, NetworkEstimator):
             est.channels_last = {"auto": None, "on": True, "off": False}[args.channels_last]
+            for key, value in estimator_changes.items():
+                setattr(est, key, value)
 
     def run():
         return refine_estimates(ds, init, refiner, mode=args.mode, progress=False, report=lambda m: None)
 
     run()  # warm-up: weights converted, renderer contexts made
     phases = {"begin": (NetworkEstimator, "begin"), "revise": (NetworkEstimator, "revise"),
-              "update": (UpdateBlock, "forward")}
-    with _Phases(phases) as timed, profile(activities=[ProfilerActivity.CPU]) as prof:
+              "update": (UpdateBlock, "step")}
+    with _Phases(phases) as timed, profile(activities=[ProfilerActivity.CPU], record_shapes=args.shapes) as prof:
         result = run()
     n = max(result.objects, 1)
-    events = sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)
+    events = sorted(prof.key_averages(group_by_input_shape=args.shapes), key=lambda e: -e.self_cpu_time_total)
     total_us = sum(e.self_cpu_time_total for e in events)
     ops = [{"op": e.key, "self_s_per_object": e.self_cpu_time_total / 1e6 / n,
-            "share": e.self_cpu_time_total / total_us, "calls": e.count} for e in events[: args.top]]
+            "share": e.self_cpu_time_total / total_us, "calls": e.count}
+           | ({"shapes": str(e.input_shapes)} if args.shapes else {}) for e in events[: args.top]]
     cfg = refiner.setup(args.mode == "rgb").config
     out = {
         "data": args.data, "images": args.images, "objects": result.objects, "mode": args.mode, "model": args.model,
         "config": {k: getattr(cfg, k) for k in ("outer_loops", "inner_loops", "solver_steps", "crop_size",
-                                                "stop_mm", "object_batch")} | {"views": cfg.views_for(args.mode == "rgb")},
+                                                "stop_mm", "object_batch")} | {"views": cfg.views_for(args.mode == "rgb"), "set": args.set},
         "iterations_per_object": result.iterations / n,
         "stages_s_per_object": {k: v / n for k, v in result.timings.items()},
         "phases_s_per_object": {k: v / n for k, v in timed.seconds.items()},
@@ -110,7 +115,8 @@ def main() -> None:
     lines += ["", "| network phase | s/object |", "|---|---|"]
     lines += [f"| {k} | {v:.3f} |" for k, v in out["phases_s_per_object"].items()]
     lines += ["", "| operator (self CPU) | s/object | share | calls |", "|---|---|---|---|"]
-    lines += [f"| {o['op']} | {o['self_s_per_object']:.3f} | {100 * o['share']:.1f}% | {o['calls']} |" for o in ops]
+    lines += [f"| {o['op']}{' ' + o['shapes'] if 'shapes' in o else ''} | {o['self_s_per_object']:.3f} | "
+              f"{100 * o['share']:.1f}% | {o['calls']} |" for o in ops]
     table = "\n".join(lines)
     print(table)
     write_report(args.out, "profile_refine", out, "Where the learned refiner's time goes", table)

@@ -189,3 +189,99 @@ def test_estimator_goes_back_to_channels_last_when_the_thread_count_changed(monk
         monkeypatch.setattr(torch, "get_num_threads", lambda: threads + 1)
         assert not conv_mod.winograd_usable()
         assert not est._winograd() and est._layout(torch.device("cpu")) == torch.channels_last
+
+
+# ------------------------------------------------------------------ reduced precision (bfloat16)
+
+def _bf16_reference(x, w, b, **kw):
+    """The convolution of the bfloat16-rounded operands, in float64, rounded to bfloat16 at the end."""
+    r = lambda t: None if t is None else t.to(torch.bfloat16).double()  # noqa: E731
+    return F.conv2d(r(x), r(w), r(b), **kw).to(torch.bfloat16).double()
+
+
+@pytest.mark.parametrize("layout", ["contiguous", "channels_last"])
+def test_reduced_precision_is_the_bfloat16_convolution(layout, nnpack_calls):
+    x, w, b = _inputs()
+    if layout == "channels_last":
+        x = x.contiguous(memory_format=torch.channels_last)
+    ref = _bf16_reference(x, w, b, padding=1)
+    with torch.no_grad(), winograd(), conv_mod.reduced_precision("bfloat16") as dtype:
+        y = conv2d(x, w, b, padding=1)
+        y1 = Conv2d(32, 24, 1)
+        y1.weight.data, y1.bias.data = w[:, :, 1:2, 1:2].contiguous(), b
+        one = y1(x)
+    assert dtype == torch.bfloat16 and nnpack_calls == []  # it takes precedence over NNPACK
+    assert y.dtype == torch.float32 and y.shape == ref.shape
+    scale = ref.abs().max()
+    # float32 accumulation: the bfloat16 output rounding (2^-8 relative) bounds the difference
+    assert (y.double() - ref).abs().max() <= 2**-7 * scale
+    assert (one.double() - _bf16_reference(x, w[:, :, 1:2, 1:2], b)).abs().max() <= 2**-7 * scale
+    # it is not the float32 convolution: the operands were rounded to 8 significant bits
+    direct = F.conv2d(x.double(), w.double(), b.double(), padding=1)
+    assert (y.double() - direct).abs().max() > 1e-5 * scale
+
+
+@pytest.mark.parametrize("case", ["grad", "float64", "float32_mode", "outside"])
+def test_reduced_precision_leaves_other_convolutions_alone(case):
+    x, w, b = _inputs(dtype=torch.float64 if case == "float64" else torch.float32)
+    precision = "float32" if case == "float32_mode" else "bfloat16"
+    if case == "grad":
+        w = w.clone().requires_grad_(True)
+        with conv_mod.reduced_precision(precision):
+            y = conv2d(x, w, b, padding=1)
+        y.sum().backward()
+        assert w.grad is not None and w.grad.dtype == torch.float32
+    elif case == "outside":
+        with conv_mod.reduced_precision(precision):
+            pass
+        with torch.no_grad():
+            y = conv2d(x, w, b, padding=1)
+    else:
+        with torch.no_grad(), conv_mod.reduced_precision(precision):
+            y = conv2d(x, w, b, padding=1)
+    assert torch.equal(y.detach(), F.conv2d(x, w.detach(), b, padding=1))
+
+
+def test_reduced_precision_rejects_an_unknown_precision():
+    with pytest.raises(ValueError, match="precision must be one of"):
+        with conv_mod.reduced_precision("float16"):
+            pass
+    from cir.model import CIRNetwork, NetworkConfig, NetworkEstimator
+
+    with pytest.raises(ValueError, match="precision must be one of"):
+        NetworkEstimator(CIRNetwork(NetworkConfig.small()), precision="half")
+
+
+def test_estimator_runs_bfloat16_at_inference_only(monkeypatch, nnpack_calls):
+    seen = []
+    real = F.conv2d
+
+    def spy(x, w, *a, **k):
+        seen.append(x.dtype)
+        return real(x, w, *a, **k)
+
+    monkeypatch.setattr(conv_mod.F, "conv2d", spy)
+    with torch.no_grad():
+        low = _run(_float32_estimator(precision="bfloat16"))
+    assert seen and set(seen) == {torch.bfloat16} and nnpack_calls == []  # every convolution, none through NNPACK
+    seen.clear()
+    with torch.no_grad():
+        full = _run(_float32_estimator(winograd=False))
+    assert set(seen) == {torch.float32}
+    for a, b in zip(low, full):
+        for name in ("tgt_r2i", "w_r2i", "tgt_i2r", "w_i2r"):
+            assert getattr(a, name).dtype == getattr(b, name).dtype
+            torch.testing.assert_close(getattr(a, name), getattr(b, name), rtol=0.05, atol=0.05)
+    seen.clear()
+    train = _float32_estimator(precision="bfloat16")
+    train.network.train()
+    _run(train)  # gradients recorded: the network's own dtype
+    assert set(seen) == {torch.float32}
+
+
+def test_bfloat16_native_reads_the_cpu_flags(monkeypatch):
+    assert conv_mod.bfloat16_native() in (True, False)
+    monkeypatch.setattr(conv_mod, "_cpu_has", lambda flag: flag == "amx_bf16")
+    assert conv_mod.bfloat16_native()
+    monkeypatch.setattr(conv_mod, "_cpu_has", lambda flag: False)
+    assert not conv_mod.bfloat16_native()

@@ -14,6 +14,7 @@ pairs (source crop, target render k).
 """
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass, field
 from typing import Any, Optional, Union
 
@@ -22,7 +23,7 @@ import torch
 from ..correspondence import PairBatch, Revision
 from ..ops import CorrPyramid, bilinear_sample
 from .config import NetworkConfig
-from .conv import winograd, winograd_usable
+from .conv import PRECISIONS, reduced_precision, winograd, winograd_usable
 from .conventions import Conventions, conventions_of
 from .network import CIRNetwork
 
@@ -95,10 +96,16 @@ class NetworkEstimator:
             the results differ from the direct convolution's in float32 rounding only. Never
             where gradients are recorded, and not after ``torch.set_num_threads`` changed the
             thread count NNPACK's pool started with (then channels-last oneDNN, as with False).
+        precision: ``"float32"`` (default) or ``"bfloat16"``: inference convolutions on bfloat16
+            copies of their inputs and weights, through channels-last oneDNN (NNPACK off), about
+            half the convolutions' time on CPUs with bfloat16 instructions
+            (:func:`cir.model.conv.bfloat16_native`); see :func:`cir.model.conv.reduced_precision`.
+            Training and recorded gradients always run in the network's dtype.
     """
 
     def __init__(self, network: CIRNetwork, backend: str = "auto", corr_mode: str = "auto",
-                 channels_last: bool | None = None, winograd: bool | None = None) -> None:
+                 channels_last: bool | None = None, winograd: bool | None = None,
+                 precision: str = "float32") -> None:
         if not isinstance(network, CIRNetwork):
             raise TypeError(f"NetworkEstimator: network must be a CIRNetwork, got {type(network).__name__}")
         if backend not in ("auto", "native", "torch"):
@@ -109,8 +116,10 @@ class NetworkEstimator:
             raise ValueError(f"NetworkEstimator: channels_last must be None, True or False, got {channels_last!r}")
         if winograd not in (None, True, False):
             raise ValueError(f"NetworkEstimator: winograd must be None, True or False, got {winograd!r}")
+        if precision not in PRECISIONS:
+            raise ValueError(f"NetworkEstimator: precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
         self.network, self.backend, self.corr_mode = network, backend, corr_mode
-        self.channels_last, self.winograd = channels_last, winograd
+        self.channels_last, self.winograd, self.precision = channels_last, winograd, precision
         self.conventions: Conventions = conventions_of(network.config)
 
     def _inference_on_cpu(self) -> bool:
@@ -119,8 +128,24 @@ class NetworkEstimator:
     def _winograd(self) -> bool:
         """Whether this call's 3x3 convolutions go through NNPACK (see ``winograd``)."""
         if self.winograd is None:
-            return self._inference_on_cpu() and self.network.dtype == torch.float32 and winograd_usable()
+            return (self._inference_on_cpu() and self.network.dtype == torch.float32 and winograd_usable()
+                    and self._precision() == "float32")
         return self.winograd
+
+    def _precision(self) -> str:
+        """This call's convolution precision: ``precision`` at CPU inference in float32, else float32."""
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"NetworkEstimator: precision must be one of {sorted(PRECISIONS)}, got {self.precision!r}")
+        if self._inference_on_cpu() and self.network.dtype == torch.float32 and not torch.is_grad_enabled():
+            return self.precision
+        return "float32"
+
+    def _modes(self) -> contextlib.ExitStack:
+        """The convolution modes of one begin or revise: NNPACK and reduced precision."""
+        stack = contextlib.ExitStack()
+        stack.enter_context(winograd(self._winograd()))
+        stack.enter_context(reduced_precision(self._precision()))
+        return stack
 
     def _layout(self, device: torch.device) -> torch.memory_format:
         """The update block's memory format in this call (see ``channels_last`` and ``winograd``).
@@ -231,7 +256,7 @@ class NetworkEstimator:
 
         Gradients are recorded only when the network is in training mode (and grad is enabled).
         """
-        with self._grad(), winograd(self._winograd()):
+        with self._grad(), self._modes():
             return self._begin(pairs)
 
     def _begin(self, pairs: PairBatch) -> NetworkState:
@@ -343,7 +368,7 @@ class NetworkEstimator:
         masked (u, v) weight, for heat maps; in RGB mode also ``depth_damping`` (B, H4, W4) from
         the aggregation head.
         """
-        with self._grad(), winograd(self._winograd()):
+        with self._grad(), self._modes():
             return self._revise(state, G, induced_r2i, induced_i2r)
 
     def _revise(
