@@ -285,3 +285,19 @@ def test_bfloat16_native_reads_the_cpu_flags(monkeypatch):
     assert conv_mod.bfloat16_native()
     monkeypatch.setattr(conv_mod, "_cpu_has", lambda flag: False)
     assert not conv_mod.bfloat16_native()
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_auto_precision_is_bfloat16_where_the_cpu_has_it(monkeypatch, native):
+    from cir.model import estimator as est_mod
+
+    monkeypatch.setattr(est_mod, "bfloat16_native", lambda: native)
+    est = _float32_estimator(precision="auto")
+    with torch.no_grad():
+        assert est._precision() == ("bfloat16" if native else "float32")
+        assert est._winograd() == (not native and conv_mod.winograd_usable())
+    est.network.train()
+    assert est._precision() == "float32"  # gradients recorded: never reduced
+    est.precision = "double"
+    with torch.no_grad(), pytest.raises(ValueError, match="precision must be one of"):
+        est._precision()

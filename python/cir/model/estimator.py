@@ -23,7 +23,7 @@ import torch
 from ..correspondence import PairBatch, Revision
 from ..ops import CorrPyramid, bilinear_sample
 from .config import NetworkConfig
-from .conv import PRECISIONS, reduced_precision, winograd, winograd_usable
+from .conv import PRECISIONS, bfloat16_native, reduced_precision, winograd, winograd_usable
 from .conventions import Conventions, conventions_of
 from .network import CIRNetwork
 
@@ -96,11 +96,13 @@ class NetworkEstimator:
             the results differ from the direct convolution's in float32 rounding only. Never
             where gradients are recorded, and not after ``torch.set_num_threads`` changed the
             thread count NNPACK's pool started with (then channels-last oneDNN, as with False).
-        precision: ``"float32"`` (default) or ``"bfloat16"``: inference convolutions on bfloat16
-            copies of their inputs and weights, through channels-last oneDNN (NNPACK off), about
-            half the convolutions' time on CPUs with bfloat16 instructions
-            (:func:`cir.model.conv.bfloat16_native`); see :func:`cir.model.conv.reduced_precision`.
-            Training and recorded gradients always run in the network's dtype.
+        precision: ``"float32"`` (default), ``"bfloat16"`` or ``"auto"``. bfloat16: inference
+            convolutions on bfloat16 copies of their inputs and weights, through channels-last
+            oneDNN (NNPACK off), about half the convolutions' time on CPUs with bfloat16
+            instructions (:func:`cir.model.conv.bfloat16_native`; elsewhere emulated and slower);
+            see :func:`cir.model.conv.reduced_precision`. ``"auto"``: bfloat16 where this CPU has
+            those instructions, else float32. Training and recorded gradients always run in the
+            network's dtype.
     """
 
     def __init__(self, network: CIRNetwork, backend: str = "auto", corr_mode: str = "auto",
@@ -116,8 +118,7 @@ class NetworkEstimator:
             raise ValueError(f"NetworkEstimator: channels_last must be None, True or False, got {channels_last!r}")
         if winograd not in (None, True, False):
             raise ValueError(f"NetworkEstimator: winograd must be None, True or False, got {winograd!r}")
-        if precision not in PRECISIONS:
-            raise ValueError(f"NetworkEstimator: precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
+        _check_precision(precision)
         self.network, self.backend, self.corr_mode = network, backend, corr_mode
         self.channels_last, self.winograd, self.precision = channels_last, winograd, precision
         self.conventions: Conventions = conventions_of(network.config)
@@ -134,11 +135,12 @@ class NetworkEstimator:
 
     def _precision(self) -> str:
         """This call's convolution precision: ``precision`` at CPU inference in float32, else float32."""
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"NetworkEstimator: precision must be one of {sorted(PRECISIONS)}, got {self.precision!r}")
-        if self._inference_on_cpu() and self.network.dtype == torch.float32 and not torch.is_grad_enabled():
-            return self.precision
-        return "float32"
+        _check_precision(self.precision)
+        if not (self._inference_on_cpu() and self.network.dtype == torch.float32 and not torch.is_grad_enabled()):
+            return "float32"
+        if self.precision == "auto":
+            return "bfloat16" if bfloat16_native() else "float32"
+        return self.precision
 
     def _modes(self) -> contextlib.ExitStack:
         """The convolution modes of one begin or revise: NNPACK and reduced precision."""
@@ -449,6 +451,12 @@ class NetworkEstimator:
         return Revision(
             tgt_r2i=target[:, :N], w_r2i=weight[:, :N], tgt_i2r=target[:, N:], w_i2r=weight[:, N:], extras=extras
         )
+
+
+def _check_precision(precision: Any) -> None:
+    choices = sorted(PRECISIONS) + ["auto"]
+    if precision not in choices:
+        raise ValueError(f"NetworkEstimator: precision must be one of {choices}, got {precision!r}")
 
 
 def _depth_planes(invd_src: torch.Tensor, invd_tgt: torch.Tensor) -> torch.Tensor:
