@@ -100,3 +100,14 @@ def test_a_shipped_models_mode_options_reach_each_modes_schedule(monkeypatch):
     assert modes[False].config.object_batch == 2 and modes[False].config.views_for(False) == 7
     assert modes[True].config.views_for(True) == 5 and modes[True].config.object_batch != 2  # RGB-D's only
     assert (modes[True].config.outer_loops, modes[True].config.inner_loops) == model.schedules["fast"]
+
+
+def test_precision_reaches_both_networks_and_dis_ignores_it():
+    ref = cir.Refiner.from_pretrained("small-synth")
+    assert ref.estimator.precision == ref.setup(True).estimator.precision == "float32"  # the measured default
+    ref = cir.Refiner.from_pretrained("small-synth", precision="bfloat16")
+    assert ref.setup(False).estimator.precision == ref.setup(True).estimator.precision == "bfloat16"
+    assert ref.set_precision("auto") is ref and ref.setup(True).estimator.precision == "auto"
+    with pytest.raises(ValueError, match="precision must be one of.*'half'"):
+        cir.Refiner.from_pretrained("small-synth", precision="half")
+    assert cir.Refiner(model="dis", precision="bfloat16").name == "dis"

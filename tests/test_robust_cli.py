@@ -334,3 +334,29 @@ def test_refine_summary_names_objects_whose_solver_stalled(pristine):
     assert run.summary.done == 1
     assert len(run.summary.stalled) == 1 and f"obj_id {init[0].obj_id}" in run.summary.stalled[0]
     assert "1 object(s) whose solver stalled" in run.summary.lines()[0]
+
+
+def test_refine_and_estimate_pass_precision_to_the_refiner(monkeypatch, capsys, tmp_path):
+    from cir.refine import cli_refine
+
+    with pytest.raises(SystemExit) as exc:
+        main(["refine", "--dataset", str(tmp_path), "--init", "x.csv", "--out", str(tmp_path / "o.csv"),
+              "--precision", "half"])
+    assert exc.value.code == 2 and "--precision: invalid choice: 'half'" in capsys.readouterr().err
+    seen = []
+    real = cli_refine.make_refiner
+
+    def spy(*a, **k):
+        seen.append(k.get("precision"))
+        return real(*a, **k)
+
+    monkeypatch.setattr(cli_refine, "make_refiner", spy)
+    from cir.data.synth import generate
+
+    root = tmp_path / "ds"
+    generate(root, scenes=1, images=1, seed=3, width=320, height=240, objects_per_image=(1, 1), num_procedural=1,
+             progress=False)
+    ds = BopDataset(root)
+    _init_csv(ds, tmp_path / "init.csv")
+    assert _refine(ds, tmp_path / "init.csv", tmp_path / "out.csv", "--precision", "bfloat16") == 0
+    assert seen == ["bfloat16"]

@@ -37,6 +37,7 @@ DZ_LIMIT = 1.0  # depth residuals are clamped to +-1 before the GRU
 # initialisation, against depth-depth entries of tens to hundreds) it could
 # hardly act.
 DEPTH_DAMPING_SCALE = 1e3
+PRECISION_CHOICES = ("float32", "bfloat16", "auto")  # NetworkEstimator.precision
 
 
 @dataclass
@@ -454,9 +455,8 @@ class NetworkEstimator:
 
 
 def _check_precision(precision: Any) -> None:
-    choices = sorted(PRECISIONS) + ["auto"]
-    if precision not in choices:
-        raise ValueError(f"NetworkEstimator: precision must be one of {choices}, got {precision!r}")
+    if precision not in PRECISION_CHOICES:
+        raise ValueError(f"NetworkEstimator: precision must be one of {list(PRECISION_CHOICES)}, got {precision!r}")
 
 
 def _depth_planes(invd_src: torch.Tensor, invd_tgt: torch.Tensor) -> torch.Tensor:

@@ -26,6 +26,7 @@ import numpy as np
 
 from ..distributed import ShardedResults, from_environment, leftover_problem, rank_reporter, run_sharded
 from ..io import EXIT_FAILED, OutputPathError, RunSummary, check_output_file, check_output_dir, describe_error
+from ..model.estimator import PRECISION_CHOICES
 from .presets import PRESET_NAMES
 
 
@@ -49,6 +50,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=0,
                         help="torch CPU threads (default 0: torch's own setting, all cores; pass 1 on a machine "
                              "busy with other work, where OpenMP threads spin-waiting for a core slow BD-PnP down)")
+    parser.add_argument("--precision", choices=PRECISION_CHOICES, default=None,
+                        help="the learned network's convolution precision on the CPU: float32, bfloat16 (about 0.75-0.87x the time per object with bfloat16 instructions, recall within 0.02; see the README) or auto (bfloat16 where the CPU has those instructions); default: the model's own (float32)")
     parser.add_argument("--save-heatmaps", metavar="DIR", default=None,
                         help="with a learned model: write the last iteration's confidence maps per image as "
                              "DIR/SCENE_IMAGE.npz, for `cir viz --heatmaps DIR`")
@@ -243,11 +246,11 @@ def _detection_masks(detections, good, objects, K, size, where_im, report):
 
 
 def make_refiner(objects: Any, *, weights: str | None = None, flow: str | None = None, preset: str = "default",
-                 threads: int | None = None):
+                 threads: int | None = None, precision: str | None = None):
     from .refiner import Refiner
 
     # neither: the shipped default model
-    return Refiner(model=weights or flow, preset=preset, objects=objects, threads=threads)
+    return Refiner(model=weights or flow, preset=preset, objects=objects, threads=threads, precision=precision)
 
 
 def _check_outputs(args: argparse.Namespace) -> str | None:
@@ -284,7 +287,8 @@ def run(args: argparse.Namespace) -> int:
         known = set(ds.obj_ids)
         used = sorted({e.obj_id for e in estimates if e.obj_id in known})
         objects = Objects(ds.load_objects(used))
-        refiner = make_refiner(objects, weights=args.weights, flow=args.flow, preset=args.preset, threads=args.threads or None)
+        refiner = make_refiner(objects, weights=args.weights, flow=args.flow, preset=args.preset,
+                               threads=args.threads or None, precision=args.precision)
         detections = None
         if args.detections:
             from ..data.detections import by_image, read_detections

@@ -74,12 +74,16 @@ class Refiner:
         threads: torch CPU threads, set process-wide (None: leave as is). On a machine whose
             cores are busy with other work, 1 can be far faster (measured ~10x per object on the
             shared 2-core development machine: OpenMP threads spin-wait between the small ops).
+        precision: the learned networks' convolution precision at CPU inference, ``"float32"``,
+            ``"bfloat16"`` or ``"auto"`` (bfloat16 where the CPU has bfloat16 instructions); see
+            :class:`cir.model.NetworkEstimator`. None (default): each network's own setting
+            (float32). DIS flow has no network and ignores it.
         flow: deprecated spelling of ``model`` (``flow="dis"``).
     """
 
     def __init__(self, model: str | os.PathLike | None = None, *, objects: Any = None, preset: str = "default",
                  config: RefineConfig | None = None, estimator: Any = None, rgb_estimator: Any = None,
-                 threads: int | None = None, flow: str | None = None):
+                 threads: int | None = None, precision: str | None = None, flow: str | None = None):
         if flow is not None:
             warnings.warn("Refiner(flow=...) is deprecated; use Refiner(model=...)", DeprecationWarning, stacklevel=2)
             if model is not None and model != flow:
@@ -89,6 +93,8 @@ class Refiner:
             raise TypeError(f"Refiner: model must be a name or a path, got {type(model).__name__}")
         self._modes = resolve_model(model, preset=preset, config=config, estimator=estimator,
                                     rgb_estimator=rgb_estimator)
+        if precision is not None:
+            self.set_precision(precision)
         self.objects = objects
         self._renderers: dict[int, tuple[Any, Any]] = {}
         self._warned_rgb = False
@@ -112,6 +118,17 @@ class Refiner:
     @property
     def estimator(self) -> Any:
         return self._modes[False].estimator
+
+    def set_precision(self, precision: str) -> "Refiner":
+        """The learned networks' convolution precision in every mode (see ``precision``); returns self."""
+        from ..model.estimator import PRECISION_CHOICES
+
+        if precision not in PRECISION_CHOICES:
+            raise ValueError(f"Refiner: precision must be one of {list(PRECISION_CHOICES)}, got {precision!r}")
+        for setup in self._modes.values():
+            if hasattr(setup.estimator, "precision"):
+                setup.estimator.precision = precision
+        return self
 
     def configure(self, **changes: Any) -> "Refiner":
         """Change schedule fields (e.g. ``num_views=7``) in every mode; returns self."""
