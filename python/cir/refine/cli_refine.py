@@ -51,7 +51,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help="torch CPU threads (default 0: torch's own setting, all cores; pass 1 on a machine "
                              "busy with other work, where OpenMP threads spin-waiting for a core slow BD-PnP down)")
     parser.add_argument("--precision", choices=PRECISION_CHOICES, default=None,
-                        help="the learned network's convolution precision on the CPU: float32, bfloat16 (about 0.75-0.87x the time per object with bfloat16 instructions, recall within 0.02; see the README) or auto (bfloat16 where the CPU has those instructions); default: the model's own (float32)")
+                        help="the learned network's convolution precision on the CPU: float32, bfloat16 (about "
+                             "0.75-0.87x the time per object with bfloat16 instructions, recall within 0.02; see the "
+                             "README) or auto (bfloat16 where the CPU has those instructions); default: float32")
     parser.add_argument("--save-heatmaps", metavar="DIR", default=None,
                         help="with a learned model: write the last iteration's confidence maps per image as "
                              "DIR/SCENE_IMAGE.npz, for `cir viz --heatmaps DIR`")
