@@ -107,10 +107,7 @@ def main() -> None:
             refiner.configure(**config_changes)
             if args.winograd != "auto":
                 estimator_changes["winograd"] = args.winograd == "on"
-            for estimator in (refiner.setup(False).estimator, refiner.setup(True).estimator):
-                for key, value in estimator_changes.items():
-                    if hasattr(estimator, key):  # DIS has none of them
-                        setattr(estimator, key, value)
+            set_estimator_fields(refiner, estimator_changes)
             load0 = os.getloadavg()[0]
             start = time.perf_counter()
             run = refine_estimates(ds, init, refiner, mode=mode, progress=False, report=lambda m: None)
@@ -213,6 +210,14 @@ def split_estimator_fields(changes: dict) -> tuple[dict, dict]:
     """A variant's (RefineConfig fields, learned-estimator attributes such as ``precision``)."""
     return ({k: v for k, v in changes.items() if k not in ESTIMATOR_FIELDS},
             {k: v for k, v in changes.items() if k in ESTIMATOR_FIELDS})
+
+
+def set_estimator_fields(refiner, fields: dict) -> None:
+    """Set attributes such as ``precision`` on the refiner's learned estimators (DIS has none of them)."""
+    for estimator in (refiner.setup(False).estimator, refiner.setup(True).estimator):
+        for key, value in fields.items():
+            if hasattr(estimator, key):
+                setattr(estimator, key, value)
 
 
 def parse_variants(spec: str | None) -> dict[str, dict]:

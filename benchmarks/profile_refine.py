@@ -18,7 +18,7 @@ import time
 
 import torch
 from _report import write_report
-from bench_refine import parse_variants, split_estimator_fields
+from bench_refine import parse_variants, set_estimator_fields, split_estimator_fields
 
 import cir
 from cir.data.bop import BopDataset
@@ -78,12 +78,8 @@ def main() -> None:
     refiner = make_refiner(cir.Objects(ds.load_objects()), weights=args.model)
     config_changes, estimator_changes = split_estimator_fields(parse_variants(f"set={args.set}")["set"])
     refiner.configure(**config_changes)
-    for rgb_only in (False, True):
-        est = refiner.setup(rgb_only).estimator
-        if isinstance(est, NetworkEstimator):
-            est.channels_last = {"auto": None, "on": True, "off": False}[args.channels_last]
-            for key, value in estimator_changes.items():
-                setattr(est, key, value)
+    channels_last = {"auto": None, "on": True, "off": False}[args.channels_last]
+    set_estimator_fields(refiner, {**estimator_changes, "channels_last": channels_last})
 
     def run():
         return refine_estimates(ds, init, refiner, mode=args.mode, progress=False, report=lambda m: None)

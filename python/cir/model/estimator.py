@@ -37,7 +37,7 @@ DZ_LIMIT = 1.0  # depth residuals are clamped to +-1 before the GRU
 # initialisation, against depth-depth entries of tens to hundreds) it could
 # hardly act.
 DEPTH_DAMPING_SCALE = 1e3
-PRECISION_CHOICES = ("float32", "bfloat16", "auto")  # NetworkEstimator.precision
+PRECISION_CHOICES = (*PRECISIONS, "auto")  # NetworkEstimator.precision
 
 
 @dataclass
@@ -130,14 +130,16 @@ class NetworkEstimator:
     def _winograd(self) -> bool:
         """Whether this call's 3x3 convolutions go through NNPACK (see ``winograd``)."""
         if self.winograd is None:
-            return (self._inference_on_cpu() and self.network.dtype == torch.float32 and winograd_usable()
-                    and self._precision() == "float32")
+            return self._float32_cpu_inference() and winograd_usable() and self._precision() == "float32"
         return self.winograd
+
+    def _float32_cpu_inference(self) -> bool:
+        return self._inference_on_cpu() and self.network.dtype == torch.float32
 
     def _precision(self) -> str:
         """This call's convolution precision: ``precision`` at CPU inference in float32, else float32."""
         _check_precision(self.precision)
-        if not (self._inference_on_cpu() and self.network.dtype == torch.float32 and not torch.is_grad_enabled()):
+        if not self._float32_cpu_inference():
             return "float32"
         if self.precision == "auto":
             return "bfloat16" if bfloat16_native() else "float32"
