@@ -279,6 +279,25 @@ def test_estimator_runs_bfloat16_at_inference_only(monkeypatch, nnpack_calls):
     assert set(seen) == {torch.float32}
 
 
+def test_mixed_precision_keeps_the_feature_encoder_in_float32(monkeypatch, nnpack_calls):
+    est = _float32_estimator(precision="mixed")
+    inside = []  # whether the feature encoder is running
+    est.network.fnet.register_forward_pre_hook(lambda *_: inside.append(True))
+    est.network.fnet.register_forward_hook(lambda *_: inside.append(False))
+    seen = {True: set(), False: set()}
+    real = F.conv2d
+
+    def spy(x, w, *a, **k):
+        seen[bool(inside and inside[-1])].add(x.dtype)
+        return real(x, w, *a, **k)
+
+    monkeypatch.setattr(conv_mod.F, "conv2d", spy)
+    with torch.no_grad():
+        _run(est)
+    assert seen[True] == {torch.float32}  # the correlation features
+    assert seen[False] == {torch.bfloat16} and nnpack_calls == []  # context encoder, update block, heads
+
+
 def test_bfloat16_native_reads_the_cpu_flags(monkeypatch):
     assert conv_mod.bfloat16_native() in (True, False)
     monkeypatch.setattr(conv_mod, "_cpu_has", lambda flag: flag == "amx_bf16")
@@ -294,7 +313,7 @@ def test_auto_precision_is_bfloat16_where_the_cpu_has_it(monkeypatch, native):
     monkeypatch.setattr(est_mod, "bfloat16_native", lambda: native)
     est = _float32_estimator(precision="auto")
     with torch.no_grad():
-        assert est._precision() == ("bfloat16" if native else "float32")
+        assert est._precision() == ("mixed" if native else "float32")
         assert est._winograd() == (not native and conv_mod.winograd_usable())
     est.network.train()
     assert est._precision() == "float32"  # gradients recorded: never reduced

@@ -23,7 +23,7 @@ import torch
 from ..correspondence import PairBatch, Revision
 from ..ops import CorrPyramid, bilinear_sample
 from .config import NetworkConfig
-from .conv import PRECISIONS, bfloat16_native, reduced_precision, winograd, winograd_usable
+from .conv import bfloat16_native, reduced_precision, winograd, winograd_usable
 from .conventions import Conventions, conventions_of
 from .network import CIRNetwork
 
@@ -37,7 +37,11 @@ DZ_LIMIT = 1.0  # depth residuals are clamped to +-1 before the GRU
 # initialisation, against depth-depth entries of tens to hundreds) it could
 # hardly act.
 DEPTH_DAMPING_SCALE = 1e3
-PRECISION_CHOICES = (*PRECISIONS, "auto")  # NetworkEstimator.precision
+# NetworkEstimator.precision -> (the feature encoder's convolution precision, every other's): "mixed"
+# keeps the features the correlation volume is built from in float32, where bfloat16 cost recall
+PRECISION_MODES = {"float32": ("float32", "float32"), "bfloat16": ("bfloat16", "bfloat16"),
+                   "mixed": ("float32", "bfloat16")}
+PRECISION_CHOICES = (*PRECISION_MODES, "auto")
 
 
 @dataclass
@@ -97,13 +101,14 @@ class NetworkEstimator:
             the results differ from the direct convolution's in float32 rounding only. Never
             where gradients are recorded, and not after ``torch.set_num_threads`` changed the
             thread count NNPACK's pool started with (then channels-last oneDNN, as with False).
-        precision: ``"float32"`` (default), ``"bfloat16"`` or ``"auto"``. bfloat16: inference
-            convolutions on bfloat16 copies of their inputs and weights, through channels-last
-            oneDNN (NNPACK off), about half the convolutions' time on CPUs with bfloat16
-            instructions (:func:`cir.model.conv.bfloat16_native`; elsewhere emulated and slower);
-            see :func:`cir.model.conv.reduced_precision`. ``"auto"``: bfloat16 where this CPU has
-            those instructions, else float32. Training and recorded gradients always run in the
-            network's dtype.
+        precision: ``"float32"`` (default), ``"bfloat16"``, ``"mixed"`` or ``"auto"``. bfloat16:
+            inference convolutions on bfloat16 copies of their inputs and weights, through
+            channels-last oneDNN (NNPACK off), about half the convolutions' time on CPUs with
+            bfloat16 instructions (:func:`cir.model.conv.bfloat16_native`; elsewhere emulated and
+            slower); see :func:`cir.model.conv.reduced_precision`. ``"mixed"``: the same, but the
+            feature encoder (whose features the correlation volume is built from) stays float32.
+            ``"auto"``: mixed where this CPU has those instructions, else float32. Training and
+            recorded gradients always run in the network's dtype.
     """
 
     def __init__(self, network: CIRNetwork, backend: str = "auto", corr_mode: str = "auto",
@@ -142,14 +147,15 @@ class NetworkEstimator:
         if not self._float32_cpu_inference():
             return "float32"
         if self.precision == "auto":
-            return "bfloat16" if bfloat16_native() else "float32"
+            return "mixed" if bfloat16_native() else "float32"
         return self.precision
 
     def _modes(self) -> contextlib.ExitStack:
-        """The convolution modes of one begin or revise: NNPACK and reduced precision."""
+        """The convolution modes of one begin or revise: NNPACK and reduced precision (the feature
+        encoder's is set apart in ``_begin``)."""
         stack = contextlib.ExitStack()
         stack.enter_context(winograd(self._winograd()))
-        stack.enter_context(reduced_precision(self._precision()))
+        stack.enter_context(reduced_precision(PRECISION_MODES[self._precision()][1]))
         return stack
 
     def _layout(self, device: torch.device) -> torch.memory_format:
@@ -274,7 +280,8 @@ class NetworkEstimator:
         layout = self._layout(device)
         crop_rgb = pairs.crop_rgb.to(device, dtype)
         render_rgb = pairs.render_rgb.to(device, dtype)
-        fmaps = net_.features(torch.cat([render_rgb, crop_rgb[:, None]], dim=1))  # (B, N+1, F, H, W)
+        with reduced_precision(PRECISION_MODES[self._precision()][0]):
+            fmaps = net_.features(torch.cat([render_rgb, crop_rgb[:, None]], dim=1))  # (B, N+1, F, H, W)
         if fmaps.shape[-2:] != (H, W):
             raise ValueError(f"NetworkEstimator.begin: features are {tuple(fmaps.shape[-2:])}, expected {(H, W)}")
         f_src, f_tgt = _both(fmaps[:, :N], fmaps[:, N], N)
