@@ -172,8 +172,10 @@ inline void for_each_patch_cell(const Window& w, int radius, Fn&& fn) {
 // Each source pixel reads its own row of the all-pairs volume, so no cache line is ever shared
 // between pixels: without prefetching, the lookup waits on DRAM latency one patch row after
 // another. Asks for the lines of source pixel i's window at level l (index H x W) ahead of use.
+// Always inlined: GCC deems a function holding only prefetches free of side effects (IPA
+// pure-const) and deletes its calls, so an out-of-line one never prefetches.
 template <typename T>
-inline void prefetch_window(const T* level, int64_t H, int64_t W, double x, double y, int64_t i, int radius) {
+CIR_ALWAYS_INLINE void prefetch_window(const T* level, int64_t H, int64_t W, double x, double y, int64_t i, int radius) {
   const Bilinear s = Bilinear::at(x, y, W, H, radius);
   if (s.far_outside) return;
   const int64_t PS = 2 * radius + 2;

@@ -35,3 +35,10 @@
 #else
 #define CIR_FLATTEN
 #endif
+
+// For helpers whose calls must survive: see corr.cpp's prefetch_window.
+#if defined(__GNUC__)
+#define CIR_ALWAYS_INLINE __attribute__((always_inline)) inline
+#else
+#define CIR_ALWAYS_INLINE inline
+#endif

@@ -213,6 +213,27 @@ def test_native_volume_levels_are_advised_huge_pages(monkeypatch):
     assert len(advised) == 3  # the torch twin allocates as torch does
     for a, b in zip(native_pyr.volume_levels, torch_pyr.volume_levels):
         assert torch.equal(a, b)
+    coords = torch.rand(2, 12, 16, 2, generator=g) * torch.tensor([15.0, 11.0])
+    out = native_pyr(coords)  # a fresh output per lookup (tens of MB at the refiner's shapes): huge pages too
+    assert advised[3:] == [out.numel() * out.element_size()]
+    torch.testing.assert_close(out, torch_pyr(coords))
+
+
+@requires_native
+def test_native_lookup_prefetches():
+    """The all-pairs lookup waits on memory without its prefetches; GCC once deleted every one of
+    them unseen (a helper holding only prefetches looked free of side effects), so look for them in
+    the built library."""
+    import shutil
+    import subprocess
+
+    import cir._native
+
+    if shutil.which("objdump") is None:
+        pytest.skip("objdump (binutils) is not installed")
+    code = subprocess.run(["objdump", "-d", "--no-show-raw-insn", cir._native.__file__], capture_output=True,
+                          text=True, check=True).stdout
+    assert "prefetcht0" in code
 
 
 @requires_native

@@ -60,7 +60,8 @@ class _WindowsNative(torch.autograd.Function):
         B, H1, W1, _ = coords.shape
         K = 2 * radius + 1
         coords = coords.detach().contiguous()
-        out = coords.new_empty(B, len(f2_cl) * K * K, H1, W1)
+        # a fresh output of tens of MB faults in page by page on first write; huge pages fault 512x less
+        out = empty_huge((B, len(f2_cl) * K * K, H1, W1), coords)
         if volume_levels:
             arrays = [as_numpy(v.view(v.shape[0], v.shape[-2], v.shape[-1])) for v in volume_levels]
             native_module().corr_lookup_forward(
