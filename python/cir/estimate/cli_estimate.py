@@ -23,10 +23,10 @@ from typing import Any, Callable, ContextManager
 import numpy as np
 
 from ..io import OutputPathError, check_output_file, describe_error
-from ..model.estimator import PRECISION_CHOICES
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
+    from ..refine.cli_refine import add_precision_argument
     from ..refine.presets import PRESET_NAMES
     from .hypotheses import DEFAULT_HYPOTHESES
 
@@ -51,10 +51,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--min-score", type=float, default=0.0, help="drop detections scoring below this (default 0)")
     parser.add_argument("--models", default="models", help="models folder inside the dataset (default: models)")
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (default 0: torch's own; 1 on a busy machine)")
-    parser.add_argument("--precision", choices=PRECISION_CHOICES, default=None,
-                        help="the learned network's convolution precision on the CPU: float32, bfloat16 (about "
-                             "0.75-0.87x the time per object with bfloat16 instructions, recall within 0.02; see the "
-                             "README) or auto (bfloat16 where the CPU has those instructions); default: float32")
+    add_precision_argument(parser)
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument("--resume", action="store_true",
                         help="continue an interrupted run from OUT.partial, skipping the images it holds")

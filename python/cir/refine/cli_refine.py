@@ -50,16 +50,22 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=0,
                         help="torch CPU threads (default 0: torch's own setting, all cores; pass 1 on a machine "
                              "busy with other work, where OpenMP threads spin-waiting for a core slow BD-PnP down)")
-    parser.add_argument("--precision", choices=PRECISION_CHOICES, default=None,
-                        help="the learned network's convolution precision on the CPU: float32, bfloat16 (about "
-                             "0.75-0.87x the time per object with bfloat16 instructions, recall within 0.02; see the "
-                             "README) or auto (bfloat16 where the CPU has those instructions); default: float32")
+    add_precision_argument(parser)
     parser.add_argument("--save-heatmaps", metavar="DIR", default=None,
                         help="with a learned model: write the last iteration's confidence maps per image as "
                              "DIR/SCENE_IMAGE.npz, for `cir viz --heatmaps DIR`")
     parser.add_argument("--resume", action="store_true",
                         help="continue an interrupted run from OUT.partial, skipping the images it holds")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def add_precision_argument(parser: argparse.ArgumentParser) -> None:
+    """``--precision``, shared by ``cir refine`` and ``cir estimate``."""
+    parser.add_argument("--precision", choices=PRECISION_CHOICES, default=None,
+                        help="the learned network's convolution precision on the CPU: float32, bfloat16, mixed "
+                             "(bfloat16 but the feature encoder; both faster only on CPUs with bfloat16 "
+                             "instructions, see the README) or auto (mixed where the CPU has them); default: the "
+                             "model's own (float32)")
 
 
 def _stderr(msg: str) -> None:

@@ -75,8 +75,8 @@ class Refiner:
             cores are busy with other work, 1 can be far faster (measured ~10x per object on the
             shared 2-core development machine: OpenMP threads spin-wait between the small ops).
         precision: the learned networks' convolution precision at CPU inference, ``"float32"``,
-            ``"bfloat16"`` or ``"auto"`` (bfloat16 where the CPU has bfloat16 instructions); see
-            :class:`cir.model.NetworkEstimator`. None (default): each network's own setting
+            ``"bfloat16"``, ``"mixed"`` (bfloat16 but the feature encoder) or ``"auto"`` (mixed where
+            the CPU has bfloat16 instructions); see :class:`cir.model.NetworkEstimator`. None (default): each network's own setting
             (float32). DIS flow has no network and ignores it.
         flow: deprecated spelling of ``model`` (``flow="dis"``).
     """
