@@ -8,6 +8,7 @@
 #include "kernels.h"
 
 #include <algorithm>
+#include <cstring>
 
 #include "bilinear.h"
 #include "buffer.h"
@@ -156,16 +157,16 @@ inline void for_each_window(const T* coords, int64_t begin, int64_t end, int64_t
 
 // Calls fn(cell, offset) for the patch cells inside the level: cell indexes the
 // (K+1)x(K+1) patch (rows = y), offset = y * W + x in the level.
+// The patch is clipped to the level once, so the loops carry no per-cell tests.
 template <typename Fn>
 inline void for_each_patch_cell(const Window& w, int radius, Fn&& fn) {
   const int PS = 2 * radius + 2;
-  for (int jy = 0; jy < PS; ++jy) {
-    const int64_t yy = w.s.y0 - radius + jy;
-    if (yy < 0 || yy >= w.H) continue;
-    for (int jx = 0; jx < PS; ++jx) {
-      const int64_t xx = w.s.x0 - radius + jx;
-      if (xx >= 0 && xx < w.W) fn(jy * PS + jx, yy * w.W + xx);
-    }
+  const int64_t x_lo = w.s.x0 - radius, y_lo = w.s.y0 - radius;
+  const int jx0 = int(std::max<int64_t>(0, -x_lo)), jx1 = int(std::min<int64_t>(PS, w.W - x_lo));
+  const int jy0 = int(std::max<int64_t>(0, -y_lo)), jy1 = int(std::min<int64_t>(PS, w.H - y_lo));
+  for (int jy = jy0; jy < jy1; ++jy) {
+    const int64_t row = (y_lo + jy) * w.W + x_lo;
+    for (int jx = jx0; jx < jx1; ++jx) fn(jy * PS + jx, row + jx);
   }
 }
 
@@ -245,8 +246,13 @@ void corr_lookup_forward(py::list levels_l, py::array coords_a, py::array out_a,
         }
         taps_from_patches(patches.data(), weights.data(), K, block.data() + int64_t(l) * KK * kOutBlock);
       }
-      for (int64_t c = 0; c < LKK; ++c)
-        std::copy(block.data() + c * kOutBlock, block.data() + c * kOutBlock + (i1 - i0), out.data + (b * LKK + c) * P + p0);
+      T* dst = out.data + b * LKK * P + p0;
+      if (i1 - i0 == kOutBlock) {  // a fixed-size copy is a few vector moves, not a memmove call
+        for (int64_t c = 0; c < LKK; ++c) std::memcpy(dst + c * P, block.data() + c * kOutBlock, sizeof(T) * kOutBlock);
+      } else {
+        for (int64_t c = 0; c < LKK; ++c)
+          std::copy(block.data() + c * kOutBlock, block.data() + c * kOutBlock + (i1 - i0), dst + c * P);
+      }
       i0 = i1;
     }
   });
