@@ -8,7 +8,7 @@ import pytest
 import cir
 from cir.eval import score_estimates
 from cir.model import NetworkEstimator
-from cir.model.pretrained import PRETRAINED, WEIGHTS_DIR, get_pretrained
+from cir.model.pretrained import PRETRAINED, WEIGHTS_DIR, get_pretrained, load_estimators
 from cir.refine.cli_refine import refine_estimates
 from cir.refine.noise import perturbed_ground_truth
 from conftest import synth_dataset
@@ -104,7 +104,12 @@ def test_a_shipped_models_mode_options_reach_each_modes_schedule(monkeypatch):
 
 def test_precision_reaches_both_networks_and_dis_ignores_it():
     ref = cir.Refiner.from_pretrained("small-synth")
-    assert ref.estimator.precision == ref.setup(True).estimator.precision == "float32"  # the measured default
+    # the measured default: mixed where the CPU has bfloat16 instructions
+    assert ref.estimator.precision == ref.setup(True).estimator.precision == "auto"
+    assert load_estimators("small-synth")[1].precision == "auto"
+    assert load_estimators("small-synth", precision="float32")[0].precision == "float32"
+    # any other checkpoint (the authors' included) keeps float32 unless asked
+    assert cir.Refiner(model=get_pretrained("small-synth").path(False)).estimator.precision == "float32"
     ref = cir.Refiner.from_pretrained("small-synth", precision="bfloat16")
     assert ref.setup(False).estimator.precision == ref.setup(True).estimator.precision == "bfloat16"
     assert ref.set_precision("auto") is ref and ref.setup(True).estimator.precision == "auto"

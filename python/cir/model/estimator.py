@@ -185,12 +185,14 @@ class NetworkEstimator:
         backend: str = "auto",
         corr_mode: str = "auto",
         map_location: Union[str, torch.device] = "cpu",
+        precision: str = "float32",
     ) -> "NetworkEstimator":
         """Load a cir checkpoint or an authors' ``.pth`` (see :func:`cir.model.checkpoint.load_network`)."""
         from .checkpoint import load_network
 
+        _check_precision(precision)
         network = load_network(path, config=config, map_location=map_location).eval()
-        return cls(network, backend=backend, corr_mode=corr_mode)
+        return cls(network, backend=backend, corr_mode=corr_mode, precision=precision)
 
     def solver_settings(self, rgb_only: bool) -> dict:
         """BD-PnP damping matching the authors' solvers, which the released weights were trained with.

@@ -28,6 +28,7 @@ class PretrainedModel:
     # RefineConfig fields for every preset of one mode (e.g. the RGB network's number of views)
     rgbd_options: dict[str, Any] = field(default_factory=dict)
     rgb_options: dict[str, Any] = field(default_factory=dict)
+    precision: str = "float32"  # both networks' NetworkEstimator.precision
 
     def path(self, rgb: bool = False) -> str:
         name = self.rgb_file if rgb else self.rgbd_file
@@ -50,6 +51,9 @@ PRETRAINED: dict[str, PretrainedModel] = {
         # (benchmarks/sweep_stop.py; 5 mm lost 0.017 on seed 7); RGB at 7 views, not the paper's 13
         rgbd_options={"skip_mm": 3.0, "skip_window": 3},
         rgb_options={"num_views": 7},
+        # mixed (bfloat16 but the feature encoder) where the CPU has bfloat16 instructions, else float32:
+        # measured on seeds 11, 7 and 13 in both modes (README, "Mixed precision")
+        precision="auto",
     ),
 }
 # The model Refiner() uses when no weights are named (None: DIS flow).
@@ -67,6 +71,7 @@ def load_estimators(name: str, **kwargs: Any):
     from .estimator import NetworkEstimator
 
     model = get_pretrained(name)
+    kwargs = {"precision": model.precision} | kwargs
     rgbd = NetworkEstimator.from_checkpoint(model.path(False), **kwargs)
     rgb = NetworkEstimator.from_checkpoint(model.path(True), **kwargs) if model.rgb_file else None
     return rgbd, rgb

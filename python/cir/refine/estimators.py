@@ -89,11 +89,11 @@ def resolve_model(model: str | os.PathLike | None = None, *, preset: str = "defa
         return {False: setup, True: setup}
     if isinstance(model, str) and model in PRETRAINED:
         shipped = PRETRAINED[model]
-        rgbd_est = make_estimator("network", path=shipped.path(False))
+        rgbd_est = make_estimator("network", path=shipped.path(False), precision=shipped.precision)
         rgbd = ModeSetup(model, rgbd_est, _final(config or _shipped_schedule(shipped, preset, False), rgbd_est))
         if shipped.rgb_file is None:
             return {False: rgbd, True: replace(_dis(preset, None), fallback=True)}
-        rgb_est = make_estimator("network", path=shipped.path(True))
+        rgb_est = make_estimator("network", path=shipped.path(True), precision=shipped.precision)
         return {False: rgbd, True: ModeSetup(model, rgb_est, _final(config or _shipped_schedule(shipped, preset, True),
                                                                       rgb_est))}
     path = os.fspath(model)
