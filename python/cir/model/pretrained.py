@@ -52,7 +52,7 @@ PRETRAINED: dict[str, PretrainedModel] = {
         rgbd_options={"skip_mm": 3.0, "skip_window": 3},
         rgb_options={"num_views": 7},
         # mixed (bfloat16 but the feature encoder) where the CPU has bfloat16 instructions, else float32:
-        # measured on seeds 11, 7 and 13 in both modes (README, "Mixed precision")
+        # measured on seeds 11, 7 and 13 in both modes and a fresh seed 19 (README, "Mixed precision")
         precision="auto",
     ),
 }

@@ -65,7 +65,7 @@ def add_precision_argument(parser: argparse.ArgumentParser) -> None:
                         help="the learned network's convolution precision on the CPU: float32, bfloat16, mixed "
                              "(bfloat16 but the feature encoder; both faster only on CPUs with bfloat16 "
                              "instructions, see the README) or auto (mixed where the CPU has them); default: the "
-                             "model's own (float32)")
+                             "model's own (auto for the shipped model, float32 for a checkpoint)")
 
 
 def _stderr(msg: str) -> None:

@@ -76,8 +76,9 @@ class Refiner:
             shared 2-core development machine: OpenMP threads spin-wait between the small ops).
         precision: the learned networks' convolution precision at CPU inference, ``"float32"``,
             ``"bfloat16"``, ``"mixed"`` (bfloat16 but the feature encoder) or ``"auto"`` (mixed where
-            the CPU has bfloat16 instructions); see :class:`cir.model.NetworkEstimator`. None (default): each network's own setting
-            (float32). DIS flow has no network and ignores it.
+            the CPU has bfloat16 instructions); see :class:`cir.model.NetworkEstimator`. None
+            (default): each network's own setting ("auto" for the shipped model, float32 for a
+            checkpoint). DIS flow has no network and ignores it.
         flow: deprecated spelling of ``model`` (``flow="dis"``).
     """
 
