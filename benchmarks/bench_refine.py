@@ -69,7 +69,7 @@ def main() -> None:
                     help="renders per object for every method (default: each preset's; small-synth 7 RGB-D and RGB, a checkpoint 7 / 13)")
     ap.add_argument("--variants", default=None,
                     help="schedule variants run side by side for every method, 'NAME=FIELD:VALUE,...;NAME=...' "
-                         "(RefineConfig fields, and the learned estimators' precision:float32|bfloat16|auto; 'base=' is the "
+                         "(RefineConfig fields, and the learned estimators' precision:float32|bfloat16|mixed|auto; 'base=' is the "
                          "preset as it is), e.g. "
                          "'base=;fast=stop_mm:1,object_batch:1,crop_size:160x120'")
     ap.add_argument("--data", default=None, help="reuse/keep the synthetic dataset here")

@@ -110,6 +110,8 @@ def test_precision_reaches_both_networks_and_dis_ignores_it():
     assert load_estimators("small-synth", precision="float32")[0].precision == "float32"
     # any other checkpoint (the authors' included) keeps float32 unless asked
     assert cir.Refiner(model=get_pretrained("small-synth").path(False)).estimator.precision == "float32"
+    with pytest.raises(ValueError, match="NetworkEstimator: precision must be one of.*'half'"):
+        NetworkEstimator.from_checkpoint(get_pretrained("small-synth").path(False), precision="half")
     ref = cir.Refiner.from_pretrained("small-synth", precision="bfloat16")
     assert ref.setup(False).estimator.precision == ref.setup(True).estimator.precision == "bfloat16"
     assert ref.set_precision("auto") is ref and ref.setup(True).estimator.precision == "auto"

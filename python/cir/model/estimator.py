@@ -124,7 +124,7 @@ class NetworkEstimator:
             raise ValueError(f"NetworkEstimator: channels_last must be None, True or False, got {channels_last!r}")
         if winograd not in (None, True, False):
             raise ValueError(f"NetworkEstimator: winograd must be None, True or False, got {winograd!r}")
-        _check_precision(precision)
+        check_precision(precision)
         self.network, self.backend, self.corr_mode = network, backend, corr_mode
         self.channels_last, self.winograd, self.precision = channels_last, winograd, precision
         self.conventions: Conventions = conventions_of(network.config)
@@ -143,7 +143,7 @@ class NetworkEstimator:
 
     def _precision(self) -> str:
         """This call's convolution precision: ``precision`` at CPU inference in float32, else float32."""
-        _check_precision(self.precision)
+        check_precision(self.precision)
         if not self._float32_cpu_inference():
             return "float32"
         if self.precision == "auto":
@@ -190,7 +190,7 @@ class NetworkEstimator:
         """Load a cir checkpoint or an authors' ``.pth`` (see :func:`cir.model.checkpoint.load_network`)."""
         from .checkpoint import load_network
 
-        _check_precision(precision)
+        check_precision(precision)
         network = load_network(path, config=config, map_location=map_location).eval()
         return cls(network, backend=backend, corr_mode=corr_mode, precision=precision)
 
@@ -465,9 +465,10 @@ class NetworkEstimator:
         )
 
 
-def _check_precision(precision: Any) -> None:
+def check_precision(precision: Any, owner: str = "NetworkEstimator") -> None:
+    """ValueError naming ``owner`` unless ``precision`` is one of PRECISION_CHOICES."""
     if precision not in PRECISION_CHOICES:
-        raise ValueError(f"NetworkEstimator: precision must be one of {list(PRECISION_CHOICES)}, got {precision!r}")
+        raise ValueError(f"{owner}: precision must be one of {list(PRECISION_CHOICES)}, got {precision!r}")
 
 
 def _depth_planes(invd_src: torch.Tensor, invd_tgt: torch.Tensor) -> torch.Tensor:

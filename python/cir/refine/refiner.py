@@ -122,10 +122,9 @@ class Refiner:
 
     def set_precision(self, precision: str) -> "Refiner":
         """The learned networks' convolution precision in every mode (see ``precision``); returns self."""
-        from ..model.estimator import PRECISION_CHOICES
+        from ..model.estimator import check_precision
 
-        if precision not in PRECISION_CHOICES:
-            raise ValueError(f"Refiner: precision must be one of {list(PRECISION_CHOICES)}, got {precision!r}")
+        check_precision(precision, owner="Refiner")
         for setup in self._modes.values():
             if hasattr(setup.estimator, "precision"):
                 setup.estimator.precision = precision
