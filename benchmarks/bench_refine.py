@@ -176,7 +176,9 @@ def _size(size) -> str:
 
 def _loops(config: dict) -> str:
     """The schedule a row ran: loops, views, crop and the adaptive stops that were on."""
-    text = f"{config['outer_loops']}x{config['inner_loops']}, {config['views']} views, {_size(config['crop_size'])}"
+    per_loop = lambda v: "/".join(map(str, v)) if isinstance(v, (tuple, list)) else str(v)  # noqa: E731
+    text = (f"{config['outer_loops']}x{per_loop(config['inner_loops'])}, {per_loop(config['views'])} views, "
+            f"{_size(config['crop_size'])}")
     if config.get("stop_mm") is not None:
         text += f", stop {config['stop_mm']:g} mm"
     if config.get("skip_mm") is not None:

@@ -276,3 +276,87 @@ def test_object_batch_refines_in_chunks_with_the_same_result(scene):
 def test_adaptive_settings_are_checked(field, value):
     with pytest.raises(ValueError, match=f"RefineConfig.{field}"):
         RefineConfig(**{field: value}).validate()
+
+
+class _Recording:
+    """The oracle, noting the number of views of each outer loop and the inner iterations run in it."""
+
+    def __init__(self, oracle):
+        self.oracle, self.loops = oracle, []
+
+    def begin(self, pairs):
+        self.loops.append([pairs.Gr.shape[1], 0])
+        return self.oracle.begin(pairs)
+
+    def revise(self, state, G, r2i, i2r):
+        self.loops[-1][1] += 1
+        return self.oracle.revise(state, G, r2i, i2r)
+
+
+def test_views_and_inner_loops_per_outer_loop(scene):
+    s = scene
+    rec = _Recording(OracleEstimator(s["gt"], s["renderer"], s["ids"]))
+    cfg = RefineConfig(outer_loops=3, inner_loops=(3, 2, 1), num_views=(7, 3, 1), crop_size=CROP)
+    assert cfg.loops(False) == [(7, 3), (3, 2), (1, 1)] and cfg.total_inner_loops == 6
+    res = refine_objects(s["rgb"], s["depth"], torch.from_numpy(K), s["ids"], s["points"], s["init"],
+                         s["renderer"], rec, cfg)
+    assert rec.loops == [[7, 3], [3, 2], [1, 1]]
+    assert res.iterations.tolist() == [6, 6] and len(res.history) == 3
+    assert res.confidence is None or res.confidence["r2i"].shape[1] == 1
+    t_mm, deg = _errors(res.poses, s["gt"])
+    assert (t_mm < 1.0).all() and (deg < 0.1).all()
+    # an int applies to every loop, as before
+    assert RefineConfig(outer_loops=2, inner_loops=4).loops(True) == [(13, 4), (13, 4)]
+
+
+def test_chunks_ending_with_different_view_counts_keep_their_shared_views(scene):
+    from cir.refine.loop import _cat_objects
+
+    a, b = torch.rand(1, 7, 5, 6), torch.rand(2, 1, 5, 6)
+    joined = _cat_objects([a, b])
+    assert joined.shape == (3, 1, 5, 6)
+    assert torch.equal(joined[0], a[0, :1]) and torch.equal(joined[1:], b)
+    assert torch.equal(_cat_objects([a, a]), torch.cat([a, a]))
+    s = scene
+    # one object per chunk: object 0 settles in loop 1 (7 views) and skips the rest, object 1 ends in loop 3 (1 view)
+    res = refine_objects(s["rgb"], s["depth"], torch.from_numpy(K), s["ids"], s["points"], s["init"],
+                         s["renderer"], _ChunkSchedule([[5.0, 5.0, 0.1, 0.1], [5.0] * 4]),
+                         RefineConfig(outer_loops=3, inner_loops=4, num_views=(7, 3, 1), crop_size=CROP,
+                                      skip_mm=1.0, skip_window=2, object_batch=1))
+    assert res.iterations.tolist() == [4, 12]
+    assert res.confidence["r2i"].shape[:2] == (2, 1) and res.confidence["i2r"].shape[:2] == (2, 1)
+    assert res.extras["confidence_r2i"].shape[:2] == (2, 1)
+
+
+class _ChunkSchedule(_Schedule):
+    """_Schedule for one object per chunk (object_batch=1): the first chunk's single outer loop moves
+    it by steps_mm[0], every later loop by steps_mm[1]; confidence maps of every view, as a network's."""
+
+    def __init__(self, steps_mm):
+        super().__init__(steps_mm)
+        self.begins = 0
+
+    def begin(self, pairs):
+        self.begins += 1
+        return super().begin(pairs)
+
+    def revise(self, p, G, r2i, i2r):
+        steps = self.steps_mm
+        self.steps_mm = [steps[0 if self.begins == 1 else 1]]
+        try:
+            rev = super().revise(p, G, r2i, i2r)
+        finally:
+            self.steps_mm = steps
+        B, N = p.Gr.shape[:2]
+        H, W = rev.w_r2i.shape[2:4]
+        rev.extras = {"confidence_r2i": torch.ones(B, N, H, W), "confidence_i2r": torch.ones(B, N, H, W)}
+        return rev
+
+
+@pytest.mark.parametrize("field, value", [("num_views", (7, 3)), ("num_views", (7, 0, 1)), ("num_views", (7, 3, 14)),
+                                          ("num_views", 14), ("num_views", (7, True, 1)), ("inner_loops", (3, 2)),
+                                          ("inner_loops", (3, 0, 1)), ("inner_loops", 0), ("inner_loops", (3, 2.0, 1)),
+                                          ("inner_loops", None), ("outer_loops", True)])
+def test_per_loop_schedules_are_checked(field, value):
+    with pytest.raises(ValueError, match=f"RefineConfig.{field}"):
+        RefineConfig(**{"outer_loops": 3, field: value}).validate()

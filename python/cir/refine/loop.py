@@ -105,7 +105,6 @@ def refine_objects(
     rgb_only = depth is None
     solver = solver_settings(estimator, rgb_only)
     conventions = conventions_for(estimator)
-    N = config.views_for(rgb_only)
     clock = _Clock()
     start = time.perf_counter()
     G = poses.detach().to(torch.float64).clone()
@@ -117,7 +116,7 @@ def refine_objects(
     w_r2i = render_mask = None
     rev: Revision | None = None
     boxes = None
-    for _ in range(config.outer_loops):
+    for N, inner_loops in config.loops(rgb_only):
         if finished.all():
             break
         made = make_pairs(rgb, depth, K, G, points, obj_ids, renderer, crop_size=config.crop_size, num_views=N,
@@ -126,10 +125,10 @@ def refine_objects(
         state = begin(estimator, made.pairs, clock=clock)
         G_outer, settled = G, finished.clone()
         window = deque(maxlen=config.skip_window)  # the poses before the loop's last skip_window iterations
-        for it in range(config.inner_loops):
+        for it in range(inner_loops):
             window.append(G)
             out = inner_step(estimator, state, G, solver_steps=config.solver_steps, solver=solver, renderer=renderer,
-                             obj_ids=obj_ids, refresh_depth=it + 1 < config.inner_loops, clock=clock)
+                             obj_ids=obj_ids, refresh_depth=it + 1 < inner_loops, clock=clock)
             rev, w_r2i = out.revision, out.w_r2i
             stalled |= out.stalled & ~settled
             iterations += (~settled).long()
@@ -175,14 +174,24 @@ def _joined(parts: list[LoopResult]) -> LoopResult:
         for k, v in parts[-1].extras.items():
             if isinstance(v, torch.Tensor) and all(isinstance(p.extras.get(k), torch.Tensor) for p in parts) \
                     and all(p.extras[k].dim() > 0 and len(p.extras[k]) == len(p.poses) for p in parts):
-                extras[k] = torch.cat([p.extras[k] for p in parts])
+                extras[k] = _cat_objects([p.extras[k] for p in parts])
     confidence = None
     if all(p.confidence is not None for p in parts):
-        confidence = {d: torch.cat([p.confidence[d] for p in parts]) for d in ("r2i", "i2r")}
+        confidence = {d: _cat_objects([p.confidence[d] for p in parts]) for d in ("r2i", "i2r")}
     return LoopResult(poses=cat([p.poses for p in parts]), scores=cat([p.scores for p in parts]), timings=timings,
                       history=history, extras=extras, boxes=cat([p.boxes for p in parts]), confidence=confidence,
                       crop_size=parts[0].crop_size, stalled=cat([p.stalled for p in parts]),
                       iterations=cat([p.iterations for p in parts]))
+
+
+def _cat_objects(parts: list[torch.Tensor]) -> torch.Tensor:
+    """Per-object tensors (B_k, N_k, ...) of consecutive chunks joined along the objects. Chunks whose
+    last outer loop had different view counts (per-loop ``num_views`` with ``skip_mm``) keep the
+    views they share: the first ones, the estimate's view first."""
+    if all(p.dim() >= 2 for p in parts) and len({p.shape[2:] for p in parts}) == 1:
+        n = min(p.shape[1] for p in parts)
+        parts = [p[:, :n] for p in parts]
+    return torch.cat(parts)
 
 
 def _confidence(extras: dict[str, Any] | None) -> dict[str, torch.Tensor] | None:

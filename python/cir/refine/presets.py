@@ -22,9 +22,12 @@ class RefineConfig:
 
     Attributes:
         outer_loops: re-crop and re-render rounds (the paper's test setting: 4).
-        inner_loops: revise -> BD-PnP iterations per outer loop (paper: 40).
+        inner_loops: revise -> BD-PnP iterations per outer loop (paper: 40), or a tuple with one
+            count per outer loop (e.g. ``(10, 6, 4)``).
         solver_steps: Gauss-Newton steps of BD-PnP per inner iteration (inference: 10).
-        num_views: renders per object; None picks 7 for RGB-D and 13 for RGB.
+        num_views: renders per object; None picks 7 for RGB-D and 13 for RGB. A tuple gives one
+            count per outer loop (e.g. ``(7, 3, 1)``): later loops start closer to the pose and may
+            need fewer views. The first views are always the estimate, then +-22.5 deg about x, y, z.
         crop_size: (width, height) of the object crops; None (default) takes the estimator's
             network size (``estimator.config.crop_width/crop_height``, e.g. 224 x 160 for ``small``)
             and otherwise the authors' 320 x 240 (DIS, oracle). See :meth:`crop_size_for`.
@@ -44,9 +47,9 @@ class RefineConfig:
     """
 
     outer_loops: int = 3
-    inner_loops: int = 3
+    inner_loops: int | tuple[int, ...] = 3
     solver_steps: int = 10
-    num_views: int | None = None
+    num_views: int | tuple[int, ...] | None = None
     crop_size: tuple[int, int] | None = None
     stride: int = 4
     stop_mm: float | None = None
@@ -60,14 +63,26 @@ class RefineConfig:
             return tuple(self.crop_size)
         return estimator_crop_size(estimator) or DEFAULT_CROP_SIZE
 
-    def views_for(self, rgb_only: bool) -> int:
+    def views_for(self, rgb_only: bool) -> int | tuple[int, ...]:
+        """``num_views`` as set (an int or one count per outer loop), or the mode's default."""
         return self.num_views if self.num_views is not None else (13 if rgb_only else 7)
 
+    def loops(self, rgb_only: bool) -> list[tuple[int, int]]:
+        """(views, inner iterations) of each outer loop."""
+        return list(zip(_per_loop(self.views_for(rgb_only), self.outer_loops),
+                        _per_loop(self.inner_loops, self.outer_loops)))
+
+    @property
+    def total_inner_loops(self) -> int:
+        return sum(_per_loop(self.inner_loops, self.outer_loops))
+
     def validate(self) -> "RefineConfig":
-        for name in ("outer_loops", "inner_loops", "solver_steps"):
+        for name in ("outer_loops", "solver_steps"):
             value = getattr(self, name)
-            if not isinstance(value, int) or value < 1:
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"RefineConfig.{name} must be an int >= 1, got {value!r}")
+        _check_per_loop("inner_loops", self.inner_loops, self.outer_loops, 1, None, allow_none=False)
+        _check_per_loop("num_views", self.num_views, self.outer_loops, 1, 13, allow_none=True)
         for name in ("stop_mm", "skip_mm"):
             value = getattr(self, name)
             if value is not None and not (isinstance(value, (int, float)) and not isinstance(value, bool)
@@ -78,8 +93,6 @@ class RefineConfig:
         if self.object_batch is not None and not (isinstance(self.object_batch, int)
                                                   and not isinstance(self.object_batch, bool) and self.object_batch >= 1):
             raise ValueError(f"RefineConfig.object_batch must be None or an int >= 1, got {self.object_batch!r}")
-        if self.num_views is not None and not (isinstance(self.num_views, int) and 1 <= self.num_views <= 13):
-            raise ValueError(f"RefineConfig.num_views must be None or 1..13, got {self.num_views!r}")
         if self.crop_size is None:
             return self
         if not (isinstance(self.crop_size, (tuple, list)) and len(self.crop_size) == 2
@@ -89,6 +102,25 @@ class RefineConfig:
         if w % self.stride or h % self.stride or w < 4 * self.stride or h < 4 * self.stride:
             raise ValueError(f"RefineConfig.crop_size {self.crop_size} must be multiples of stride {self.stride}")
         return self
+
+
+def _per_loop(value: int | tuple[int, ...], outer_loops: int) -> tuple[int, ...]:
+    return tuple(value) if isinstance(value, (tuple, list)) else (value,) * outer_loops
+
+
+def _check_per_loop(name: str, value: Any, outer_loops: int, lo: int, hi: int | None, *, allow_none: bool) -> None:
+    """An int in [lo, hi], or a tuple of them with one entry per outer loop (None when allowed)."""
+    if value is None and allow_none:
+        return
+    is_count = lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= lo and (hi is None or v <= hi)  # noqa: E731
+    allowed = f"an int >= {lo}" if hi is None else f"an int in {lo}..{hi}"
+    if isinstance(value, (tuple, list)):
+        if len(value) != outer_loops or not all(is_count(v) for v in value):
+            raise ValueError(f"RefineConfig.{name} must be {allowed} or a tuple of them, one per outer loop "
+                             f"(outer_loops={outer_loops}), got {value!r}")
+    elif not is_count(value):
+        raise ValueError(f"RefineConfig.{name} must be {'None, ' if allow_none else ''}{allowed} or a tuple of them "
+                         f"(one per outer loop), got {value!r}")
 
 
 # DIS flow is fixed within an outer loop (inner iterations only re-weight), so it
