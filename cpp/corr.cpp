@@ -4,11 +4,12 @@
 // coords(p) / 2^l is sampled bilinearly. All taps of one window share the same
 // fractional offsets, so one (2r+2)^2 patch of the level is read once and
 // combined with four fixed weights. Output channel of tap (ox, oy) inside
-// level l is l (2r+1)^2 + (ox + r)(2r+1) + (oy + r): the x offset is outer.
+// level l is l (2r+1)^2 + (ox + r)(2r+1) + (oy + r): the x offset is outer. The forward
+// kernels write channels-last, (B, H1, W1, channels): one source pixel's taps are contiguous,
+// which is what the next (channels-last) convolution reads.
 #include "kernels.h"
 
 #include <algorithm>
-#include <cstring>
 
 #include "bilinear.h"
 #include "buffer.h"
@@ -102,6 +103,19 @@ CIR_CLONES CIR_NO_CONTRACT void taps_from_patches(const double* patches, const d
     }
 }
 
+// dst[q * C + c] = block[c * kOutBlock + q] for q < n: a block of taps (channel-major) to
+// channels-last rows. A full block reads fixed-size columns, which the compiler unrolls.
+template <typename T>
+CIR_CLONES void transpose_block(const T* block, int64_t n, int64_t C, T* dst) {
+  if (n == kOutBlock) {
+    for (int64_t q = 0; q < kOutBlock; ++q)
+      for (int64_t c = 0; c < C; ++c) dst[q * C + c] = block[c * kOutBlock + q];
+  } else {
+    for (int64_t q = 0; q < n; ++q)
+      for (int64_t c = 0; c < C; ++c) dst[q * C + c] = block[c * kOutBlock + q];
+  }
+}
+
 // Adjoint of taps_from_patch: accumulates tap gradients into patch gradients.
 template <typename T>
 inline void patch_grad_from_taps(const T* g, int64_t stride, int K, const Bilinear& s, double* gpatch) {
@@ -191,7 +205,7 @@ CIR_ALWAYS_INLINE void prefetch_window(const T* level, int64_t H, int64_t W, dou
 
 }  // namespace
 
-// levels[l]: (B*H1*W1, H_l, W_l) correlation volumes; coords (B, H1, W1, 2); out (B, L*K*K, H1, W1).
+// levels[l]: (B*H1*W1, H_l, W_l) correlation volumes; coords (B, H1, W1, 2); out (B, H1, W1, L*K*K).
 template <typename T>
 void corr_lookup_forward(py::list levels_l, py::array coords_a, py::array out_a, int radius, int threads) {
   check_radius(radius);
@@ -205,14 +219,14 @@ void corr_lookup_forward(py::list levels_l, py::array coords_a, py::array out_a,
     expect_shape(levels[l], n.c_str(), {B * P, levels[l].dim(1), levels[l].dim(2)});
   }
   auto out = view<T>(out_a, "out", 4, true);
-  expect_shape(out, "out", {B, int64_t(L) * K * K, H1, W1});
+  expect_shape(out, "out", {B, H1, W1, int64_t(L) * K * K});
   py::gil_scoped_release release;
   const int64_t KK = int64_t(K) * K, LKK = int64_t(L) * KK;
   parallel_for(B * P, 256, threads, [&](int64_t begin, int64_t end, int) {
     const int PS = K + 1, PP = PS * PS;
     // A block of consecutive source pixels goes through each level together: their patches
-    // side by side (cell-major), so the taps vectorise across the pixels and come out as runs
-    // of consecutive pixels per output channel, stored at once (out's channels lie P apart).
+    // side by side (cell-major), so the taps vectorise across the pixels; the block is then
+    // transposed into out, where each pixel's taps are contiguous.
     std::vector<double> patches(size_t(PP) * kOutBlock), weights(4 * kOutBlock);
     std::vector<T> block(size_t(LKK) * kOutBlock);
     for (int64_t i0 = begin; i0 < end;) {
@@ -246,13 +260,7 @@ void corr_lookup_forward(py::list levels_l, py::array coords_a, py::array out_a,
         }
         taps_from_patches(patches.data(), weights.data(), K, block.data() + int64_t(l) * KK * kOutBlock);
       }
-      T* dst = out.data + b * LKK * P + p0;
-      if (i1 - i0 == kOutBlock) {  // a fixed-size copy is a few vector moves, not a memmove call
-        for (int64_t c = 0; c < LKK; ++c) std::memcpy(dst + c * P, block.data() + c * kOutBlock, sizeof(T) * kOutBlock);
-      } else {
-        for (int64_t c = 0; c < LKK; ++c)
-          std::copy(block.data() + c * kOutBlock, block.data() + c * kOutBlock + (i1 - i0), dst + c * P);
-      }
+      transpose_block(block.data(), i1 - i0, LKK, out.data + i0 * LKK);
       i0 = i1;
     }
   });
@@ -287,7 +295,7 @@ void corr_lookup_backward(py::list grad_levels_l, py::array coords_a, py::array 
   });
 }
 
-// On-the-fly correlation: f1 (B, P, C) channels-last; f2 levels (B, H_l, W_l, C).
+// On-the-fly correlation: f1 (B, P, C) channels-last; f2 levels (B, H_l, W_l, C); out (B, H1, W1, L*K*K).
 template <typename T>
 void corr_otf_forward(py::array f1_a, py::list f2_l, py::array coords_a, py::array out_a, int radius, double scale,
                       int threads) {
@@ -303,7 +311,7 @@ void corr_otf_forward(py::array f1_a, py::list f2_l, py::array coords_a, py::arr
     expect_shape(f2[l], n.c_str(), {B, f2[l].dim(1), f2[l].dim(2), C});
   }
   auto out = view<T>(out_a, "out", 4, true);
-  expect_shape(out, "out", {B, int64_t(L) * K * K, H1, W1});
+  expect_shape(out, "out", {B, H1, W1, int64_t(L) * K * K});
   auto size = [&](int l, int64_t& H, int64_t& W) { H = f2[l].dim(1), W = f2[l].dim(2); };
   py::gil_scoped_release release;
   parallel_for(B * P, 64, threads, [&](int64_t begin, int64_t end, int) {
@@ -312,9 +320,9 @@ void corr_otf_forward(py::array f1_a, py::list f2_l, py::array coords_a, py::arr
     int cells[kMaxPatch];
     const int PP = (K + 1) * (K + 1);
     for_each_window(coords.data, begin, end, P, L, radius, size, [&](int64_t i, int l, const Window& w) {
-      T* o = out.data + (w.b * L * K * K + int64_t(l) * K * K) * P + w.p;
+      T* o = out.data + (i * L + l) * K * K;  // channels-last: pixel i's taps of level l
       if (w.s.far_outside) {
-        for (int c = 0; c < K * K; ++c) o[c * P] = T(0);
+        std::fill(o, o + K * K, T(0));
         return;
       }
       int count = 0;
@@ -325,7 +333,7 @@ void corr_otf_forward(py::array f1_a, py::list f2_l, py::array coords_a, py::arr
       patch_dots(f1.data + i * C, f2[l].data + w.b * w.H * w.W * C, offsets, count, C, scale, dots);
       std::fill(patch, patch + PP, 0.0);
       for (int k = 0; k < count; ++k) patch[cells[k]] = dots[k];
-      taps_from_patch(patch, K, w.s, o, P);
+      taps_from_patch(patch, K, w.s, o, 1);
     });
   });
 }

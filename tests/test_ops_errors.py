@@ -194,7 +194,7 @@ def test_raw_native_module_validates_buffers():
         ro = out.copy()
         ro.setflags(write=False)
         bilinear(out=ro)
-    corr_out = np.zeros((1, 9, 2, 2), np.float32)
+    corr_out = np.zeros((1, 2, 2, 9), np.float32)  # (B, H1, W1, K*K): channels-last
     with pytest.raises(ValueError, match="radius"):
         _native.corr_lookup_forward(levels=[np.zeros((4, 2, 2), np.float32)], coords=coords, out=corr_out, radius=99,
                                     threads=1)

@@ -60,17 +60,19 @@ class _WindowsNative(torch.autograd.Function):
         B, H1, W1, _ = coords.shape
         K = 2 * radius + 1
         coords = coords.detach().contiguous()
-        # a fresh output of tens of MB faults in page by page on first write; huge pages fault 512x less
-        out = empty_huge((B, len(f2_cl) * K * K, H1, W1), coords)
+        # a fresh output of tens of MB faults in page by page on first write; huge pages fault 512x less.
+        # The kernels write channels-last (each pixel's taps together), the layout the next convolution reads.
+        out_cl = empty_huge((B, H1, W1, len(f2_cl) * K * K), coords)
+        out = out_cl.permute(0, 3, 1, 2)
         if volume_levels:
             arrays = [as_numpy(v.view(v.shape[0], v.shape[-2], v.shape[-1])) for v in volume_levels]
             native_module().corr_lookup_forward(
-                levels=arrays, coords=as_numpy(coords), out=out.numpy(), radius=radius, threads=num_threads()
+                levels=arrays, coords=as_numpy(coords), out=out_cl.numpy(), radius=radius, threads=num_threads()
             )
         else:
             native_module().corr_otf_forward(
                 fmap1=as_numpy(f1_cl), fmap2_levels=[as_numpy(f) for f in f2_cl], coords=as_numpy(coords),
-                out=out.numpy(), radius=radius, scale=scale, threads=num_threads(),
+                out=out_cl.numpy(), radius=radius, scale=scale, threads=num_threads(),
             )
         ctx.save_for_backward(coords, f1_cl, *f2_cl)
         ctx.radius, ctx.scale = radius, scale
