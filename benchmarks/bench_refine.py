@@ -69,6 +69,7 @@ def main() -> None:
                     help="renders per object for every method (default: each preset's; small-synth 7 RGB-D and RGB, a checkpoint 7 / 13)")
     ap.add_argument("--variants", default=None,
                     help="schedule variants run side by side for every method, 'NAME=FIELD:VALUE,...;NAME=...' "
+                         "(values: numbers, AxB, none, true/false) "
                          "(RefineConfig fields, and the learned estimators' precision:float32|bfloat16|mixed|auto; 'base=' is the "
                          "preset as it is), e.g. "
                          "'base=;fast=stop_mm:1,object_batch:1,crop_size:160x120'")
@@ -121,7 +122,7 @@ def main() -> None:
                 "variant": variant, "threads": nthreads, "objects": run.objects, "images": run.images, "skipped": run.skipped,
                 "config": {k: getattr(used.config, k, None) for k in ("outer_loops", "inner_loops", "solver_steps",
                                                                 "crop_size", "stop_mm", "skip_mm", "skip_window",
-                                                                "object_batch")}
+                                                                "object_batch", "parallel_batches")}
                 | {"winograd": args.winograd, "precision": getattr(used.estimator, "precision", None)}
                 | {"views": used.config.views_for(mode == "rgb")},
                 "iterations_per_object": run.iterations / n,
@@ -189,6 +190,8 @@ def _loops(config: dict) -> str:
 def _value(text: str):
     if text.lower() == "none":
         return None
+    if text.lower() in ("true", "false"):
+        return text.lower() == "true"
     if "x" in text:
         return tuple(int(v) for v in text.split("x"))
     try:

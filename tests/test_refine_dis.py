@@ -54,3 +54,33 @@ def test_dis_scores_rank_failures_low(dataset):
     ref = cir.Refiner(model="dis", objects=objects, preset="fast")
     out = ref.refine(image.rgb(), image.depth(), image.K, [inst.obj_id, inst.obj_id], np.stack([good, far]))
     assert out.scores[0] > out.scores[1]
+
+
+def test_dis_flows_in_threads_match_one_thread(dataset):
+    """Pairs run side by side with threads > 1; every target and weight equals the one-thread run's,
+    and the estimator still pickles after use (its OpenCV objects live per thread, not on it)."""
+    import pickle
+
+    import torch
+
+    from cir.refine.dis import DisEstimator
+    from cir.refine.step import make_pairs
+
+    objects = cir.Objects.from_bop_models(dataset.models_dir)
+    init = perturbed_ground_truth(dataset, seed=0, min_visib_fract=0.5)
+    image = dataset.image(init[0].scene_id, init[0].im_id)
+    ref = cir.Refiner(model="dis", objects=objects)
+    ids = [e.obj_id for e in init]
+    G = torch.from_numpy(np.stack([e.pose for e in init]))
+    pts = torch.stack([torch.from_numpy(objects[i].points).double() for i in ids])
+    rgb = torch.from_numpy(image.rgb()).permute(2, 0, 1).float() / 255
+    depth = torch.from_numpy(image.depth()).double()
+    made = make_pairs(rgb, depth, torch.from_numpy(image.K), G, pts, ids, ref._renderer(objects),
+                      crop_size=(320, 240), num_views=7)
+    one, two = DisEstimator(threads=1), DisEstimator(threads=2)
+    a, b = one.begin(made.pairs), two.begin(made.pairs)
+    for name in ("tgt_r2i", "base_r2i", "tgt_i2r", "base_i2r", "depth_scale"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+    assert pickle.loads(pickle.dumps(two)).threads == 2
+    with pytest.raises(ValueError, match="threads"):
+        DisEstimator(threads=0)

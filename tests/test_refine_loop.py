@@ -272,7 +272,8 @@ def test_object_batch_refines_in_chunks_with_the_same_result(scene):
 @pytest.mark.parametrize("field, value", [("stop_mm", 0), ("stop_mm", -1.0), ("stop_mm", float("nan")),
                                           ("stop_mm", True), ("skip_mm", 0), ("skip_mm", float("inf")),
                                           ("skip_mm", "5"), ("skip_window", 0), ("skip_window", 2.0),
-                                          ("skip_window", True), ("object_batch", 0), ("object_batch", 1.5)])
+                                          ("skip_window", True), ("object_batch", 0), ("object_batch", 1.5),
+                                          ("parallel_batches", 1), ("parallel_batches", None)])
 def test_adaptive_settings_are_checked(field, value):
     with pytest.raises(ValueError, match=f"RefineConfig.{field}"):
         RefineConfig(**{field: value}).validate()

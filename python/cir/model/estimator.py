@@ -111,6 +111,8 @@ class NetworkEstimator:
             recorded gradients always run in the network's dtype.
     """
 
+    thread_safe = True  # begin/revise keep no state on the estimator: the loop may run objects in threads
+
     def __init__(self, network: CIRNetwork, backend: str = "auto", corr_mode: str = "auto",
                  channels_last: bool | None = None, winograd: bool | None = None,
                  precision: str = "float32") -> None:

@@ -17,6 +17,8 @@ occluders and flow outliers lose weight as the pose improves.
 """
 from __future__ import annotations
 
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -28,6 +30,21 @@ from .views import GRID_OFFSET
 
 _PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
             "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
+
+
+_flow_objects = threading.local()  # one DIS object per thread and setting: they are stateful, and do not pickle
+
+
+def _dis_flow(a: np.ndarray, b: np.ndarray, preset: str, finest_scale: int | None) -> np.ndarray:
+    """DIS flow from grey image a to b (H, W, 2), with this thread's DIS object for the setting."""
+    cache = _flow_objects.__dict__
+    key = (preset, finest_scale)
+    if key not in cache:
+        dis = cv2.DISOpticalFlow_create(_PRESETS[preset])
+        if finest_scale is not None:
+            dis.setFinestScale(int(finest_scale))
+        cache[key] = dis
+    return cache[key].calc(a, b, None)
 
 
 def _grey(rgb: torch.Tensor) -> np.ndarray:
@@ -77,26 +94,38 @@ class DisEstimator:
             renders' empty background does not pull the flow.
         finest_scale: DIS's finest pyramid level (the preset's by default; 0 = full
             resolution, about twice slower for a small gain).
+        threads: how many (crop, render) pairs' flows run at once; None follows
+            ``torch.get_num_threads()``. Each pair's flows are the same whatever the count.
     """
 
     def __init__(self, preset: str = "medium", fb_threshold: float = 1.0, depth_weight: float = 1.0,
-                 robust: bool = True, composite: bool = True, finest_scale: int | None = None):
+                 robust: bool = True, composite: bool = True, finest_scale: int | None = None,
+                 threads: int | None = None):
         if preset not in _PRESETS:
             raise ValueError(f"DisEstimator: preset must be one of {sorted(_PRESETS)}, got {preset!r}")
+        if threads is not None and not (isinstance(threads, int) and not isinstance(threads, bool) and threads >= 1):
+            raise ValueError(f"DisEstimator: threads must be None or an int >= 1, got {threads!r}")
         self.preset = preset
         self.fb_threshold = float(fb_threshold)
         self.depth_weight = float(depth_weight)
         self.robust = robust
         self.composite = composite
         self.finest_scale = finest_scale
-        self._dis = None
+        self.threads = threads
 
     def _flow(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        if self._dis is None:  # created lazily: OpenCV objects do not pickle
-            self._dis = cv2.DISOpticalFlow_create(_PRESETS[self.preset])
-            if self.finest_scale is not None:
-                self._dis.setFinestScale(int(self.finest_scale))
-        return self._dis.calc(a, b, None)
+        return _dis_flow(a, b, self.preset, self.finest_scale)
+
+    def _pair_flows(self, render_g: np.ndarray, crop_g: np.ndarray, s: int, grid_full: np.ndarray):
+        """Flows of one (render, crop) pair on the grid, forward and backward, and their
+        forward-backward disagreements."""
+        f_ri = self._flow(render_g, crop_g)  # render pixel -> crop
+        f_ir = self._flow(crop_g, render_g)  # crop pixel -> render
+        ff = f_ri[GRID_OFFSET::s, GRID_OFFSET::s]
+        bb = f_ir[GRID_OFFSET::s, GRID_OFFSET::s]
+        fb_f = np.linalg.norm(ff + _sample_flow(f_ir, grid_full + ff), axis=-1)
+        fb_b = np.linalg.norm(bb + _sample_flow(f_ri, grid_full + bb), axis=-1)
+        return ff, bb, fb_f, fb_b
 
     def begin(self, pairs: PairBatch) -> _State:
         B, N, _, Hc, Wc = pairs.render_rgb.shape
@@ -117,15 +146,16 @@ class DisEstimator:
         bwd = np.zeros((B, N, H4, W4, 2), np.float32)
         fb_f = np.zeros((B, N, H4, W4), np.float32)
         fb_b = np.zeros((B, N, H4, W4), np.float32)
-        for b in range(B):
-            for n in range(N):
-                f_ri = self._flow(render_g[b, n], crop_g[b])  # render pixel -> crop
-                f_ir = self._flow(crop_g[b], render_g[b, n])  # crop pixel -> render
-                ff = f_ri[GRID_OFFSET::s, GRID_OFFSET::s]
-                bb = f_ir[GRID_OFFSET::s, GRID_OFFSET::s]
-                fwd[b, n], bwd[b, n] = ff, bb
-                fb_f[b, n] = np.linalg.norm(ff + _sample_flow(f_ir, grid_full + ff), axis=-1)
-                fb_b[b, n] = np.linalg.norm(bb + _sample_flow(f_ri, grid_full + bb), axis=-1)
+        pairs_bn = [(b, n) for b in range(B) for n in range(N)]
+        one_pair = lambda bn: self._pair_flows(render_g[bn[0], bn[1]], crop_g[bn[0]], s, grid_full)  # noqa: E731
+        threads = min(self.threads or torch.get_num_threads(), len(pairs_bn))
+        if threads > 1:  # OpenCV releases the GIL in the flow: the pairs run side by side
+            with ThreadPoolExecutor(max_workers=threads) as pool:
+                flows = list(pool.map(one_pair, pairs_bn))
+        else:
+            flows = [one_pair(bn) for bn in pairs_bn]
+        for (b, n), (ff, bb, ef, eb) in zip(pairs_bn, flows):
+            fwd[b, n], bwd[b, n], fb_f[b, n], fb_b[b, n] = ff, bb, ef, eb
         grid = torch.from_numpy((grid_full - GRID_OFFSET) / s).to(dtype)
         tgt_uv_r2i = grid + torch.from_numpy(fwd).to(dtype) / s
         tgt_uv_i2r = grid + torch.from_numpy(bwd).to(dtype) / s

@@ -15,9 +15,10 @@ from __future__ import annotations
 
 import time
 from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Any, Hashable, Sequence
+from typing import Any, Callable, Hashable, Sequence
 
 import torch
 
@@ -99,9 +100,11 @@ def refine_objects(
     config = config.validate()
     if config.object_batch is not None and config.object_batch < len(poses):
         chunks = [slice(i, i + config.object_batch) for i in range(0, len(poses), config.object_batch)]
-        return _joined([
-            refine_objects(rgb, depth, K, list(obj_ids)[c], points[c], poses[c], renderer, estimator, config,
-                           masks=None if masks is None else masks[c]) for c in chunks])
+        start = time.perf_counter()
+        return _joined(start, _map_chunks(
+            lambda c: refine_objects(rgb, depth, K, list(obj_ids)[c], points[c], poses[c], renderer, estimator, config,
+                                     masks=None if masks is None else masks[c]),
+            chunks, estimator, renderer, parallel=config.parallel_batches))
     rgb_only = depth is None
     solver = solver_settings(estimator, rgb_only)
     conventions = conventions_for(estimator)
@@ -155,6 +158,28 @@ def refine_objects(
                       stalled=stalled, iterations=iterations)
 
 
+def _map_chunks(refine_chunk: Callable[[slice], LoopResult], chunks: list[slice], estimator: Any,
+                renderer: Any, parallel: bool = True) -> list[LoopResult]:
+    """The chunks' results in order. With T > 1 torch threads, an estimator and a renderer that say
+    they are ``thread_safe``, chunks refine side by side in T threads of one torch thread each:
+    small per-object maps keep two cores busier that way than split inside each operation, and each
+    chunk's result is the one-thread result, to the bit."""
+    threads = torch.get_num_threads()
+    workers = min(threads, len(chunks))
+    if workers < 2 or not (parallel and getattr(estimator, "thread_safe", False)
+                           and getattr(renderer, "thread_safe", False)):
+        return [refine_chunk(c) for c in chunks]
+    from ..render.context import release_context  # here: cir.render loads pyrender
+
+    release_context()  # the workers render: the main thread must not hold the GL context
+    torch.set_num_threads(1)
+    try:
+        with ThreadPoolExecutor(max_workers=workers, initializer=torch.set_num_threads, initargs=(1,)) as pool:
+            return list(pool.map(refine_chunk, chunks))
+    finally:
+        torch.set_num_threads(threads)
+
+
 def largest_motion_mm(G0: torch.Tensor, G1: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     """(B,) the largest distance in millimetres any model point (B, P, 3) moves from pose G0 to G1."""
     dR = (G1[:, :3, :3] - G0[:, :3, :3]).to(points.dtype)
@@ -162,12 +187,15 @@ def largest_motion_mm(G0: torch.Tensor, G1: torch.Tensor, points: torch.Tensor) 
     return 1e3 * (points @ dR.transpose(1, 2) + dt[:, None]).norm(dim=-1).amax(dim=1)
 
 
-def _joined(parts: list[LoopResult]) -> LoopResult:
-    """One LoopResult from those of consecutive chunks of the objects (``object_batch``)."""
+def _joined(start: float, parts: list[LoopResult]) -> LoopResult:
+    """One LoopResult from those of consecutive chunks of the objects (``object_batch``), begun at
+    ``start`` (perf_counter): the total is the wall time since, the stages sum the chunks' (which
+    overlap when the chunks ran side by side)."""
     cat = lambda xs: torch.cat(xs) if all(x is not None for x in xs) else None  # noqa: E731
     longest = max(len(p.history) for p in parts)
     history = [torch.cat([p.history[min(k, len(p.history) - 1)] for p in parts]) for k in range(longest)]
     timings = {k: sum(p.timings.get(k, 0.0) for p in parts) for k in parts[0].timings}
+    timings["total"] = time.perf_counter() - start
     extras = None
     if all(p.extras for p in parts):  # per-object tensors joined; other entries from the last chunk
         extras = dict(parts[-1].extras)

@@ -44,6 +44,10 @@ class RefineConfig:
         skip_window: how many of an outer loop's last inner iterations ``skip_mm`` measures (all of
             them in a loop with fewer).
         object_batch: how many objects of an image go through the loop together; None: all.
+        parallel_batches: with several torch threads, a thread-safe estimator and renderer (the
+            learned network, cir's renderer), the object batches refine side by side, one torch
+            thread each, with the poses of a one-thread run; False splits each operation across
+            the threads instead.
     """
 
     outer_loops: int = 3
@@ -56,6 +60,7 @@ class RefineConfig:
     skip_mm: float | None = None
     skip_window: int = 3
     object_batch: int | None = None
+    parallel_batches: bool = True
 
     def crop_size_for(self, estimator: Any = None) -> tuple[int, int]:
         """(width, height) of the crops with this estimator: explicit, the network's, or 320 x 240."""
@@ -93,6 +98,8 @@ class RefineConfig:
         if self.object_batch is not None and not (isinstance(self.object_batch, int)
                                                   and not isinstance(self.object_batch, bool) and self.object_batch >= 1):
             raise ValueError(f"RefineConfig.object_batch must be None or an int >= 1, got {self.object_batch!r}")
+        if not isinstance(self.parallel_batches, bool):
+            raise ValueError(f"RefineConfig.parallel_batches must be a bool, got {self.parallel_batches!r}")
         if self.crop_size is None:
             return self
         if not (isinstance(self.crop_size, (tuple, list)) and len(self.crop_size) == 2

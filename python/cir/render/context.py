@@ -18,7 +18,9 @@ from __future__ import annotations
 import ctypes.util
 import os
 import sys
-from typing import Any
+import threading
+from contextlib import contextmanager
+from typing import Any, Iterator
 
 PLATFORM_HELP = (
     "cir renders headlessly with pyrender and needs either EGL (libEGL, e.g. Mesa's "
@@ -28,6 +30,7 @@ PLATFORM_HELP = (
 
 _context: Any = None  # the pyrender platform object of this process
 _context_pid: int | None = None
+_lock = threading.RLock()  # one thread renders at a time: the context and the scenes are shared
 
 
 def select_platform() -> str:
@@ -87,3 +90,35 @@ def gl_context() -> Any:
 def context_pid() -> int | None:
     """Process id that owns the current context (None before the first render)."""
     return _context_pid
+
+
+@contextmanager
+def rendering(current: bool = True) -> Iterator[Any]:
+    """The process's context, current in the calling thread for the block, one thread at a time
+    (``current=False``: only the one-at-a-time, for changes to a scene; yields None).
+
+    An EGL context may be current in one thread only, so it is released on the way out: the
+    refiner renders from several threads when it refines objects side by side.
+    """
+    with _lock:
+        if not current:
+            yield None
+            return
+        ctx = gl_context()
+        try:
+            yield ctx
+        finally:
+            if threading.current_thread() is not threading.main_thread():
+                release_context()
+
+
+def release_context() -> None:
+    """Leave this thread without a current context, so that another thread may render (EGL lets
+    a context be current in one thread only). The main thread keeps its context current
+    between renders otherwise: releasing it there before a fork hangs the child's EGL."""
+    with _lock:
+        if _context is None or _context_pid != os.getpid() or os.environ.get("PYOPENGL_PLATFORM") != "egl":
+            return  # OSMesa binds per call; pyrender's make_uncurrent does nothing
+        from OpenGL.EGL import EGL_NO_CONTEXT, EGL_NO_SURFACE, eglMakeCurrent
+
+        eglMakeCurrent(_context._egl_display, EGL_NO_SURFACE, EGL_NO_SURFACE, EGL_NO_CONTEXT)

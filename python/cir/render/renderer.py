@@ -12,13 +12,14 @@ at half-integers, hence the +0.5 on the principal point.
 """
 from __future__ import annotations
 
+import functools
 import os
 from dataclasses import dataclass, field
-from typing import Any, Hashable, Iterable, Mapping, Sequence
+from typing import Any, Callable, Hashable, Iterable, Mapping, Sequence, TypeVar
 
 import numpy as np
 
-from .context import PLATFORM_HELP, gl_context, select_platform
+from .context import PLATFORM_HELP, gl_context, rendering, select_platform
 
 select_platform()  # before pyrender imports OpenGL
 
@@ -62,6 +63,24 @@ class SceneView:
     rgb: np.ndarray | None  # (H, W, 3) uint8
     depth: np.ndarray  # (H, W) float32 metres, 0 = empty
     labels: np.ndarray | None  # (H, W) int32: index into the call's object list, -1 = empty
+
+
+_F = TypeVar("_F", bound=Callable[..., Any])
+
+
+def _exclusive(current: bool) -> Callable[[_F], _F]:
+    """Runs the method one thread at a time, with the GL context current in this thread when
+    ``current`` (:func:`cir.render.context.rendering`): every renderer shares the process's context."""
+
+    def decorate(method: _F) -> _F:
+        @functools.wraps(method)
+        def wrapper(*args: Any, **kwargs: Any) -> Any:
+            with rendering(current):
+                return method(*args, **kwargs)
+
+        return wrapper  # type: ignore[return-value]
+
+    return decorate
 
 
 class _GLRenderer(pyrender.Renderer):
@@ -155,6 +174,8 @@ class Renderer:
     (re)built lazily in whichever process renders.
     """
 
+    thread_safe = True  # every GL call holds the process's render lock (cir.render.context.rendering)
+
     def __init__(
         self,
         objects: Mapping[Hashable, Any] | Sequence[Any],
@@ -197,6 +218,7 @@ class Renderer:
         """Keys of the objects this renderer knows."""
         return list(self._meshes)
 
+    @_exclusive(current=False)
     def add_object(self, key: Hashable, obj: Any) -> None:
         """Add (or replace) an object; its buffers are uploaded on the next render."""
         mesh = _as_trimesh(obj, key)
@@ -206,6 +228,7 @@ class Renderer:
         if self._pid == os.getpid():
             self._add_to_scene(key, mesh)
 
+    @_exclusive(current=False)
     def remove_object(self, key: Hashable) -> None:
         """Forget an object (its GPU buffers are freed on the next render)."""
         self._check_key(key)
@@ -304,6 +327,7 @@ class Renderer:
             entry.mesh.is_visible = key in wanted
 
     # -- public rendering ---------------------------------------------------
+    @_exclusive(current=True)
     def render(
         self,
         obj_id: Hashable,
@@ -347,6 +371,7 @@ class Renderer:
             self._entries[obj_id].mesh.is_visible = False
         return Views(rgb=colors, depth=depths, mask=depths > 0)
 
+    @_exclusive(current=True)
     def render_scene(
         self,
         obj_ids: Sequence[Hashable],
