@@ -238,3 +238,19 @@ def test_pickles_without_gl_state(renderer):
     clone = pickle.loads(pickle.dumps(renderer))  # what a spawn-started worker receives
     assert clone.keys == renderer.keys
     np.testing.assert_array_equal(clone.render(7, T, K, rgb=False).depth, before)
+
+
+def test_threads_render_in_turn_and_the_main_thread_keeps_its_context(renderer):
+    """Renders from worker threads (the refiner's side-by-side objects) equal the main thread's, and
+    the main thread renders again afterwards (it took its context back)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from cir.render.context import lent_context
+
+    poses = [pose(rotation(0.1 * i, 0.2, 0.0), [0, 0, 0.4]) for i in range(6)]
+    expected = [renderer.render(7, T, K, rgb=False).depth[0] for T in poses]
+    with lent_context(), ThreadPoolExecutor(max_workers=3) as pool:
+        got = list(pool.map(lambda T: renderer.render(7, T, K, rgb=False).depth[0], poses))
+    for a, b in zip(expected, got):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(renderer.render(7, poses[0], K, rgb=False).depth[0], expected[0])

@@ -169,12 +169,12 @@ def _map_chunks(refine_chunk: Callable[[slice], LoopResult], chunks: list[slice]
     if workers < 2 or not (parallel and getattr(estimator, "thread_safe", False)
                            and getattr(renderer, "thread_safe", False)):
         return [refine_chunk(c) for c in chunks]
-    from ..render.context import release_context  # here: cir.render loads pyrender
+    from ..render.context import lent_context  # here: cir.render loads pyrender
 
-    release_context()  # the workers render: the main thread must not hold the GL context
     torch.set_num_threads(1)
     try:
-        with ThreadPoolExecutor(max_workers=workers, initializer=torch.set_num_threads, initargs=(1,)) as pool:
+        with lent_context(), ThreadPoolExecutor(max_workers=workers, initializer=torch.set_num_threads,
+                                                initargs=(1,)) as pool:  # the workers render
             return list(pool.map(refine_chunk, chunks))
     finally:
         torch.set_num_threads(threads)

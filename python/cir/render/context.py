@@ -112,10 +112,23 @@ def rendering(current: bool = True) -> Iterator[Any]:
                 release_context()
 
 
+@contextmanager
+def lent_context() -> Iterator[None]:
+    """For the block, this thread (the main one) leaves the context to other threads that render
+    (EGL lets a context be current in one thread only), and takes it back after: a main thread
+    left without it hangs the EGL of a child forked later (a DataLoader worker)."""
+    release_context()
+    try:
+        yield
+    finally:
+        with _lock:
+            if _context is not None and _context_pid == os.getpid():
+                _context.make_current()
+
+
 def release_context() -> None:
-    """Leave this thread without a current context, so that another thread may render (EGL lets
-    a context be current in one thread only). The main thread keeps its context current
-    between renders otherwise: releasing it there before a fork hangs the child's EGL."""
+    """Leave this thread without a current context, so that another thread may render. The main
+    thread keeps its context current between renders (see :func:`lent_context`)."""
     with _lock:
         if _context is None or _context_pid != os.getpid() or os.environ.get("PYOPENGL_PLATFORM") != "egl":
             return  # OSMesa binds per call; pyrender's make_uncurrent does nothing
