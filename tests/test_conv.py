@@ -320,3 +320,18 @@ def test_auto_precision_is_bfloat16_where_the_cpu_has_it(monkeypatch, native):
     est.precision = "double"
     with torch.no_grad(), pytest.raises(ValueError, match="precision must be one of"):
         est._precision()
+
+
+def test_the_estimator_keeps_objects_in_one_thread_where_nnpack_runs():
+    """NNPACK's one thread pool would serialise side-by-side objects: thread_safe says no there."""
+    from cir.model import CIRNetwork, NetworkConfig, NetworkEstimator
+
+    est = NetworkEstimator(CIRNetwork(NetworkConfig.small()).eval(), precision="float32")
+    est.winograd = True
+    assert not est.thread_safe
+    est.winograd = False
+    assert est.thread_safe
+    est.winograd = None  # auto: NNPACK at float32 CPU inference where torch has it
+    assert est.thread_safe == (not winograd_available())
+    est.precision = "mixed"
+    assert est.thread_safe

@@ -51,6 +51,8 @@ def test_objects_refine_side_by_side_in_threads_with_the_one_thread_poses():
     ref = cir.Refiner(objects=objects)
     ref.configure(outer_loops=1, inner_loops=2, object_batch=1)
     est = ref.setup(False).estimator
+    est.winograd = False  # NNPACK (float32 on a CPU without bfloat16 instructions) keeps objects in one thread
+    assert est.thread_safe
     seen = set()
     begin = est.begin
 

@@ -23,7 +23,7 @@ import torch
 from ..correspondence import PairBatch, Revision
 from ..ops import CorrPyramid, bilinear_sample
 from .config import NetworkConfig
-from .conv import bfloat16_native, reduced_precision, winograd, winograd_usable
+from .conv import bfloat16_native, reduced_precision, winograd, winograd_available, winograd_usable
 from .conventions import Conventions, conventions_of
 from .network import CIRNetwork
 
@@ -111,7 +111,14 @@ class NetworkEstimator:
             recorded gradients always run in the network's dtype.
     """
 
-    thread_safe = True  # begin/revise keep no state on the estimator: the loop may run objects in threads
+    @property
+    def thread_safe(self) -> bool:
+        """Whether the loop may refine objects in threads (``RefineConfig.parallel_batches``): begin and
+        revise keep no state here, but NNPACK's single thread pool would serialise the threads (and
+        round unlike a one-thread run), so not where NNPACK runs."""
+        if self.winograd is None:
+            return not (self._float32_cpu_inference() and winograd_available() and self._precision() == "float32")
+        return not self.winograd
 
     def __init__(self, network: CIRNetwork, backend: str = "auto", corr_mode: str = "auto",
                  channels_last: bool | None = None, winograd: bool | None = None,
