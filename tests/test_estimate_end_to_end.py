@@ -241,6 +241,16 @@ def test_demo_refines_perturbed_ground_truth(tmp_path, capsys):
     assert sorted(p.name for p in out.iterdir() if p.suffix == ".png") == ["overlay_000001_000000.png"]
 
 
+def test_demo_labels_overlapping_stage_times_as_thread_time():
+    """Objects refined side by side sum their stages past the wall time: the demo says so."""
+    from cir.demo import stage_line
+
+    one = stage_line({"crop": 1.0, "flow": 3.0, "total": 4.2}, 2)
+    assert one.startswith("seconds per object by stage: ") and "flow 1.500" in one
+    side = stage_line({"crop": 2.0, "flow": 6.0, "total": 4.2}, 2)
+    assert side.startswith("thread-seconds per object") and "2.100 s of wall time" in side and "flow 3.000" in side
+
+
 def test_estimate_cli_keeps_finished_images_and_resumes(hidden_split, tmp_path, monkeypatch, capsys):
     """Ctrl-C after the first image leaves a valid OUT.partial (exit 130); --resume finishes the rest only."""
     from cir.data.results import read_results

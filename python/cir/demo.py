@@ -35,6 +35,18 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                              "busy with other work, where OpenMP threads spin-waiting for a core slow BD-PnP down)")
 
 
+def stage_line(timings: dict[str, float], objects: int) -> str:
+    """The per-object stage times, labelled as thread time where they overlapped: objects that
+    refined side by side in threads sum their stages, which can exceed the wall time ("total")."""
+    n = max(objects, 1)
+    stages = {k: v for k, v in timings.items() if k != "total"}
+    text = ", ".join(f"{k} {v / n:.3f}" for k, v in stages.items())
+    if sum(stages.values()) > 1.05 * timings.get("total", 0.0):
+        return (f"thread-seconds per object by stage (objects refined side by side in threads, so these sum to "
+                f"more than the {timings.get('total', 0.0) / n:.3f} s of wall time per object): {text}")
+    return f"seconds per object by stage: {text}"
+
+
 def score_table(before, after, time_before: float | None = None, time_after: float | None = None) -> str:
     """A text table of BOP19 recalls before and after refinement (``cir.eval.Scores``)."""
     rows = [("metric", "initial", "refined")]
@@ -109,8 +121,7 @@ def run(args: argparse.Namespace) -> int:
     per_obj = result.timings.get("total", 0.0) / max(result.objects, 1)
     print()
     print(score_table(before, after, None, per_obj))
-    stages = ", ".join(f"{k} {v / max(result.objects, 1):.3f}" for k, v in result.timings.items() if k != "total")
-    print(f"\nseconds per object by stage: {stages}")
+    print("\n" + stage_line(result.timings, result.objects))
     with open(os.path.join(out, "scores.json"), "w") as f:
         json.dump({"initial": before.to_json(), "refined": after.to_json(), "mode": args.mode, "preset": args.preset,
                    "seconds_per_object": per_obj, "timings": result.timings}, f, indent=1)
