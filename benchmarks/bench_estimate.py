@@ -19,12 +19,21 @@ the batch, so it is what ``--refine-top 1`` gives, without its time) and the "un
 
     python benchmarks/bench_estimate.py --configs dis:rgbd:600:4,dis:rgbd:150:4 [--name NAME]
 
-A config is METHOD:MODE:HYPOTHESES:TOP_K, METHOD ``dis``, a shipped model's name or a checkpoint.
+A config is METHOD:MODE:HYPOTHESES:TOP_K[:FINE_TOP[:APPEARANCE]], METHOD ``dis``, a shipped model's
+name or a checkpoint. With FINE_TOP the estimate is a funnel: DIS (``--coarse-preset``) refines the
+TOP_K hypotheses, the render agreement re-scores them and METHOD refines the best FINE_TOP.
+APPEARANCE is the estimator's ``appearance_weight`` (default its own; 0: masks and depth only).
+
+Besides AR, each row reports, on the objects whose shape is symmetric but whose texture is not
+(procedural textured superquadrics and solids of revolution; a ``heldout_meshes.py`` set's list),
+the share of detections whose rotation is within 15 degrees of the truth, symmetries ignored:
+what only appearance can get right.
 Prints a table, writes benchmarks/results/NAME.json and .md.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
 import tempfile
@@ -59,6 +68,37 @@ def _picks(run, k):
     return final, top1, unrefined
 
 
+def shape_symmetric_textured(root: str, seed: int) -> set[int]:
+    """obj_ids whose shape is symmetric and texture is not: a heldout_meshes.py set's list, or the
+    textured superquadrics and solids of revolution of a ``cir synth`` procedural set of ``seed``."""
+    listed = os.path.join(root, "shape_symmetric_textured.json")
+    if os.path.isfile(listed):
+        with open(listed) as f:
+            return set(json.load(f))
+    from cir.data.procedural import procedural_objects
+
+    n = len(BopDataset(root).obj_ids)
+    return {i for i, o in procedural_objects(n, seed=seed).items()
+            if o.info.get("textured") and o.info.get("kind") in ("superquadric", "revolution")}
+
+
+def rotations_within(ds, estimates, obj_ids: set[int], degrees: float) -> dict:
+    """Share of the estimates of ``obj_ids`` whose rotation is within ``degrees`` of their nearest
+    ground-truth instance's (symmetries ignored), and their count."""
+    gt = {}
+    for im in ds.images():
+        for inst in im.instances:
+            gt.setdefault((im.scene_id, im.im_id, inst.obj_id), []).append(inst.pose)
+    errors = []
+    for e in estimates:
+        poses = gt.get((e.scene_id, e.im_id, e.obj_id))
+        if e.obj_id not in obj_ids or not poses:
+            continue
+        cos = [(np.trace(np.asarray(p)[:3, :3].T @ np.asarray(e.pose)[:3, :3]) - 1) / 2 for p in poses]
+        errors.append(np.degrees(np.arccos(np.clip(max(cos), -1, 1))))
+    return {"share": float(np.mean(np.array(errors) < degrees)) if errors else float("nan"), "count": len(errors)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenes", type=int, default=2)
@@ -68,6 +108,7 @@ def main() -> None:
     ap.add_argument("--configs", default="dis:rgbd:600:4", help="comma-separated METHOD:MODE:HYPOTHESES:TOP_K")
     ap.add_argument("--max-images", type=int, default=0, help="only the first N target images (0: all)")
     ap.add_argument("--preset", default="default", help="the refiner's preset")
+    ap.add_argument("--coarse-preset", default="fast", help="the funnel's DIS refiner's preset")
     ap.add_argument("--data", default=None, help="reuse/keep the synthetic dataset here")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--name", default="bench_estimate")
@@ -88,12 +129,18 @@ def main() -> None:
         ds.__dict__["targets"] = [t for t in ds.targets if (t["scene_id"], t["im_id"]) in set(keys)]
     objects = cir.Objects(ds.load_objects())
     rows = []
+    symmetric = shape_symmetric_textured(root, args.seed)
     for config in args.configs.split(","):
-        method, mode, n_hyp, k = config.split(":")
+        method, mode, n_hyp, k, *funnel = config.split(":")
         n_hyp, k = int(n_hyp), int(k)
         refiner = (make_refiner(objects, flow="dis", preset=args.preset) if method == "dis"
                    else make_refiner(objects, weights=method, preset=args.preset))
-        est = Estimator(objects=objects, refiner=refiner, hypotheses=n_hyp, refine_top=k)
+        options = {}
+        if funnel and funnel[0]:
+            options = dict(coarse=make_refiner(objects, flow="dis", preset=args.coarse_preset), fine_top=int(funnel[0]))
+        if len(funnel) > 1 and funnel[1]:
+            options["appearance_weight"] = float(funnel[1])
+        est = Estimator(objects=objects, refiner=refiner, hypotheses=n_hyp, refine_top=k, **options)
         load0 = os.getloadavg()[0]
         start = time.perf_counter()
         run = estimate_dataset(ds, dets, est, mode=mode, progress=True, report=print, keep_outputs=True)
@@ -114,6 +161,9 @@ def main() -> None:
             row = {
                 "method": os.path.basename(method), "mode": mode, "hypotheses": n_hyp,
                 "hypotheses_after_symmetry": [min(hyps), max(hyps)], "refine_top": k, "pick": pick,
+                "fine_top": est.fine_top if est.coarse is not None else None,
+                "appearance_weight": est.appearance_weight,
+                "symmetric_textured_within_15deg": rotations_within(ds, ests, symmetric, 15.0),
                 "measured_time": measured, "images": run.images, "detections": n_det, "targets": sc.targets_count,
                 "ar": sc.average_recall, **{f"ar_{m}": sc.average_recall_of(m) for m in sc.tables},
                 "s_per_image": (run.timings.get("total", 0.0) / n_img) if measured else None,
@@ -123,7 +173,9 @@ def main() -> None:
             }
             rows.append(row)
             t = f"{row['s_per_image']:.2f} s/image" if measured else "(from the same run)"
-            print(f"{method:12s} {mode:5s} {n_hyp:4d} hyp top-{k} {pick:18s} AR {row['ar']:.3f}  {t}  "
+            sym = row["symmetric_textured_within_15deg"]
+            print(f"{method:12s} {mode:5s} {n_hyp:4d} hyp top-{k} fine {row['fine_top']} app {est.appearance_weight:g} "
+                  f"{pick:18s} AR {row['ar']:.3f}  sym<15 {sym['share']:.2f} ({sym['count']})  {t}  "
                   f"(load {load0:.1f}-{load1:.1f})", flush=True)
         report(args, root, dets, keys, rows, final=False)
 

@@ -75,7 +75,7 @@ def test_dis_flows_in_threads_match_one_thread(dataset):
     pts = torch.stack([torch.from_numpy(objects[i].points).double() for i in ids])
     rgb = torch.from_numpy(image.rgb()).permute(2, 0, 1).float() / 255
     depth = torch.from_numpy(image.depth()).double()
-    made = make_pairs(rgb, depth, torch.from_numpy(image.K), G, pts, ids, ref._renderer(objects),
+    made = make_pairs(rgb, depth, torch.from_numpy(image.K), G, pts, ids, ref.renderer_for(objects),
                       crop_size=(320, 240), num_views=7)
     one, two = DisEstimator(threads=1), DisEstimator(threads=2)
     a, b = one.begin(made.pairs), two.begin(made.pairs)

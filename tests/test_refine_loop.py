@@ -361,3 +361,27 @@ class _ChunkSchedule(_Schedule):
 def test_per_loop_schedules_are_checked(field, value):
     with pytest.raises(ValueError, match=f"RefineConfig.{field}"):
         RefineConfig(**{"outer_loops": 3, field: value}).validate()
+
+
+def test_coarse_loops_revise_with_the_coarse_estimator_then_the_refiner_own(scene):
+    s = scene
+    coarse = _Recording(OracleEstimator(s["gt"], s["renderer"], s["ids"]))
+    fine = _Recording(OracleEstimator(s["gt"], s["renderer"], s["ids"]))
+    cfg = RefineConfig(outer_loops=3, inner_loops=(2, 3, 1), num_views=(7, 3, 1), crop_size=CROP, coarse_loops=2,
+                       skip_mm=1e3)  # the adaptive stop judges the fine loop only: the coarse loops all run
+    res = refine_objects(s["rgb"], s["depth"], torch.from_numpy(K), s["ids"], s["points"], s["init"],
+                         s["renderer"], fine, cfg, coarse_estimator=coarse)
+    assert coarse.loops == [[7, 2], [3, 3]] and fine.loops == [[1, 1]]
+    assert len(res.history) == 3 and res.iterations.tolist() == [6, 6]
+    t_mm, deg = _errors(res.poses, s["gt"])
+    assert (t_mm < 1.0).all() and (deg < 0.1).all()
+    with pytest.raises(ValueError, match="coarse_estimator"):
+        refine_objects(s["rgb"], s["depth"], torch.from_numpy(K), s["ids"], s["points"], s["init"],
+                       s["renderer"], fine, cfg)
+
+
+@pytest.mark.parametrize("changes", [dict(coarse_loops=4), dict(coarse_loops=-1), dict(coarse_loops=True),
+                                     dict(coarse_loops=1, coarse=""), dict(coarse=None)])
+def test_coarse_settings_are_checked(changes):
+    with pytest.raises(ValueError, match="RefineConfig.coarse"):
+        RefineConfig(outer_loops=3, **changes).validate()

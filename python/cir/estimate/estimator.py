@@ -14,6 +14,13 @@ kept::
 
 All detections of an image refine as one batch. Without depth (``depth=None``) the translation
 comes from the box only and scoring uses the masks only.
+
+With a ``coarse`` refiner the estimate is a funnel: the best ``refine_top`` hypotheses of each
+detection are refined by it (DIS flow: a fraction of a network's cost), re-scored by their render
+agreement, texture included (:mod:`cir.estimate.appearance`), and only the best ``fine_top`` go on
+to ``refiner``. Every pick (after the coarse refiner and the final one) weighs the texture
+agreement in, so that poses with the same silhouette and depth but another face turned to the
+camera lose.
 """
 from __future__ import annotations
 
@@ -29,7 +36,7 @@ from .hypotheses import (DEFAULT_HYPOTHESES, grid_spacing, initial_translation, 
                          rotation_angle, rotation_grid, symmetry_rotations)
 from .scoring import HypothesisScorer
 
-STAGES = ("hypotheses", "scoring", "refine", "final")
+STAGES = ("hypotheses", "scoring", "coarse", "rescore", "refine", "final")
 
 # a grid rotation is dropped when within this fraction of the grid spacing of a kept one composed
 # with a symmetry: 0.75 keeps about N / |S| (600 -> 146 for 4-fold, 285 for 2-fold, 45 for a
@@ -48,10 +55,12 @@ class EstimateOutput:
     timings: dict[str, float]  # seconds: hypotheses, scoring, refine, final, total
     obj_ids: list[int] = field(default_factory=list)
     initial_poses: np.ndarray | None = None  # (M, K, 4, 4) the refined hypotheses' starting poses, by rank
-    refined_poses: np.ndarray | None = None  # (M, K, 4, 4) each of them refined
-    refined_scores: np.ndarray | None = None  # (M, K) their final scores (nan where none)
+    refined_poses: np.ndarray | None = None  # (M, K, 4, 4) each of them refined (a funnel: by the coarse
+    # refiner, the finalists by both)
+    refined_scores: np.ndarray | None = None  # (M, K) the finalists' final scores (nan elsewhere)
     hypothesis_scores: np.ndarray | None = None  # (M, K) their scores before refinement
     translation_source: list[str] = field(default_factory=list)  # "depth" or "box", per detection
+    coarse_poses: np.ndarray | None = None  # (M, K, 4, 4) the hypotheses after the coarse refiner (a funnel)
 
 
 class Estimator:
@@ -66,10 +75,17 @@ class Estimator:
         resolution: side of the scoring crop in cells (default 40).
         final_weight: weight of the refiner's confidence in the final score (the rest is the
             render-and-compare score of the refined pose).
+        coarse: a :class:`cir.Refiner` (typically ``Refiner(model="dis")``) that refines the
+            ``refine_top`` hypotheses first; None (default): ``refiner`` refines them all.
+        fine_top: with ``coarse``, how many of its results per detection ``refiner`` refines
+            (default 1), the best by render agreement.
+        appearance_weight: share of the texture agreement in every render-agreement score
+            (the rest: mask and depth); 0 leaves texture out.
     """
 
     def __init__(self, objects: Any = None, refiner: Any = None, *, hypotheses: int = DEFAULT_HYPOTHESES,
-                 refine_top: int = 4, resolution: int = 40, n_points: int = 3000, final_weight: float = 0.25):
+                 refine_top: int = 4, resolution: int = 40, n_points: int = 3000, final_weight: float = 0.25,
+                 coarse: Any = None, fine_top: int = 1, appearance_weight: float = 0.3):
         if refiner is None and refine_top:
             from ..refine.refiner import Refiner
 
@@ -79,15 +95,24 @@ class Estimator:
             raise ValueError("Estimator: no objects; pass objects=cir.Objects.from_bop_models(...)")
         if isinstance(refine_top, bool) or not isinstance(refine_top, int) or refine_top < 0:
             raise ValueError(f"Estimator: refine_top must be an int >= 0, got {refine_top!r}")
-        if not 0.0 <= final_weight <= 1.0:
-            raise ValueError(f"Estimator: final_weight must be in [0, 1], got {final_weight!r}")
+        for name, value in (("final_weight", final_weight), ("appearance_weight", appearance_weight)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
+                raise ValueError(f"Estimator: {name} must be a number in [0, 1], got {value!r}")
+        if isinstance(fine_top, bool) or not isinstance(fine_top, int) or fine_top < 1:
+            raise ValueError(f"Estimator: fine_top must be an int >= 1, got {fine_top!r}")
+        if coarse is not None and not callable(getattr(coarse, "refine", None)):
+            raise TypeError(f"Estimator: coarse must be a cir.Refiner (or None), got {type(coarse).__name__}")
         self.objects = objects
         self.refiner = refiner
+        self.coarse = coarse if refine_top else None
         self.refine_top = refine_top
+        self.fine_top = min(fine_top, max(refine_top, 1)) if coarse is not None else max(refine_top, 1)
         self.final_weight = float(final_weight)
+        self.appearance_weight = float(appearance_weight)
         self.grid = rotation_grid(hypotheses)  # validates the count
         self.spacing = grid_spacing(hypotheses)
-        self.scorer = HypothesisScorer(objects, resolution=resolution, n_points=n_points)
+        self.scorer = HypothesisScorer(objects, resolution=resolution, n_points=n_points,
+                                       appearance_weight=appearance_weight)
         self._reduced: dict[int, np.ndarray] = {}
 
     def grid_for(self, obj_id: int) -> np.ndarray:
@@ -154,7 +179,7 @@ class Estimator:
         init = np.full((M, k, 4, 4), np.nan)
         hyp_scores = np.full((M, k), np.nan)
         hyp_index = np.full((M, k), -1, np.int64)
-        sources = []
+        sources, observations = [], []
         for i, det in enumerate(dets):
             t0 = time.perf_counter()
             obj = self.objects[det.obj_id]
@@ -163,7 +188,8 @@ class Estimator:
             sources.append(how)
             idx = self.grid_for(det.obj_id)
             R = torch.from_numpy(self.grid[idx]).float()
-            obs = self.scorer.observe(det.box_xyxy, Kn, mask, d)
+            obs = self.scorer.observe(det.box_xyxy, Kn, mask, d, rgb=img)
+            observations.append(obs)
             t1 = time.perf_counter()
             timings["hypotheses"] += t1 - t0
             rotated = self.scorer.rotate(det.obj_id, R)
@@ -183,38 +209,32 @@ class Estimator:
 
         refined = init.copy()
         conf = np.full((M, k), np.nan)
+        coarse_poses = None
+        candidates = [(i, j) for i in range(M) for j in range(k) if hyp_index[i, j] >= 0]
         if self.refine_top > 0:
+            jobs = [(i, j) for i, j in candidates
+                    if not pose_problem(init[i, j], Kn, size, np.asarray(self.objects[dets[i].obj_id].points, np.float64))]
+            if self.coarse is not None and jobs:
+                t0 = time.perf_counter()
+                self._refine(self.coarse, img, d, Kn, dets, jobs, refined, None)
+                coarse_poses = refined.copy()
+                timings["coarse"] += time.perf_counter() - t0
+                t0 = time.perf_counter()
+                agreement = self._agreement(img, Kn, dets, observations, refined, jobs)
+                jobs = [(i, j) for i in range(M) for j in self._best(agreement[i], self.fine_top)]
+                # the final pick is among the finalists (a detection without any keeps its candidates)
+                candidates = jobs + [(i, j) for i, j in candidates if i not in {i2 for i2, _ in jobs}]
+                timings["rescore"] += time.perf_counter() - t0
             t0 = time.perf_counter()
-            jobs = []
-            for i, det in enumerate(dets):
-                pts = np.asarray(self.objects[det.obj_id].points, np.float64)
-                for j in range(k):
-                    if hyp_index[i, j] >= 0 and not pose_problem(init[i, j], Kn, size, pts):
-                        jobs.append((i, j))
             if jobs:
-                out = self.refiner.refine(img, d, Kn, [dets[i].obj_id for i, _ in jobs],
-                                          np.stack([init[i, j] for i, j in jobs]), objects=self.objects)
-                for (i, j), pose, c in zip(jobs, out.poses, out.scores):
-                    if np.all(np.isfinite(pose)):
-                        refined[i, j] = pose
-                        conf[i, j] = float(c)
+                self._refine(self.refiner, img, d, Kn, dets, jobs, refined, conf)
             timings["refine"] += time.perf_counter() - t0
 
         t0 = time.perf_counter()
         final = np.full((M, k), np.nan)
-        for i, det in enumerate(dets):
-            ok = [j for j in range(k) if hyp_index[i, j] >= 0 and np.all(np.isfinite(refined[i, j]))]
-            if not ok:
-                continue
-            obj = self.objects[det.obj_id]
-            off = model_centre(obj)
-            Rs = torch.from_numpy(refined[i, ok, :3, :3]).float()
-            ts = torch.from_numpy(refined[i, ok, :3, 3] + refined[i, ok, :3, :3] @ off).float()
-            obs = self.scorer.observe(det.box_xyxy, Kn, det.get_mask(size), d)
-            s = self.scorer.score(det.obj_id, self.scorer.rotate(det.obj_id, Rs), obs, ts)["score"].numpy().astype(np.float64)
-            c = conf[i, ok]
-            w = self.final_weight
-            final[i, ok] = np.where(np.isfinite(c), (1 - w) * s + w * np.clip(c, 0, 1), s)
+        agreement = self._agreement(img, Kn, dets, observations, refined, candidates)
+        w = self.final_weight
+        final[:] = np.where(np.isfinite(conf), (1 - w) * agreement + w * np.clip(conf, 0, 1), agreement)
         timings["final"] += time.perf_counter() - t0
 
         poses = np.zeros((M, 4, 4))
@@ -232,4 +252,57 @@ class Estimator:
             ranks[i] = j
         timings["total"] = time.perf_counter() - t_start
         return EstimateOutput(poses, scores, chosen, ranks, timings, [d_.obj_id for d_ in dets], init, refined,
-                              final, hyp_scores, sources)
+                              final, hyp_scores, sources, coarse_poses)
+
+    @staticmethod
+    def _best(scores: np.ndarray, n: int) -> list[int]:
+        """Indices of the n best finite scores, best first."""
+        order = [int(j) for j in np.argsort(-np.where(np.isfinite(scores), scores, -np.inf), kind="stable")]
+        return [j for j in order if np.isfinite(scores[j])][:n]
+
+    def _refine(self, refiner: Any, img: np.ndarray, depth: np.ndarray | None, K: np.ndarray, dets: list,
+                jobs: list[tuple[int, int]], poses: np.ndarray, conf: np.ndarray | None) -> None:
+        """Refine poses[i, j] for the (i, j) in jobs in one batch, in place (and their confidences)."""
+        out = refiner.refine(img, depth, K, [dets[i].obj_id for i, _ in jobs], np.stack([poses[i, j] for i, j in jobs]),
+                             objects=self.objects)
+        for (i, j), pose, c in zip(jobs, out.poses, out.scores):
+            if np.all(np.isfinite(pose)):
+                poses[i, j] = pose
+                if conf is not None:
+                    conf[i, j] = float(c)
+
+    def _agreement(self, img: np.ndarray, K: np.ndarray, dets: list, observations: list, poses: np.ndarray,
+                   jobs: list[tuple[int, int]]) -> np.ndarray:
+        """(M, k) render agreement of poses[i, j] for the (i, j) in jobs (nan elsewhere): the mask-and-depth
+        score, with ``appearance_weight`` of texture agreement where a renderer is at hand."""
+        out = np.full(poses.shape[:2], np.nan)
+        jobs = [(i, j) for i, j in jobs if np.all(np.isfinite(poses[i, j]))]
+        if not jobs:
+            return out
+        for i in sorted({i for i, _ in jobs}):
+            js = [j for i2, j in jobs if i2 == i]
+            obj_id = dets[i].obj_id
+            off = model_centre(self.objects[obj_id])
+            Rs = torch.from_numpy(poses[i, js, :3, :3]).float()
+            ts = torch.from_numpy(poses[i, js, :3, 3] + poses[i, js, :3, :3] @ off).float()
+            geo = self.scorer.score(obj_id, self.scorer.rotate(obj_id, Rs), observations[i], ts)["score"]
+            out[i, js] = geo.numpy().astype(np.float64)
+        renderer = self._renderer()
+        if self.appearance_weight > 0 and renderer is not None:
+            from .appearance import appearance
+
+            ids = [dets[i].obj_id for i, _ in jobs]
+            n_pts = min(len(self.objects[o].points) for o in ids)
+            pts = torch.stack([torch.as_tensor(np.asarray(self.objects[o].points[:n_pts], np.float64)) for o in ids])
+            app = appearance(torch.from_numpy(img).permute(2, 0, 1).float(), torch.from_numpy(K),
+                             torch.from_numpy(np.stack([poses[i, j] for i, j in jobs])), pts, ids, renderer)
+            a = self.appearance_weight
+            for (i, j), agree in zip(jobs, app.agreement.numpy().astype(np.float64)):
+                out[i, j] = (1 - a) * out[i, j] + a * agree
+        return out
+
+    def _renderer(self) -> Any:
+        for refiner in (self.refiner, self.coarse):
+            if refiner is not None and hasattr(refiner, "renderer_for"):
+                return refiner.renderer_for(self.objects)
+        return None

@@ -18,7 +18,13 @@ Score (in [0, 1], higher is better), per hypothesis, on the crop's cells:
 * depth agreement (RGB-D only): over the detected mask's cells with valid depth, the mean of
   ``max(0, 1 - |d_obs - d_render| / tau)`` (0 where the render has no surface), tau = 5 % of
   the diameter plus 5 mm;
-* score = IoU (RGB) or (IoU + depth agreement) / 2 (RGB-D).
+* score = IoU (RGB) or (IoU + depth agreement) / 2 (RGB-D);
+* appearance, when the observation carries the image's colours: the points carry the model's
+  colours (its texture at each sample) into the splat, and the normalised cross-correlation of
+  the splatted and the observed colours over the cells both cover (zero below) gets
+  ``appearance_weight`` of the score. Silhouettes and depths of a textured cube agree in 24
+  rotations; its colours in one. A flat-coloured model has no colour variance and scores 0 in
+  every rotation, which leaves their order to the rest.
 """
 from __future__ import annotations
 
@@ -58,6 +64,7 @@ class Observation:
     depth: torch.Tensor | None  # (S, S) float observed depth, 0 = none; None in RGB mode
     box: np.ndarray  # (4,) detection box x1, y1, x2, y2 (pixel edges, image)
     depth_median: float | None  # median valid depth in the mask, metres
+    rgb: torch.Tensor | None = None  # (S, S, 3) float [0, 1] image colours, when given
 
 
 class HypothesisScorer:
@@ -68,9 +75,11 @@ class HypothesisScorer:
         resolution: side of the square scoring crop in cells.
         n_points: surface points splatted per hypothesis (sampled once per object).
         margin: crop side = margin x the box's larger side.
+        appearance_weight: share of the colour agreement in the score (with an observation's colours).
     """
 
-    def __init__(self, objects: Any, resolution: int = 40, n_points: int = 3000, margin: float = 1.4):
+    def __init__(self, objects: Any, resolution: int = 40, n_points: int = 3000, margin: float = 1.4,
+                 appearance_weight: float = 0.3):
         if not (isinstance(resolution, int) and 8 <= resolution <= 512):
             raise ValueError(f"resolution must be an int in 8..512, got {resolution!r}")
         if not (isinstance(n_points, int) and n_points >= 100):
@@ -79,7 +88,9 @@ class HypothesisScorer:
         self.resolution = resolution
         self.n_points = n_points
         self.margin = float(margin)
-        self._points: dict[int, torch.Tensor] = {}
+        self.appearance_weight = float(appearance_weight)
+        self._points: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+        self._colours: dict[int, torch.Tensor] = {}
 
     def points(self, obj_id: int) -> tuple[torch.Tensor, torch.Tensor]:
         """(P, 3) float32 surface points of the object and (V, 3) its convex hull's vertices (whose
@@ -91,7 +102,9 @@ class HypothesisScorer:
 
             obj = self.objects[obj_id]
             c = model_centre(obj)
-            pts, _ = trimesh.sample.sample_surface(obj.mesh, self.n_points, seed=0)
+            pts, _, colours = trimesh.sample.sample_surface(obj.mesh, self.n_points, seed=0, sample_color=True)
+            self._colours[obj_id] = (torch.from_numpy(np.asarray(colours)[:, :3].astype(np.float32) / 255.0)
+                                     if colours is not None else torch.full((len(pts), 3), 0.5))
             try:
                 hull = np.asarray(obj.mesh.convex_hull.vertices)
             except Exception:  # a flat mesh has no 3D hull: all its vertices
@@ -99,6 +112,11 @@ class HypothesisScorer:
             self._points[obj_id] = (torch.from_numpy((np.asarray(pts) - c).astype(np.float32)),
                                     torch.from_numpy((hull - c).astype(np.float32)))
         return self._points[obj_id]
+
+    def colours(self, obj_id: int) -> torch.Tensor:
+        """(P, 3) float [0, 1] the model's colour at each of :meth:`points`."""
+        self.points(obj_id)
+        return self._colours[obj_id]
 
     def _leak(self, obj_id: int) -> float:
         return 0.1 * float(self.objects[obj_id].diameter)
@@ -111,8 +129,10 @@ class HypothesisScorer:
         return torch.matmul(pts, Rt), torch.matmul(hull, Rt)
 
     # -- the observation --------------------------------------------------------
-    def observe(self, box_xyxy: Any, K: Any, mask: np.ndarray | None, depth: np.ndarray | None) -> Observation:
-        """Resample a detection (box, optional mask) and the depth image onto the scoring crop."""
+    def observe(self, box_xyxy: Any, K: Any, mask: np.ndarray | None, depth: np.ndarray | None,
+                rgb: np.ndarray | None = None) -> Observation:
+        """Resample a detection (box, optional mask), the depth image and (optional, (H, W, 3) float in
+        [0, 1]) the colour image onto the scoring crop."""
         S = self.resolution
         box = np.asarray(box_xyxy, np.float64).reshape(4)
         K = np.asarray(K, np.float64)
@@ -153,13 +173,21 @@ class HypothesisScorer:
             d_t = torch.from_numpy(d)
             vals = d[m & (d > 0)]
             med = float(np.median(vals)) if len(vals) >= 3 else None
-        return Observation(Kc, torch.from_numpy(m), d_t, box, med)
+        c_t = None
+        if rgb is not None:
+            H, W = rgb.shape[:2]
+            vv, uu = np.clip(vs, 0, H - 1), np.clip(us, 0, W - 1)
+            c_t = torch.from_numpy(np.ascontiguousarray(rgb[np.ix_(vv, uu)], dtype=np.float32))
+        return Observation(Kc, torch.from_numpy(m), d_t, box, med, c_t)
 
     # -- splatting ----------------------------------------------------------------
-    def splat(self, Rp: torch.Tensor, t: torch.Tensor, K: np.ndarray, leak: float = 0.02) -> torch.Tensor:
+    def splat(self, Rp: torch.Tensor, t: torch.Tensor, K: np.ndarray, leak: float = 0.02,
+              colours: torch.Tensor | None = None):
         """(N, S, S) z-buffer (0 = empty) of rotated points ``Rp`` (N, P, 3) moved to centres
         ``t`` (N, 3), on an S x S grid with intrinsics ``K``; one-cell holes closed, and a cell
-        more than ``leak`` metres behind its nearest neighbour taken for a back face."""
+        more than ``leak`` metres behind its nearest neighbour taken for a back face. With the
+        points' ``colours`` (P, 3), also (N, S, S, 3) the colour of each cell's nearest point and
+        (N, S, S) where a point landed (holes have none)."""
         S = self.resolution
         n = Rp.shape[0]
         cam = Rp + t.float()[:, None, :]
@@ -172,6 +200,12 @@ class HypothesisScorer:
         flat = torch.where(ok, v * S + u + (torch.arange(n, dtype=u.dtype) * (S * S))[:, None],
                            torch.full_like(u, n * S * S)).long()
         zbuf = torch.full((n * S * S + 1,), math.inf).scatter_reduce(0, flat.view(-1), z.reshape(-1), "amin")
+        hit_colour = None
+        if colours is not None:  # the colour of a point that won its cell's depth test
+            won = ok & (z == zbuf[flat])
+            cbuf = torch.zeros(n * S * S + 1, 3)
+            cbuf[flat[won]] = colours.expand(n, -1, -1)[won]
+            hit_colour = (cbuf[:-1].view(n, S, S, 3), torch.isfinite(zbuf[:-1]).view(n, S, S))
         zbuf = zbuf[:-1].view(n, S, S)
         # close holes (and hide back faces seen through them): a 3x3 min filter (dilation), then
         # the mask eroded back by 3x3; both separable, elementwise
@@ -182,7 +216,10 @@ class HypothesisScorer:
         # through a hole); empty cells inside the silhouette take the neighbours' nearest
         own = torch.isfinite(zbuf) & (zbuf <= filled + leak)
         inner = torch.where(own, zbuf, torch.where(keep, filled, torch.full_like(filled, math.inf)))
-        return torch.where(torch.isfinite(inner), inner, torch.zeros_like(inner))
+        depth = torch.where(torch.isfinite(inner), inner, torch.zeros_like(inner))
+        if hit_colour is None:
+            return depth
+        return depth, hit_colour[0], hit_colour[1] & own
 
     def projected_boxes(self, hull: torch.Tensor, t: torch.Tensor, K: np.ndarray) -> torch.Tensor:
         """(N, 4) x1, y1, x2, y2 of the projected object (its rotated hull vertices (N, V, 3) moved
@@ -233,14 +270,17 @@ class HypothesisScorer:
     def score(self, obj_id: int, rotated: tuple[torch.Tensor, torch.Tensor], obs: Observation, t: torch.Tensor,
               chunk: int = 256) -> dict[str, torch.Tensor]:
         """Scores of N hypotheses (``rotated``: :meth:`rotate`'s output, ``t`` (N, 3) their centres):
-        ``score``, ``iou`` and (RGB-D) ``depth``, each (N,)."""
+        ``score``, ``iou``, (RGB-D) ``depth`` and (with the observation's colours) ``appearance``,
+        each (N,)."""
         Rp = rotated[0]
-        parts: dict[str, list] = {"score": [], "iou": [], "depth": []}
+        parts: dict[str, list] = {"score": [], "iou": [], "depth": [], "appearance": []}
         diameter = float(self.objects[obj_id].diameter)
         tau = 0.05 * diameter + 0.005
         O = obs.mask[None]
+        colours = self.colours(obj_id) if obs.rgb is not None and self.appearance_weight > 0 else None
         for s in range(0, Rp.shape[0], chunk):
-            zbuf = self.splat(Rp[s:s + chunk], t[s:s + chunk], obs.K, leak=self._leak(obj_id))
+            splat = self.splat(Rp[s:s + chunk], t[s:s + chunk], obs.K, leak=self._leak(obj_id), colours=colours)
+            zbuf = splat[0] if colours is not None else splat
             rend = zbuf > 0
             if obs.depth is not None:
                 D = obs.depth[None]
@@ -259,4 +299,29 @@ class HypothesisScorer:
                 iou = inter / union.clamp_min(1)
                 parts["score"].append(iou)
             parts["iou"].append(iou)
+            if colours is not None:
+                a = self.appearance_weight
+                agree = colour_agreement(splat[1], obs.rgb, splat[2] & O)
+                parts["appearance"].append(agree)
+                parts["score"][-1] = (1 - a) * parts["score"][-1] + a * agree
         return {k: torch.cat(v) for k, v in parts.items() if v}
+
+
+COLOUR_VARIANCE_FLOOR = 1e-3  # (colour units in [0, 1])^2: below it a render counts as flat-coloured
+
+
+def colour_agreement(rendered: torch.Tensor, observed: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
+    """(N,) normalised cross-correlation in [0, 1] (negative: 0) of rendered colours (N, S, S, 3) and
+    the observed ones (S, S, 3) over ``cells`` (N, S, S); 0 where the render is flat-coloured or
+    covers fewer than 4 cells."""
+    w = cells.float()[..., None]
+    n = w.flatten(1).sum(1).clamp_min(1)
+    mean_r = (w * rendered).flatten(1, 2).sum(1) / n[:, None]
+    mean_o = (w * observed[None]).flatten(1, 2).sum(1) / n[:, None]
+    dr = (rendered - mean_r[:, None, None]) * w
+    do = (observed[None] - mean_o[:, None, None]) * w
+    var_r = dr.pow(2).flatten(1).sum(1) / n
+    var_o = do.pow(2).flatten(1).sum(1) / n
+    ncc = (dr * do).flatten(1).sum(1) / n / (var_r * var_o).sqrt().clamp_min(1e-12)
+    usable = (var_r > COLOUR_VARIANCE_FLOOR) & (n >= 4)
+    return torch.where(usable, ncc.clamp(0, 1), torch.zeros_like(ncc))

@@ -98,6 +98,8 @@ class DisEstimator:
             ``torch.get_num_threads()``. Each pair's flows are the same whatever the count.
     """
 
+    thread_safe = True  # its DIS objects are per thread: objects may refine side by side
+
     def __init__(self, preset: str = "medium", fb_threshold: float = 1.0, depth_weight: float = 1.0,
                  robust: bool = True, composite: bool = True, finest_scale: int | None = None,
                  threads: int | None = None):

@@ -43,16 +43,27 @@ class ModeSetup:
     estimator: Any
     config: RefineConfig  # crop_size resolved for this estimator
     fallback: bool = False  # a shipped RGB-D-only model's DIS stand-in for RGB images
+    coarse: Any = None  # the estimator of the first config.coarse_loops outer loops (None without them)
+
+    def with_config(self, config: RefineConfig) -> "ModeSetup":
+        """This setup with another schedule, its coarse estimator made (or kept) as it names."""
+        config = config.validate()
+        coarse = None
+        if config.coarse_loops:
+            same = self.coarse is not None and self.config.coarse == config.coarse
+            coarse = self.coarse if same else make_estimator(config.coarse)
+        return replace(self, config=config, coarse=coarse)
 
 
-def _final(config: RefineConfig, estimator: Any) -> RefineConfig:
+def _setup(name: str, estimator: Any, config: RefineConfig, fallback: bool = False) -> ModeSetup:
     # the crop size is decided here, once: explicit, the network's, or the authors' 320 x 240
-    return replace(config, crop_size=config.crop_size_for(estimator)).validate()
+    config = replace(config, crop_size=config.crop_size_for(estimator))
+    return ModeSetup(name, estimator, config, fallback).with_config(config)
 
 
 def _dis(preset: str, config: RefineConfig | None) -> ModeSetup:
     est = make_estimator("dis", preset=preset)
-    return ModeSetup("dis", est, _final(config or named_preset(preset), est))
+    return _setup("dis", est, config or named_preset(preset))
 
 
 def _shipped_schedule(model: PretrainedModel, preset: str, rgb_only: bool) -> RefineConfig:
@@ -79,9 +90,8 @@ def resolve_model(model: str | os.PathLike | None = None, *, preset: str = "defa
     if estimator is not None:
         learned = not isinstance(estimator, DisEstimator)
         cfg = config or named_preset(_preset_for(estimator, preset) if learned else preset, learned=learned)
-        rgbd = ModeSetup("custom", estimator, _final(cfg, estimator))
         rgb_est = rgb_estimator if rgb_estimator is not None else estimator
-        return {False: rgbd, True: ModeSetup("custom", rgb_est, _final(cfg, rgb_est))}
+        return {False: _setup("custom", estimator, cfg), True: _setup("custom", rgb_est, cfg)}
     if model is None:
         model = DEFAULT_MODEL or "dis"
     if model == "dis":
@@ -90,12 +100,11 @@ def resolve_model(model: str | os.PathLike | None = None, *, preset: str = "defa
     if isinstance(model, str) and model in PRETRAINED:
         shipped = PRETRAINED[model]
         rgbd_est = make_estimator("network", path=shipped.path(False), precision=shipped.precision)
-        rgbd = ModeSetup(model, rgbd_est, _final(config or _shipped_schedule(shipped, preset, False), rgbd_est))
+        rgbd = _setup(model, rgbd_est, config or _shipped_schedule(shipped, preset, False))
         if shipped.rgb_file is None:
             return {False: rgbd, True: replace(_dis(preset, None), fallback=True)}
         rgb_est = make_estimator("network", path=shipped.path(True), precision=shipped.precision)
-        return {False: rgbd, True: ModeSetup(model, rgb_est, _final(config or _shipped_schedule(shipped, preset, True),
-                                                                      rgb_est))}
+        return {False: rgbd, True: _setup(model, rgb_est, config or _shipped_schedule(shipped, preset, True))}
     path = os.fspath(model)
     if not os.path.exists(path):
         what = f"Refiner: model {path!r} is neither 'dis', a shipped model ({', '.join(sorted(PRETRAINED))}) nor"
@@ -103,7 +112,7 @@ def resolve_model(model: str | os.PathLike | None = None, *, preset: str = "defa
             raise FileNotFoundError(f"{what} an existing checkpoint file")
         raise ValueError(f"{what} a checkpoint file")
     est = make_estimator("network", path=path)
-    setup = ModeSetup("checkpoint", est, _final(config or named_preset(_preset_for(est, preset), learned=True), est))
+    setup = _setup("checkpoint", est, config or named_preset(_preset_for(est, preset), learned=True))
     return {False: setup, True: setup}
 
 

@@ -76,6 +76,7 @@ def refine_objects(
     estimator: CorrespondenceEstimator,
     config: RefineConfig,
     masks: torch.Tensor | None = None,
+    coarse_estimator: CorrespondenceEstimator | None = None,
 ) -> LoopResult:
     """Refine the poses of the B objects of one image together.
 
@@ -93,21 +94,25 @@ def refine_objects(
         masks: optional (B, H, W) bool masks of the objects in the image (detections or the
             user's); the crops' object masks (RGB-D; RGB too with the authors' conventions).
             None: all ones, as before.
+        coarse_estimator: revises the first ``config.coarse_loops`` outer loops (``config.coarse``,
+            e.g. DIS); needed when that count is above 0.
     """
     if config.crop_size is None:
         raise ValueError("refine_objects: config.crop_size is None; pass replace(config, "
                          "crop_size=config.crop_size_for(estimator))")
     config = config.validate()
+    if config.coarse_loops and coarse_estimator is None:
+        raise ValueError(f"refine_objects: config.coarse_loops={config.coarse_loops} needs a coarse_estimator "
+                         f"({config.coarse!r})")
+    estimators = [coarse_estimator if k < config.coarse_loops else estimator for k in range(config.outer_loops)]
     if config.object_batch is not None and config.object_batch < len(poses):
         chunks = [slice(i, i + config.object_batch) for i in range(0, len(poses), config.object_batch)]
         start = time.perf_counter()
         return _joined(start, _map_chunks(
             lambda c: refine_objects(rgb, depth, K, list(obj_ids)[c], points[c], poses[c], renderer, estimator, config,
-                                     masks=None if masks is None else masks[c]),
-            chunks, estimator, renderer, parallel=config.parallel_batches))
+                                     masks=None if masks is None else masks[c], coarse_estimator=coarse_estimator),
+            chunks, estimators, renderer, parallel=config.parallel_batches))
     rgb_only = depth is None
-    solver = solver_settings(estimator, rgb_only)
-    conventions = conventions_for(estimator)
     clock = _Clock()
     start = time.perf_counter()
     G = poses.detach().to(torch.float64).clone()
@@ -119,23 +124,25 @@ def refine_objects(
     w_r2i = render_mask = None
     rev: Revision | None = None
     boxes = None
-    for N, inner_loops in config.loops(rgb_only):
+    for outer, ((N, inner_loops), est) in enumerate(zip(config.loops(rgb_only), estimators)):
         if finished.all():
             break
+        solver, conventions = solver_settings(est, rgb_only), conventions_for(est)
+        fine = outer >= config.coarse_loops  # the adaptive stops judge the fine loops only
         made = make_pairs(rgb, depth, K, G, points, obj_ids, renderer, crop_size=config.crop_size, num_views=N,
                           stride=config.stride, clock=clock, masks=masks, conventions=conventions)
         boxes, render_mask = made.boxes, made.pairs.render_mask
-        state = begin(estimator, made.pairs, clock=clock)
+        state = begin(est, made.pairs, clock=clock)
         G_outer, settled = G, finished.clone()
         window = deque(maxlen=config.skip_window)  # the poses before the loop's last skip_window iterations
         for it in range(inner_loops):
             window.append(G)
-            out = inner_step(estimator, state, G, solver_steps=config.solver_steps, solver=solver, renderer=renderer,
+            out = inner_step(est, state, G, solver_steps=config.solver_steps, solver=solver, renderer=renderer,
                              obj_ids=obj_ids, refresh_depth=it + 1 < inner_loops, clock=clock)
             rev, w_r2i = out.revision, out.w_r2i
             stalled |= out.stalled & ~settled
             iterations += (~settled).long()
-            if not adaptive:
+            if not (adaptive and fine):
                 G = out.G
                 continue
             G_new = torch.where(settled[:, None, None], G, out.G)  # settled and finished objects keep their pose
@@ -144,9 +151,9 @@ def refine_objects(
             G = G_new
             if settled.all():
                 break
-        if config.stop_mm is not None:
+        if fine and config.stop_mm is not None:
             finished |= largest_motion_mm(G_outer, G, points) < config.stop_mm
-        if config.skip_mm is not None:
+        if fine and config.skip_mm is not None:
             finished |= largest_motion_mm(window[0], G, points) < config.skip_mm
         history.append(G.clone())
     scores = _score(w_r2i, render_mask) if w_r2i is not None else torch.zeros(len(G))
@@ -158,15 +165,15 @@ def refine_objects(
                       stalled=stalled, iterations=iterations)
 
 
-def _map_chunks(refine_chunk: Callable[[slice], LoopResult], chunks: list[slice], estimator: Any,
-                renderer: Any, parallel: bool = True) -> list[LoopResult]:
-    """The chunks' results in order. With T > 1 torch threads, an estimator and a renderer that say
-    they are ``thread_safe``, chunks refine side by side in T threads of one torch thread each:
+def _map_chunks(refine_chunk: Callable[[slice], LoopResult], chunks: list[slice],
+                estimators: Sequence[Any], renderer: Any, parallel: bool = True) -> list[LoopResult]:
+    """The chunks' results in order. With T > 1 torch threads, estimators (every one the loop runs) and a
+    renderer that say they are ``thread_safe``, chunks refine side by side in T threads of one torch thread each:
     small per-object maps keep two cores busier that way than split inside each operation, and each
     chunk's result is the one-thread result, to the bit."""
     threads = torch.get_num_threads()
     workers = min(threads, len(chunks))
-    if workers < 2 or not (parallel and getattr(estimator, "thread_safe", False)
+    if workers < 2 or not (parallel and all(getattr(e, "thread_safe", False) for e in estimators)
                            and getattr(renderer, "thread_safe", False)):
         return [refine_chunk(c) for c in chunks]
     from ..render.context import lent_context  # here: cir.render loads pyrender

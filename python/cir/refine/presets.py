@@ -48,6 +48,12 @@ class RefineConfig:
             learned network, cir's renderer), the object batches refine side by side, one torch
             thread each, with the poses of a one-thread run; False splits each operation across
             the threads instead.
+        coarse_loops: coarse-to-fine. The first this many outer loops revise correspondences
+            with the ``coarse`` estimator instead of the refiner's own (0, default: none). DIS
+            flow moves a rough pose most of the way at a fraction of a network's cost, so a
+            learned model needs only its last loops; ``num_views`` and ``inner_loops`` tuples
+            give each loop its own counts. The adaptive stops act on the fine loops only.
+        coarse: the registered estimator of the coarse loops (``"dis"``).
     """
 
     outer_loops: int = 3
@@ -61,6 +67,8 @@ class RefineConfig:
     skip_window: int = 3
     object_batch: int | None = None
     parallel_batches: bool = True
+    coarse_loops: int = 0
+    coarse: str = "dis"
 
     def crop_size_for(self, estimator: Any = None) -> tuple[int, int]:
         """(width, height) of the crops with this estimator: explicit, the network's, or 320 x 240."""
@@ -100,6 +108,12 @@ class RefineConfig:
             raise ValueError(f"RefineConfig.object_batch must be None or an int >= 1, got {self.object_batch!r}")
         if not isinstance(self.parallel_batches, bool):
             raise ValueError(f"RefineConfig.parallel_batches must be a bool, got {self.parallel_batches!r}")
+        if not (isinstance(self.coarse_loops, int) and not isinstance(self.coarse_loops, bool)
+                and 0 <= self.coarse_loops <= self.outer_loops):
+            raise ValueError(f"RefineConfig.coarse_loops must be an int in 0..outer_loops ({self.outer_loops}), "
+                             f"got {self.coarse_loops!r}")
+        if not isinstance(self.coarse, str) or not self.coarse:
+            raise ValueError(f"RefineConfig.coarse must be an estimator name such as 'dis', got {self.coarse!r}")
         if self.crop_size is None:
             return self
         if not (isinstance(self.crop_size, (tuple, list)) and len(self.crop_size) == 2

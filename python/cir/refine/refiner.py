@@ -133,7 +133,7 @@ class Refiner:
     def configure(self, **changes: Any) -> "Refiner":
         """Change schedule fields (e.g. ``num_views=7``) in every mode; returns self."""
         for rgb_only, setup in self._modes.items():
-            self._modes[rgb_only] = replace(setup, config=replace(setup.config, **changes).validate())
+            self._modes[rgb_only] = setup.with_config(replace(setup.config, **changes))
         return self
 
     @classmethod
@@ -143,7 +143,8 @@ class Refiner:
         (``"small-synth"``, see :mod:`cir.model.pretrained`) or a checkpoint file."""
         return cls(model=path, preset=preset, **kwargs)
 
-    def _renderer(self, objects: Any):
+    def renderer_for(self, objects: Any):
+        """The renderer this refiner draws ``objects`` with (made once per objects collection)."""
         key = id(objects)
         if key not in self._renderers:
             from ..render import Renderer
@@ -218,7 +219,7 @@ class Refiner:
             warnings.warn(f"Refiner: {self.name} has no RGB network; refining images without depth with DIS flow",
                           stacklevel=2)
             self._warned_rgb = True
-        renderer = self._renderer(objects)
+        renderer = self.renderer_for(objects)
         n_pts = min(len(objects[o].points) for o in obj_ids)
         points = torch.stack([torch.as_tensor(np.asarray(objects[o].points[:n_pts], np.float64)) for o in obj_ids])
         with torch.no_grad():  # inference: no graph through the renders and solver steps
@@ -226,7 +227,7 @@ class Refiner:
                 torch.from_numpy(img).permute(2, 0, 1).contiguous(),
                 None if d is None else torch.from_numpy(d),
                 torch.from_numpy(Kn), obj_ids, points, torch.from_numpy(poses), renderer, setup.estimator, setup.config,
-                masks=mask_t,
+                masks=mask_t, coarse_estimator=setup.coarse,
             )
         confidence = None
         if res.confidence is not None:

@@ -1,0 +1,155 @@
+"""Appearance in the estimator's scores, and the coarse-to-fine funnel (DIS first, the refiner on the best)."""
+import numpy as np
+import pytest
+import torch
+import trimesh
+from PIL import Image
+
+import cir
+from cir.data.objects import make_object
+from cir.data.procedural import _box_uv, _unshare, random_texture
+from cir.estimate.appearance import appearance
+from cir.estimate.scoring import HypothesisScorer, colour_agreement
+from cir.geometry import so3_exp
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+K = np.array([[500.0, 0, 159.5], [0, 500.0, 119.5], [0, 0, 1]])
+W, H = 320, 240
+
+
+def _cube(textured: bool):
+    mesh = _unshare(trimesh.creation.box((0.08, 0.08, 0.08)))
+    if textured:
+        mesh = _box_uv(mesh)
+        mesh.visual = trimesh.visual.TextureVisuals(uv=mesh.visual.uv,
+                                                    image=Image.fromarray(random_texture(np.random.default_rng(3))))
+    else:
+        mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.array([200, 60, 60, 255], np.uint8))
+    return cir.Objects({1: make_object(mesh, 1)})
+
+
+def _scene(objects):
+    from cir.render import Renderer
+
+    gt = np.eye(4)
+    gt[:3, :3] = so3_exp(torch.tensor([[0.5, -0.4, 0.3]], dtype=torch.float64))[0].numpy()
+    gt[:3, 3] = [0.01, -0.005, 0.5]
+    quarter = gt.copy()  # a quarter turn about the cube's own z: the same silhouette and depth
+    quarter[:3, :3] = gt[:3, :3] @ so3_exp(torch.tensor([[0.0, 0.0, np.pi / 2]], dtype=torch.float64))[0].numpy()
+    renderer = Renderer(dict(objects), W, H)
+    view = renderer.render(1, gt, K, width=W, height=H)
+    return renderer, view.rgb[0].astype(np.float32) / 255, view.depth[0], np.stack([gt, quarter])
+
+
+def _scores(objects, rgb, depth, poses, weight):
+    scorer = HypothesisScorer(objects, appearance_weight=weight)
+    mask = depth > 0
+    ys, xs = np.nonzero(mask)
+    box = (xs.min() - 0.5, ys.min() - 0.5, xs.max() + 0.5, ys.max() + 0.5)
+    obs = scorer.observe(box, K, mask, depth, rgb=rgb)
+    off = objects[1].bbox_min + 0.5 * objects[1].bbox_size
+    R = torch.from_numpy(poses[:, :3, :3]).float()
+    t = torch.from_numpy(poses[:, :3, 3] + poses[:, :3, :3] @ off).float()
+    return scorer.score(1, scorer.rotate(1, R), obs, t)
+
+
+def test_colours_tell_a_textured_cube_from_its_quarter_turn_where_masks_and_depth_cannot():
+    objects = _cube(textured=True)
+    _, rgb, depth, poses = _scene(objects)
+    geometric = _scores(objects, rgb, depth, poses, weight=0.0)
+    assert "appearance" not in geometric
+    assert abs(float(geometric["score"][0] - geometric["score"][1])) < 0.03  # a tie without colours
+    with_colour = _scores(objects, rgb, depth, poses, weight=0.3)
+    agree = with_colour["appearance"]
+    assert agree[0] > 0.5 and agree[0] > agree[1] + 0.3, agree
+    assert with_colour["score"][0] > with_colour["score"][1] + 0.05
+    # a flat-coloured cube has nothing to tell: no appearance term in either pose
+    flat = _cube(textured=False)
+    _, rgb, depth, poses = _scene(flat)
+    assert torch.equal(_scores(flat, rgb, depth, poses, weight=0.3)["appearance"], torch.zeros(2))
+
+
+def test_colour_agreement_is_a_correlation_that_ignores_gain_and_offset():
+    g = torch.Generator().manual_seed(0)
+    observed = torch.rand(8, 8, 3, generator=g)
+    cells = torch.ones(3, 8, 8, dtype=torch.bool)
+    rendered = torch.stack([0.5 * observed + 0.2, torch.rand(8, 8, 3, generator=g), torch.full((8, 8, 3), 0.4)])
+    a = colour_agreement(rendered, observed, cells)
+    assert a[0] == pytest.approx(1.0, abs=1e-5) and a[1] < 0.3 and a[2] == 0  # flat: no verdict
+    cells[0] = False
+    cells[0, :1, :3] = True  # fewer than 4 cells: no verdict
+    assert colour_agreement(rendered, observed, cells)[0] == 0
+
+
+def test_rendered_texture_agreement_prefers_the_true_pose():
+    objects = _cube(textured=True)
+    renderer, rgb, _, poses = _scene(objects)
+    pts = torch.from_numpy(np.asarray(objects[1].points, np.float64))[None].expand(2, -1, -1)
+    a = appearance(torch.from_numpy(rgb).permute(2, 0, 1), torch.from_numpy(K), torch.from_numpy(poses), pts,
+                   [1, 1], renderer)
+    assert a.agreement[0] > 0.6 and a.agreement[0] > a.agreement[1] + 0.3, a.agreement
+    assert (a.texture > 0).all()
+
+
+def _rotation_error_deg(R_true, R):
+    return np.degrees(np.arccos(np.clip((np.trace(R_true.T @ R) - 1) / 2, -1, 1)))
+
+
+def test_hypothesis_scores_with_colours_rank_the_true_face_first():
+    objects = _cube(textured=True)
+    _, rgb, depth, poses = _scene(objects)
+    mask = depth > 0
+    ys, xs = np.nonzero(mask)
+    det = cir.Detection(obj_id=1, box=(xs.min(), ys.min(), np.ptp(xs) + 1, np.ptp(ys) + 1), mask=mask)
+    errors = {}
+    for weight in (0.0, 0.3):  # 0: the scores of masks and depth alone, which tie over the cube's 24 turns
+        out = cir.Estimator(objects=objects, refiner=None, refine_top=0, appearance_weight=weight).estimate(
+            rgb, depth, K, [det])
+        errors[weight] = _rotation_error_deg(poses[0, :3, :3], out.poses[0, :3, :3])
+    assert errors[0.3] < 15 < errors[0.0], errors
+
+
+class _Recording:
+    """A Refiner that notes the poses it is asked to refine."""
+
+    def __init__(self, refiner):
+        self.refiner, self.calls = refiner, []
+
+    def refine(self, rgb, depth, K, obj_ids, poses, **kwargs):
+        self.calls.append((list(obj_ids), np.array(poses)))
+        return self.refiner.refine(rgb, depth, K, obj_ids, poses, **kwargs)
+
+    def renderer_for(self, objects):
+        return self.refiner.renderer_for(objects)
+
+
+def test_the_funnel_refines_the_best_coarse_results_with_the_refiner():
+
+    objects = _cube(textured=True)
+    renderer, rgb, depth, poses = _scene(objects)
+    mask = depth > 0
+    ys, xs = np.nonzero(mask)
+    det = cir.Detection(obj_id=1, box=(xs.min(), ys.min(), np.ptp(xs) + 1, np.ptp(ys) + 1), mask=mask)
+    coarse = _Recording(cir.Refiner(model="dis", preset="fast", objects=objects))
+    fine = _Recording(cir.Refiner(model="dis", preset="fast", objects=objects))
+    est = cir.Estimator(objects=objects, refiner=fine, coarse=coarse, refine_top=3, fine_top=1)
+    out = est.estimate(rgb, depth, K, [det, det])
+    assert [len(ids) for ids, _ in coarse.calls] == [6] and [len(ids) for ids, _ in fine.calls] == [2]
+    # the refiner starts from coarse results, the best re-scored of each detection
+    started = fine.calls[0][1]
+    assert all(any(np.allclose(p, c) for c in out.coarse_poses[i]) for i, p in enumerate(started))
+    assert np.isfinite(out.refined_scores).sum() == 2 and set(out.ranks) <= {0, 1, 2}
+    assert {"coarse", "rescore", "refine", "final"} <= set(out.timings) and out.timings["coarse"] > 0
+    for pose in out.poses:  # the textured cube's face turned to the camera
+        assert _rotation_error_deg(poses[0, :3, :3], pose[:3, :3]) < 15
+
+
+@pytest.mark.parametrize("kwargs, match", [(dict(fine_top=0), "fine_top"), (dict(fine_top=True), "fine_top"),
+                                           (dict(appearance_weight=1.5), "appearance_weight"),
+                                           (dict(appearance_weight=None), "appearance_weight"),
+                                           (dict(coarse="dis"), "coarse must be a cir.Refiner")])
+def test_funnel_settings_are_checked(kwargs, match):
+    objects = _cube(textured=False)
+    with pytest.raises((ValueError, TypeError), match=match):
+        cir.Estimator(objects=objects, refiner=None, refine_top=0, **kwargs)
