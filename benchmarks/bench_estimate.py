@@ -19,10 +19,12 @@ the batch, so it is what ``--refine-top 1`` gives, without its time) and the "un
 
     python benchmarks/bench_estimate.py --configs dis:rgbd:600:4,dis:rgbd:150:4 [--name NAME]
 
-A config is METHOD:MODE:HYPOTHESES:TOP_K[:FINE_TOP[:APPEARANCE]], METHOD ``dis``, a shipped model's
-name or a checkpoint. With FINE_TOP the estimate is a funnel: DIS (``--coarse-preset``) refines the
-TOP_K hypotheses, the render agreement re-scores them and METHOD refines the best FINE_TOP.
-APPEARANCE is the estimator's ``appearance_weight`` (default its own; 0: masks and depth only).
+A config is METHOD:MODE:HYPOTHESES:TOP_K[:FINE_TOP[:APPEARANCE[:START[:ACCEPT]]]], METHOD ``dis``, a shipped
+model's name or a checkpoint. With FINE_TOP the estimate is a funnel: DIS (``--coarse-preset``)
+refines the TOP_K hypotheses, the render agreement re-scores them and METHOD refines the best
+FINE_TOP, from DIS's pose or (START ``hypothesis``) from the hypothesis it was picked by.
+APPEARANCE is the estimator's ``appearance_weight`` (default its own; 0: masks and depth only);
+ACCEPT its ``accept_score`` (a detection whose DIS result agrees at least this well skips METHOD).
 
 Besides AR, each row reports, on the objects whose shape is symmetric but whose texture is not
 (procedural textured superquadrics and solids of revolution; a ``heldout_meshes.py`` set's list),
@@ -135,11 +137,15 @@ def main() -> None:
         n_hyp, k = int(n_hyp), int(k)
         refiner = (make_refiner(objects, flow="dis", preset=args.preset) if method == "dis"
                    else make_refiner(objects, weights=method, preset=args.preset))
-        options = {}
+        options = {"coarse": None}  # no funnel unless FINE_TOP is given
         if funnel and funnel[0]:
             options = dict(coarse=make_refiner(objects, flow="dis", preset=args.coarse_preset), fine_top=int(funnel[0]))
         if len(funnel) > 1 and funnel[1]:
             options["appearance_weight"] = float(funnel[1])
+        if len(funnel) > 2 and funnel[2]:
+            options["fine_start"] = funnel[2]
+        if len(funnel) > 3 and funnel[3]:
+            options["accept_score"] = float(funnel[3])
         est = Estimator(objects=objects, refiner=refiner, hypotheses=n_hyp, refine_top=k, **options)
         load0 = os.getloadavg()[0]
         start = time.perf_counter()
@@ -162,7 +168,8 @@ def main() -> None:
                 "method": os.path.basename(method), "mode": mode, "hypotheses": n_hyp,
                 "hypotheses_after_symmetry": [min(hyps), max(hyps)], "refine_top": k, "pick": pick,
                 "fine_top": est.fine_top if est.coarse is not None else None,
-                "appearance_weight": est.appearance_weight,
+                "appearance_weight": est.appearance_weight, "fine_start": est.fine_start,
+                "accept_score": est.accept_score,
                 "symmetric_textured_within_15deg": rotations_within(ds, ests, symmetric, 15.0),
                 "measured_time": measured, "images": run.images, "detections": n_det, "targets": sc.targets_count,
                 "ar": sc.average_recall, **{f"ar_{m}": sc.average_recall_of(m) for m in sc.tables},

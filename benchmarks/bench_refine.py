@@ -32,6 +32,8 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import shlex
+import sys
 import tempfile
 import time
 
@@ -122,7 +124,7 @@ def main() -> None:
                 "variant": variant, "threads": nthreads, "objects": run.objects, "images": run.images, "skipped": run.skipped,
                 "config": {k: getattr(used.config, k, None) for k in ("outer_loops", "inner_loops", "solver_steps",
                                                                 "crop_size", "stop_mm", "skip_mm", "skip_window",
-                                                                "object_batch", "parallel_batches")}
+                                                                "object_batch", "parallel_batches", "coarse_loops")}
                 | {"winograd": args.winograd, "precision": getattr(used.estimator, "precision", None)}
                 | {"views": used.config.views_for(mode == "rgb")},
                 "iterations_per_object": run.iterations / n,
@@ -166,6 +168,7 @@ def main() -> None:
                     "noise_seed": args.noise_seed, "targets": before.targets_count, "estimates": len(init)},
         "noise": {"euler_std_deg": 15.0, "translation_std_m": [0.01, 0.01, 0.05]},
         "scoring_s": score_s,
+        "command": " ".join(["python", "benchmarks/bench_refine.py", *map(shlex.quote, sys.argv[1:])]),
         "rows": rows,
     }
     write_report(args.out, "bench_refine", result, "Refinement on a cir synth test set (held-out objects)", table)

@@ -186,6 +186,8 @@ def test_estimate_cli_argument_errors(hidden_split, tmp_path, capsys):
     assert main(base + ["--hypotheses", "0"]) == 2
     assert "--hypotheses" in capsys.readouterr().err
     assert main(base + ["--refine-top", "-2"]) == 2
+    assert main(base + ["--fine-top", "-1"]) == 2
+    assert "--fine-top must be 0 or more" in capsys.readouterr().err
     assert main(["estimate", "--dataset", str(tmp_path / "nothing"), "--detections", dets, "--out", "x.csv"]) == 2
     assert "not found" in capsys.readouterr().err
     assert main(base[:4] + [str(tmp_path / "missing.json")] + base[5:]) == 2

@@ -42,12 +42,17 @@ def _scene(objects):
     return renderer, view.rgb[0].astype(np.float32) / 255, view.depth[0], np.stack([gt, quarter])
 
 
-def _scores(objects, rgb, depth, poses, weight):
-    scorer = HypothesisScorer(objects, appearance_weight=weight)
+def _detection(depth):
+    """The cube's detection: its rendered silhouette and box."""
     mask = depth > 0
     ys, xs = np.nonzero(mask)
-    box = (xs.min() - 0.5, ys.min() - 0.5, xs.max() + 0.5, ys.max() + 0.5)
-    obs = scorer.observe(box, K, mask, depth, rgb=rgb)
+    return cir.Detection(obj_id=1, box=(xs.min(), ys.min(), np.ptp(xs) + 1, np.ptp(ys) + 1), mask=mask)
+
+
+def _scores(objects, rgb, depth, poses, weight):
+    scorer = HypothesisScorer(objects, appearance_weight=weight)
+    det = _detection(depth)
+    obs = scorer.observe(det.box_xyxy, K, det.get_mask(depth.shape), depth, rgb=rgb)
     off = objects[1].bbox_min + 0.5 * objects[1].bbox_size
     R = torch.from_numpy(poses[:, :3, :3]).float()
     t = torch.from_numpy(poses[:, :3, 3] + poses[:, :3, :3] @ off).float()
@@ -99,9 +104,7 @@ def _rotation_error_deg(R_true, R):
 def test_hypothesis_scores_with_colours_rank_the_true_face_first():
     objects = _cube(textured=True)
     _, rgb, depth, poses = _scene(objects)
-    mask = depth > 0
-    ys, xs = np.nonzero(mask)
-    det = cir.Detection(obj_id=1, box=(xs.min(), ys.min(), np.ptp(xs) + 1, np.ptp(ys) + 1), mask=mask)
+    det = _detection(depth)
     errors = {}
     for weight in (0.0, 0.3):  # 0: the scores of masks and depth alone, which tie over the cube's 24 turns
         out = cir.Estimator(objects=objects, refiner=None, refine_top=0, appearance_weight=weight).estimate(
@@ -125,12 +128,9 @@ class _Recording:
 
 
 def test_the_funnel_refines_the_best_coarse_results_with_the_refiner():
-
     objects = _cube(textured=True)
-    renderer, rgb, depth, poses = _scene(objects)
-    mask = depth > 0
-    ys, xs = np.nonzero(mask)
-    det = cir.Detection(obj_id=1, box=(xs.min(), ys.min(), np.ptp(xs) + 1, np.ptp(ys) + 1), mask=mask)
+    _, rgb, depth, poses = _scene(objects)
+    det = _detection(depth)
     coarse = _Recording(cir.Refiner(model="dis", preset="fast", objects=objects))
     fine = _Recording(cir.Refiner(model="dis", preset="fast", objects=objects))
     est = cir.Estimator(objects=objects, refiner=fine, coarse=coarse, refine_top=3, fine_top=1)
@@ -143,12 +143,19 @@ def test_the_funnel_refines_the_best_coarse_results_with_the_refiner():
     assert {"coarse", "rescore", "refine", "final"} <= set(out.timings) and out.timings["coarse"] > 0
     for pose in out.poses:  # the textured cube's face turned to the camera
         assert _rotation_error_deg(poses[0, :3, :3], pose[:3, :3]) < 15
+    # a coarse result that agrees well enough is kept: the refiner never runs
+    fine.calls.clear()
+    kept = cir.Estimator(objects=objects, refiner=fine, coarse=coarse, refine_top=3, accept_score=0.0).estimate(
+        rgb, depth, K, [det])
+    assert fine.calls == [] and np.allclose(kept.poses[0], kept.coarse_poses[0, kept.ranks[0]])
 
 
 @pytest.mark.parametrize("kwargs, match", [(dict(fine_top=0), "fine_top"), (dict(fine_top=True), "fine_top"),
                                            (dict(appearance_weight=1.5), "appearance_weight"),
                                            (dict(appearance_weight=None), "appearance_weight"),
-                                           (dict(coarse="dis"), "coarse must be a cir.Refiner")])
+                                           (dict(coarse="dis"), "coarse must be a cir.Refiner"),
+                                           (dict(coarse=3), "coarse must be"), (dict(fine_start="dis"), "fine_start"),
+                                           (dict(accept_score=2.0), "accept_score")])
 def test_funnel_settings_are_checked(kwargs, match):
     objects = _cube(textured=False)
     with pytest.raises((ValueError, TypeError), match=match):

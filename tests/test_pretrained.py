@@ -32,11 +32,18 @@ def test_from_pretrained_small_synth():
     assert isinstance(rgbd.estimator, NetworkEstimator) and not rgbd.estimator.config.rgb_only
     assert isinstance(rgb.estimator, NetworkEstimator) and rgb.estimator.config.rgb_only
     assert rgbd.config.crop_size == rgb.config.crop_size == model.crop_size
-    assert rgbd.config.views_for(False) == 7 and rgb.config.views_for(True) == 7  # 7 measured as good as 13
-    assert (rgbd.config.skip_mm, rgbd.config.skip_window) == (3.0, 3) and rgb.config.skip_mm is None  # RGB-D's only
-    for preset, (outer, inner) in model.schedules.items():
-        cfg = cir.Refiner.from_pretrained("small-synth", preset=preset).config
-        assert (cfg.outer_loops, cfg.inner_loops) == (outer, inner)
+    for preset, fields in model.schedules.items():
+        for rgb_only, mode in ((False, "rgbd"), (True, "rgb")):
+            cfg = cir.Refiner.from_pretrained("small-synth", preset=preset).setup(rgb_only).config
+            want = {k: v for k, v in fields.items() if k not in ("rgbd", "rgb")} | fields.get(mode, {})
+            assert all(getattr(cfg, k) == v for k, v in want.items()), (preset, mode)
+    # a mode's own fields: RGB keeps its 7 views in the default schedule
+    assert cir.Refiner.from_pretrained("small-synth").setup(True).config.views_for(True) == 7
+    # the schedule before the fast path stays, as "accurate", with every outer loop
+    accurate = cir.Refiner.from_pretrained("small-synth", preset="accurate")
+    for rgb_only in (False, True):
+        cfg = accurate.setup(rgb_only).config
+        assert (cfg.outer_loops, cfg.inner_loops, cfg.views_for(rgb_only), cfg.skip_mm) == (3, 10, 7, None)
 
 
 def test_the_default_refiner_is_the_shipped_model_and_dis_is_training_free():
@@ -97,9 +104,11 @@ def test_a_shipped_models_mode_options_reach_each_modes_schedule(monkeypatch):
     model = replace(PRETRAINED["small-synth"], rgbd_options={"object_batch": 2}, rgb_options={"num_views": 5})
     monkeypatch.setitem(estimators.PRETRAINED, "small-synth", model)
     modes = estimators.resolve_model("small-synth", preset="fast")
-    assert modes[False].config.object_batch == 2 and modes[False].config.views_for(False) == 7
+    fast_views = model.schedules["fast"]["num_views"]
+    assert modes[False].config.object_batch == 2 and modes[False].config.views_for(False) == fast_views
     assert modes[True].config.views_for(True) == 5 and modes[True].config.object_batch != 2  # RGB-D's only
-    assert (modes[True].config.outer_loops, modes[True].config.inner_loops) == model.schedules["fast"]
+    fast = model.schedules["fast"]
+    assert (modes[True].config.outer_loops, modes[True].config.inner_loops) == (fast["outer_loops"], fast["inner_loops"])
 
 
 def test_precision_reaches_both_networks_and_dis_ignores_it():

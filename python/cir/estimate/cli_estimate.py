@@ -43,6 +43,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hypotheses", type=int, default=DEFAULT_HYPOTHESES,
                         help=f"rotations in the SO(3) grid before symmetry reduction (default {DEFAULT_HYPOTHESES})")
     parser.add_argument("--refine-top", type=int, default=4, help="hypotheses refined per detection (default 4)")
+    parser.add_argument("--fine-top", type=int, default=1,
+                        help="with a learned refiner: DIS refines the --refine-top hypotheses first, their render "
+                             "agreement re-scores them and the learned model refines the best N (default 1); "
+                             "0: the learned model refines them all")
     targets = parser.add_mutually_exclusive_group()
     targets.add_argument("--targets", default=None,
                          help="targets JSON (default: the dataset's test_targets_bop19.json when there is one): "
@@ -196,6 +200,9 @@ def run(args: argparse.Namespace) -> int:
     if args.refine_top < 0:
         _stderr(f"error: --refine-top must be 0 or more, got {args.refine_top}")
         return 2
+    if args.fine_top < 0:
+        _stderr(f"error: --fine-top must be 0 or more, got {args.fine_top}")
+        return 2
     if not np.isfinite(args.min_score):
         _stderr(f"error: --min-score must be a finite number, got {args.min_score}")
         return 2
@@ -220,7 +227,9 @@ def run(args: argparse.Namespace) -> int:
             import torch
 
             torch.set_num_threads(args.threads)
-        estimator = Estimator(objects=objects, refiner=refiner, hypotheses=args.hypotheses, refine_top=args.refine_top)
+        funnel = {"fine_top": args.fine_top} if args.fine_top else {"coarse": None}
+        estimator = Estimator(objects=objects, refiner=refiner, hypotheses=args.hypotheses, refine_top=args.refine_top,
+                              **funnel)
         if info.is_main:
             print(f"cir estimate: {len(kept)} of {len(dets)} detection(s) kept"
                   + (" (targets)" if targets is not None else "") + f", {len(estimator.grid)} rotation hypotheses",

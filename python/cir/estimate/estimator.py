@@ -63,6 +63,13 @@ class EstimateOutput:
     coarse_poses: np.ndarray | None = None  # (M, K, 4, 4) the hypotheses after the coarse refiner (a funnel)
 
 
+def coarse_refiner(objects: Any = None) -> Any:
+    """The funnel's first refiner: DIS flow on a cheap schedule (measured in benchmarks/README.md)."""
+    from ..refine.refiner import Refiner
+
+    return Refiner(model="dis", preset="fast", objects=objects)
+
+
 class Estimator:
     """Poses from detections (see the module docstring).
 
@@ -75,17 +82,23 @@ class Estimator:
         resolution: side of the scoring crop in cells (default 40).
         final_weight: weight of the refiner's confidence in the final score (the rest is the
             render-and-compare score of the refined pose).
-        coarse: a :class:`cir.Refiner` (typically ``Refiner(model="dis")``) that refines the
-            ``refine_top`` hypotheses first; None (default): ``refiner`` refines them all.
+        coarse: a :class:`cir.Refiner` that refines the ``refine_top`` hypotheses first; ``"auto"``
+            (default): :func:`coarse_refiner` (DIS flow) in front of a learned ``refiner``, none in front
+            of DIS; None: ``refiner`` refines them all.
         fine_top: with ``coarse``, how many of its results per detection ``refiner`` refines
             (default 1), the best by render agreement.
         appearance_weight: share of the texture agreement in every render-agreement score
             (the rest: mask and depth); 0 leaves texture out.
+        fine_start: where ``refiner`` starts in a funnel: ``"coarse"`` (the coarse refiner's pose) or
+            ``"hypothesis"`` (the hypothesis the coarse refiner picked it by).
+        accept_score: in a funnel, a detection whose best coarse result agrees with the observation at
+            least this well keeps it and skips ``refiner`` (None, default: every detection goes on).
     """
 
     def __init__(self, objects: Any = None, refiner: Any = None, *, hypotheses: int = DEFAULT_HYPOTHESES,
                  refine_top: int = 4, resolution: int = 40, n_points: int = 3000, final_weight: float = 0.25,
-                 coarse: Any = None, fine_top: int = 1, appearance_weight: float = 0.3):
+                 coarse: Any = "auto", fine_top: int = 1, appearance_weight: float = 0.3,
+                 fine_start: str = "coarse", accept_score: float | None = None):
         if refiner is None and refine_top:
             from ..refine.refiner import Refiner
 
@@ -100,8 +113,18 @@ class Estimator:
                 raise ValueError(f"Estimator: {name} must be a number in [0, 1], got {value!r}")
         if isinstance(fine_top, bool) or not isinstance(fine_top, int) or fine_top < 1:
             raise ValueError(f"Estimator: fine_top must be an int >= 1, got {fine_top!r}")
+        if accept_score is not None and (isinstance(accept_score, bool) or not isinstance(accept_score, (int, float))
+                                         or not 0.0 <= accept_score <= 1.0):
+            raise ValueError(f"Estimator: accept_score must be None or a number in [0, 1], got {accept_score!r}")
+        if fine_start not in ("coarse", "hypothesis"):
+            raise ValueError(f"Estimator: fine_start must be 'coarse' or 'hypothesis', got {fine_start!r}")
+        if isinstance(coarse, str) and coarse == "auto":
+            from ..refine.dis import DisEstimator
+
+            learned = refiner is not None and not isinstance(getattr(refiner, "estimator", None), (DisEstimator, type(None)))
+            coarse = coarse_refiner(objects) if learned and refine_top else None
         if coarse is not None and not callable(getattr(coarse, "refine", None)):
-            raise TypeError(f"Estimator: coarse must be a cir.Refiner (or None), got {type(coarse).__name__}")
+            raise TypeError(f"Estimator: coarse must be a cir.Refiner, 'auto' or None, got {coarse!r}")
         self.objects = objects
         self.refiner = refiner
         self.coarse = coarse if refine_top else None
@@ -109,6 +132,8 @@ class Estimator:
         self.fine_top = min(fine_top, max(refine_top, 1)) if coarse is not None else max(refine_top, 1)
         self.final_weight = float(final_weight)
         self.appearance_weight = float(appearance_weight)
+        self.fine_start = fine_start
+        self.accept_score = accept_score
         self.grid = rotation_grid(hypotheses)  # validates the count
         self.spacing = grid_spacing(hypotheses)
         self.scorer = HypothesisScorer(objects, resolution=resolution, n_points=n_points,
@@ -224,6 +249,11 @@ class Estimator:
                 jobs = [(i, j) for i in range(M) for j in self._best(agreement[i], self.fine_top)]
                 # the final pick is among the finalists (a detection without any keeps its candidates)
                 candidates = jobs + [(i, j) for i, j in candidates if i not in {i2 for i2, _ in jobs}]
+                if self.accept_score is not None:  # good enough already: no fine refinement
+                    jobs = [(i, j) for i, j in jobs if not np.nanmax(agreement[i]) >= self.accept_score]
+                if self.fine_start == "hypothesis":
+                    for i, j in jobs:
+                        refined[i, j] = init[i, j]
                 timings["rescore"] += time.perf_counter() - t0
             t0 = time.perf_counter()
             if jobs:

@@ -23,9 +23,11 @@ class PretrainedModel:
     name: str
     rgbd_file: str  # inside WEIGHTS_DIR
     rgb_file: str | None
-    schedules: dict[str, tuple[int, int]] = field(default_factory=dict)  # preset -> (outer, inner) loops
+    # preset -> RefineConfig fields of both modes (outer_loops, inner_loops, num_views, skip_mm, ...), and
+    # under "rgbd" / "rgb" a dict of one mode's own
+    schedules: dict[str, dict[str, Any]] = field(default_factory=dict)
     crop_size: tuple[int, int] | None = None  # (width, height) at test time; None: the size it trained at
-    # RefineConfig fields for every preset of one mode (e.g. the RGB network's number of views)
+    # RefineConfig fields for every preset of one mode, over the preset's
     rgbd_options: dict[str, Any] = field(default_factory=dict)
     rgb_options: dict[str, Any] = field(default_factory=dict)
     precision: str = "float32"  # both networks' NetworkEstimator.precision
@@ -43,14 +45,16 @@ class PretrainedModel:
 PRETRAINED: dict[str, PretrainedModel] = {
     "small-synth": PretrainedModel(
         name="small-synth", rgbd_file="small-synth-rgbd.pth", rgb_file="small-synth-rgb.pth",
-        # default measured on a validation set (cir synth --seed 11); fast / accurate are not tuned
-        schedules={"fast": (2, 6), "default": (3, 10), "accurate": (4, 10)},
+        # "accurate": the schedule picked on the seed-11 set (3 x 10 loops, 7 views) with every outer loop
+        # run; "default": the fast path, measured against it (benchmarks/README.md, "The fast path")
+        schedules={
+            "fast": {"outer_loops": 2, "inner_loops": 10, "num_views": 3},
+            # RGB keeps 7 views: 3 lost 0.04 on seed 7
+            "default": {"outer_loops": 3, "inner_loops": 10, "num_views": (3, 3, 7), "skip_mm": 3.0, "skip_window": 3,
+                        "rgb": {"num_views": 7, "skip_mm": None}},
+            "accurate": {"outer_loops": 3, "inner_loops": 10, "num_views": 7},
+        },
         crop_size=(192, 144),  # trained at 128 x 96; larger test crops measured better (AR 0.573 vs 0.551 at 160 x 120)
-        # measured on seeds 11, 7, 13 and 17 (README, "Adaptive outer loops and 7 RGB views"):
-        # RGB-D objects skip their last outer loops once the last 3 inner steps moved them < 3 mm
-        # (benchmarks/sweep_stop.py; 5 mm lost 0.017 on seed 7); RGB at 7 views, not the paper's 13
-        rgbd_options={"skip_mm": 3.0, "skip_window": 3},
-        rgb_options={"num_views": 7},
         # mixed (bfloat16 but the feature encoder) where the CPU has bfloat16 instructions, else float32:
         # measured on seeds 11, 7 and 13 in both modes and a fresh seed 19 (README, "Mixed precision")
         precision="auto",

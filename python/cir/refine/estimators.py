@@ -69,10 +69,11 @@ def _dis(preset: str, config: RefineConfig | None) -> ModeSetup:
 def _shipped_schedule(model: PretrainedModel, preset: str, rgb_only: bool) -> RefineConfig:
     if preset not in model.schedules:
         return named_preset(preset, learned=True)  # names the valid presets in its error
-    outer, inner = model.schedules[preset]
+    fields = dict(model.schedules[preset])
+    mode_fields = fields.pop("rgb", {}) if rgb_only else fields.pop("rgbd", {})
+    fields.pop("rgbd" if rgb_only else "rgb", None)
     options = model.rgb_options if rgb_only else model.rgbd_options
-    return named_preset(preset, learned=True, **({"outer_loops": outer, "inner_loops": inner,
-                                                   "crop_size": model.crop_size} | options))
+    return named_preset(preset, learned=True, **({"crop_size": model.crop_size} | fields | mode_fields | options))
 
 
 def resolve_model(model: str | os.PathLike | None = None, *, preset: str = "default", config: RefineConfig | None = None,
