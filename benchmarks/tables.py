@@ -38,8 +38,9 @@ def _check_rows(name: str, result: dict, keys: tuple[str, ...]) -> None:
 
 
 def _set_name(result: dict) -> str:
-    root = result["dataset"]["root"].rstrip("/")
-    return "pybullet meshes" if "pb" in os.path.basename(root) else f"seed {result['dataset']['seed']}"
+    data = result["dataset"]
+    name = "pybullet meshes" if "pb" in os.path.basename(data["root"].rstrip("/")) else f"seed {data['seed']}"
+    return name + (f" ({data['scenes']} scene)" if data.get("scenes") == 1 else "")
 
 
 def _schedule(config: dict) -> str:
