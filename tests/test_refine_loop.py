@@ -385,3 +385,25 @@ def test_coarse_loops_revise_with_the_coarse_estimator_then_the_refiner_own(scen
 def test_coarse_settings_are_checked(changes):
     with pytest.raises(ValueError, match="RefineConfig.coarse"):
         RefineConfig(outer_loops=3, **changes).validate()
+
+
+def test_per_loop_tuples_refit_to_a_new_number_of_outer_loops():
+    from cir.refine.presets import fit_per_loop
+
+    assert fit_per_loop((3, 3, 7), 1) == (7,) and fit_per_loop((3, 3, 7), 2) == (3, 7)
+    assert fit_per_loop((3, 3, 7), 4) == (3, 3, 3, 7) and fit_per_loop((5,), 3) == (5, 5, 5)
+    assert fit_per_loop(7, 2) == 7 and fit_per_loop(None, 2) is None and fit_per_loop((3, 7), 2) == (3, 7)
+
+
+def test_configure_outer_loops_keeps_a_per_loop_schedule_valid():
+    import cir
+
+    ref = cir.Refiner(model="dis").configure(num_views=(3, 3, 7), inner_loops=(2, 2, 4))
+    ref.configure(outer_loops=2)
+    assert ref.config.loops(False) == [(3, 2), (7, 4)]
+    ref.configure(outer_loops=1, inner_loops=5)  # given fields are taken as they are
+    assert ref.config.loops(False) == [(7, 5)]
+    with pytest.raises(ValueError, match="RefineConfig.outer_loops"):
+        ref.configure(outer_loops="2")
+    with pytest.raises(ValueError, match="RefineConfig.num_views"):
+        ref.configure(outer_loops=2, num_views=(3, 3, 7))

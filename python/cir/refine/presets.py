@@ -125,6 +125,19 @@ class RefineConfig:
         return self
 
 
+def fit_per_loop(value: Any, outer_loops: int) -> Any:
+    """A per-loop tuple (``num_views``, ``inner_loops``) for another number of outer loops: the last
+    entry stays the last loop's, the others come from the start (repeating the one before the last);
+    an int or None is returned as it is."""
+    if not isinstance(value, (tuple, list)) or len(value) == outer_loops:
+        return value
+    value = tuple(value)
+    if outer_loops <= len(value):
+        return value[:outer_loops - 1] + value[-1:]
+    filler = value[-2] if len(value) > 1 else value[-1]
+    return value[:-1] + (filler,) * (outer_loops - len(value)) + value[-1:]
+
+
 def _per_loop(value: int | tuple[int, ...], outer_loops: int) -> tuple[int, ...]:
     return tuple(value) if isinstance(value, (tuple, list)) else (value,) * outer_loops
 

@@ -20,7 +20,7 @@ import torch
 
 from .estimators import ModeSetup, resolve_model
 from .loop import refine_objects
-from .presets import RefineConfig
+from .presets import RefineConfig, fit_per_loop
 from .views import GRID_OFFSET
 from . import validate as _validate  # the module: refine's argument check_depth hides its function
 
@@ -131,9 +131,16 @@ class Refiner:
         return self
 
     def configure(self, **changes: Any) -> "Refiner":
-        """Change schedule fields (e.g. ``num_views=7``) in every mode; returns self."""
+        """Change schedule fields (e.g. ``num_views=7``) in every mode; returns self. A new
+        ``outer_loops`` refits the per-loop tuples it is not given (``num_views=(3, 3, 7)`` becomes
+        ``(3, 7)`` for two loops: the last loop keeps its count)."""
         for rgb_only, setup in self._modes.items():
-            self._modes[rgb_only] = setup.with_config(replace(setup.config, **changes))
+            fitted = {}
+            n = changes.get("outer_loops")
+            if isinstance(n, int) and not isinstance(n, bool) and n >= 1:
+                fitted = {k: fit_per_loop(getattr(setup.config, k), n)
+                          for k in ("num_views", "inner_loops") if k not in changes}
+            self._modes[rgb_only] = setup.with_config(replace(setup.config, **(fitted | changes)))
         return self
 
     @classmethod
