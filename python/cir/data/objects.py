@@ -10,7 +10,7 @@ import json
 import os
 import warnings
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import trimesh
@@ -196,6 +196,13 @@ def read_models_info(models_dir: str | os.PathLike) -> dict[int, dict]:
             raise ValueError(f"{path}: entry {key!r} must be an object")
         out[obj_id] = entry
     return out
+
+
+def stacked_points(objects: Mapping[int, ObjectModel], obj_ids: Sequence[int]) -> np.ndarray:
+    """(B, P, 3) float64 model points of the objects ``obj_ids`` (repeats allowed), each cut to the
+    smallest object's point count."""
+    n = min(len(objects[o].points) for o in obj_ids)
+    return np.stack([np.asarray(objects[o].points[:n], np.float64) for o in obj_ids])
 
 
 def load_objects(

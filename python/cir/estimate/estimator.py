@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..data.objects import stacked_points
 from .detections import as_detections
 from .hypotheses import (DEFAULT_HYPOTHESES, grid_spacing, initial_translation, model_centre, reduce_by_symmetry,
                          rotation_angle, rotation_grid, symmetry_rotations)
@@ -322,8 +323,7 @@ class Estimator:
             from .appearance import appearance
 
             ids = [dets[i].obj_id for i, _ in jobs]
-            n_pts = min(len(self.objects[o].points) for o in ids)
-            pts = torch.stack([torch.as_tensor(np.asarray(self.objects[o].points[:n_pts], np.float64)) for o in ids])
+            pts = torch.from_numpy(stacked_points(self.objects, ids))
             app = appearance(torch.from_numpy(img).permute(2, 0, 1).float(), torch.from_numpy(K),
                              torch.from_numpy(np.stack([poses[i, j] for i, j in jobs])), pts, ids, renderer)
             a = self.appearance_weight

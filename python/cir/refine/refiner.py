@@ -18,6 +18,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
+from ..data.objects import stacked_points
 from .estimators import ModeSetup, resolve_model
 from .loop import refine_objects
 from .presets import RefineConfig, fit_per_loop
@@ -227,8 +228,7 @@ class Refiner:
                           stacklevel=2)
             self._warned_rgb = True
         renderer = self.renderer_for(objects)
-        n_pts = min(len(objects[o].points) for o in obj_ids)
-        points = torch.stack([torch.as_tensor(np.asarray(objects[o].points[:n_pts], np.float64)) for o in obj_ids])
+        points = torch.from_numpy(stacked_points(objects, obj_ids))
         with torch.no_grad():  # inference: no graph through the renders and solver steps
             res = refine_objects(
                 torch.from_numpy(img).permute(2, 0, 1).contiguous(),
