@@ -11,7 +11,7 @@ import trimesh
 from PIL import Image
 
 from cir.data.bop import write_models
-from cir.data.objects import load_object, load_objects, make_object, mesh_diameter
+from cir.data.objects import hull_points, load_object, load_objects, make_object, mesh_diameter
 from cir.data.ply import write_ply
 from cir.data.procedural import KINDS, procedural_objects
 
@@ -52,6 +52,24 @@ def test_diameter_is_largest_vertex_distance():
     pts = rng.normal(size=(500, 3)) * [3.0, 1.0, 0.5]
     brute = max(np.linalg.norm(pts[i] - pts, axis=1).max() for i in range(len(pts)))
     assert mesh_diameter(pts) == pytest.approx(brute, rel=1e-12)
+
+
+def test_diameter_searches_the_hull_only():
+    # Points inside a unit sphere plus 300 on it: the diameter's search keeps the 300.
+    rng = np.random.default_rng(1)
+    inner = rng.normal(size=(3000, 3))
+    inner *= (rng.random((3000, 1)) * 0.9 / np.linalg.norm(inner, axis=1, keepdims=True))
+    shell = rng.normal(size=(300, 3))
+    shell /= np.linalg.norm(shell, axis=1, keepdims=True)
+    pts = np.concatenate([inner, shell])
+    hull = hull_points(pts)
+    assert len(hull) == 300
+    np.testing.assert_allclose(np.linalg.norm(hull, axis=1), 1.0)
+    brute = max(np.linalg.norm(pts[i] - pts, axis=1).max() for i in range(len(pts)))
+    assert mesh_diameter(pts) == pytest.approx(brute, rel=1e-12)
+    flat = np.c_[rng.normal(size=(400, 2)), np.zeros(400)]  # no volume: a plane's hull, or every point
+    brute = max(np.linalg.norm(flat[i] - flat, axis=1).max() for i in range(len(flat)))
+    assert mesh_diameter(flat) == pytest.approx(brute, rel=1e-12)
 
 
 def test_symmetries_from_models_info(tmp_path):

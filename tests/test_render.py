@@ -158,6 +158,29 @@ def test_texture_colours_are_rendered():
     assert np.abs(unlit[120, 100] - [255, 0, 0]).max() <= 2 and np.abs(unlit[120, 220] - [0, 0, 255]).max() <= 2
 
 
+def test_materials_change_shading_not_geometry():
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.05)
+    sphere.visual = trimesh.visual.ColorVisuals(sphere, vertex_colors=np.tile([200, 60, 60, 255], (len(sphere.vertices), 1)))
+    T = pose(np.eye(3), [0, 0, 0.4])
+    matte = Renderer({1: sphere}, W, H).render(1, T, K)
+    r = Renderer({1: sphere}, W, H)
+    r.set_material(1, metallic=1.0, roughness=0.2)
+    metal = r.render(1, T, K)
+    np.testing.assert_array_equal(metal.depth, matte.depth)
+    inside = matte.mask[0]
+    assert np.abs(metal.rgb[0][inside].astype(int) - matte.rgb[0][inside]).mean() > 10
+    import pickle
+
+    clone = pickle.loads(pickle.dumps(r))  # the material travels with the renderer
+    np.testing.assert_array_equal(clone.render(1, T, K).rgb, metal.rgb)
+    r.set_material(1)  # back to the default matte plastic, on a renderer already drawn
+    np.testing.assert_array_equal(r.render(1, T, K).rgb, matte.rgb)
+    with pytest.raises(ValueError, match="metallic must be in"):
+        r.set_material(1, metallic=1.5)
+    with pytest.raises(KeyError, match="unknown object 2"):
+        r.set_material(2, metallic=0.5)
+
+
 def test_bad_input(renderer):
     with pytest.raises(KeyError, match="unknown object 99"):
         renderer.render(99, np.eye(4), K)

@@ -52,8 +52,32 @@ def test_layout_is_complete(synth_root):
         assert 50.0 - 1e-6 <= e["diameter"] <= 300.0 + 1e-6  # 5-30 cm, in mm
 
 
+@pytest.fixture(scope="module")
+def rich_root(tmp_path_factory):
+    root = str(tmp_path_factory.mktemp("synth_rich") / "ds")
+    rc = main(["synth", root, "--scenes", "2", "--images", "3", "--seed", "3", "--width", str(W), "--height", str(H),
+               "--num-objects", "8", "--variety", "rich", "--quiet"])
+    assert rc == 0
+    return root
+
+
 def test_annotations_agree_with_geometry(synth_root):
-    ds = BopDataset(synth_root, "test")
+    check_annotations(synth_root)
+
+
+def test_rich_variety_annotations_and_objects(rich_root, synth_root):
+    check_annotations(rich_root)
+    from cir.data.procedural import RICH_KINDS, procedural_objects
+
+    objs = procedural_objects(8, seed=3, variety="rich")
+    assert [o.info["kind"] for o in objs.values()] == list(RICH_KINDS)
+    assert all("metallic" in o.info["material"] for o in objs.values())
+    a, b = tree_digest(rich_root), tree_digest(synth_root)
+    assert a["test/000001/rgb/000000.png"] != b["test/000001/rgb/000000.png"]
+
+
+def check_annotations(root):
+    ds = BopDataset(root, "test")
     objects = ds.load_objects(n_points=500)
     renderer = Renderer(objects, W, H)
     counts, occluded, n_instances = [], 0, 0
@@ -134,6 +158,13 @@ def test_bad_arguments(tmp_path, capsys):
     assert "scenes must be at least 1" in capsys.readouterr().err
     assert main(["synth", str(tmp_path / "y"), "--objects", str(tmp_path / "nowhere"), "--quiet"]) == 2
     assert "models_info.json" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["synth", str(tmp_path / "z"), "--variety", "fancy", "--quiet"])
+    assert "--variety" in capsys.readouterr().err
+    from cir.data.synth import generate
+
+    with pytest.raises(ValueError, match="variety must be one of"):
+        generate(str(tmp_path / "w"), variety="fancy", progress=False)
 
 
 def test_sensor_depth_model():

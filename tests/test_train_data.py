@@ -44,6 +44,30 @@ def test_samples_are_visible_instances_with_perturbed_poses(tmp_path):
         assert np.all(shift < [0.06, 0.06, 0.3])
 
 
+def test_noise_scale_widens_the_perturbation_and_one_keeps_the_draws(tmp_path):
+    from cir.data.bop import BopDataset
+
+    ds = BopDataset(make_dataset(tmp_path), "train")
+    sampler = InstanceSampler(ds, augment=NO_AUGMENT)
+
+    def errors(scale, n=40):
+        rng = np.random.default_rng(3)
+        out = []
+        for s in sampler.batch(rng, n, noise_scale=scale):
+            R = s.init[:3, :3] @ s.gt[:3, :3].T
+            out.append((np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))),
+                        np.linalg.norm(s.init[:3, 3] - s.gt[:3, 3])))
+        return np.array(out)
+
+    paper, wide = errors(1.0), errors(3.0)
+    assert np.median(wide[:, 0]) > 1.3 * np.median(paper[:, 0])  # angles saturate towards 180 deg
+    assert np.median(wide[:, 1]) > 1.5 * np.median(paper[:, 1])
+    # Scale 1 draws nothing extra: the same samples as a sampler without the argument.
+    a = sampler.batch(np.random.default_rng(5), 3)
+    b = sampler.batch(np.random.default_rng(5), 3, noise_scale=1.0)
+    assert all(np.array_equal(x.init, y.init) for x, y in zip(a, b))
+
+
 def test_background_replacement_keeps_the_objects():
     rng = np.random.default_rng(1)
     img = rng.random((40, 60, 3)).astype(np.float32)

@@ -78,6 +78,18 @@ def test_learning_rate_warms_up_then_halves():
     assert lr(50000) == pytest.approx(7.5e-5)
 
 
+def test_noise_curriculum_ramps_to_its_scale_and_checks_it(dataset, tmp_path):
+    trainer = Trainer(_config(dataset, tmp_path / "c", noise_scale=2.5, noise_ramp_steps=100))
+    assert trainer.noise_scale_at(0) == 1.0
+    assert trainer.noise_scale_at(50) == pytest.approx(1.75)
+    assert trainer.noise_scale_at(100) == trainer.noise_scale_at(10_000) == pytest.approx(2.5)
+    assert Trainer(_config(dataset, tmp_path / "d", noise_scale=2.0)).noise_scale_at(0) == 2.0
+    with pytest.raises(ValueError, match="noise_scale must be in"):
+        Trainer(_config(dataset, tmp_path / "e", noise_scale=0.5))
+    with pytest.raises(ValueError, match="noise_ramp_steps must be an int"):
+        Trainer(_config(dataset, tmp_path / "e", noise_ramp_steps=-1))
+
+
 def test_unknown_object_fails_before_training(dataset, tmp_path):
     with pytest.raises(ValueError, match=r"obj_ids: unknown object\(s\) \[99\]"):
         Trainer(_config(dataset, tmp_path / "x", obj_ids=[99]))

@@ -54,16 +54,21 @@ class ObjectModel:
         return len(self.symmetries) > 1
 
 
+def hull_points(vertices: np.ndarray) -> np.ndarray:
+    """The points of ``vertices`` (N, 3) on their convex hull (all of them when they span no volume)."""
+    vertices = np.asarray(vertices, dtype=np.float64)
+    try:
+        return np.asarray(trimesh.convex.convex_hull(vertices).vertices, dtype=np.float64)
+    except Exception:  # degenerate (flat) point sets have no 3D hull
+        return vertices
+
+
 def mesh_diameter(vertices: np.ndarray) -> float:
-    """Largest distance between two of ``vertices`` (N, 3)."""
+    """Largest distance between two of ``vertices`` (N, 3); the farthest pair lies on the convex hull."""
     vertices = np.asarray(vertices, dtype=np.float64)
     if len(vertices) < 2:
         return 0.0
-    # The farthest pair lies on the convex hull, which is usually far smaller.
-    try:
-        candidates = vertices[trimesh.convex.convex_hull(vertices).vertices] if len(vertices) > 200 else vertices
-    except Exception:  # degenerate (flat) point sets have no 3D hull
-        candidates = vertices
+    candidates = hull_points(vertices) if len(vertices) > 200 else vertices
     best = 0.0
     for start in range(0, len(candidates), 1024):
         chunk = candidates[start : start + 1024]

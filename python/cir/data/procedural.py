@@ -14,6 +14,13 @@ texture-poor (one flat colour). Symmetries are declared, in the BOP
 ``models_info.json`` format, only where both shape and appearance have them:
 texture-poor solids of revolution (continuous about z), texture-poor regular
 extrusions (discrete about z) and texture-poor superquadrics (half turns).
+
+``variety="rich"`` adds the man-made parts of :mod:`cir.data.parts` (plates
+with holes, rings, hollow cups with handles, tools), repetitive textures,
+dark colours and a surface material (metallic or matte) that
+:class:`cir.data.synth.SceneGenerator` renders but the written models do not
+carry. ``"basic"`` (the default) draws exactly what it always drew, so
+datasets made from a seed stay the same.
 """
 from __future__ import annotations
 
@@ -24,8 +31,11 @@ import trimesh
 from PIL import Image
 
 from .objects import ObjectModel, make_object, mesh_diameter
+from .parts import BUILDERS as PART_BUILDERS, PART_KINDS
 
 KINDS = ("superquadric", "revolution", "extrusion", "composite")
+RICH_KINDS = KINDS + PART_KINDS
+VARIETIES = ("basic", "rich")
 
 
 # -- textures --------------------------------------------------------------
@@ -49,6 +59,22 @@ def random_texture(rng: np.random.Generator, size: int = 256) -> np.ndarray:
     im += 50.0 * wave[..., None] * rng.uniform(0.3, 1.0, size=3)
     im += rng.normal(0, 25, size=(size, size, 3))
     im = cv2.GaussianBlur(im, (0, 0), rng.uniform(0.5, 2.0))
+    return np.clip(im, 0, 255).astype(np.uint8)
+
+
+def repetitive_texture(rng: np.random.Generator, size: int = 256) -> np.ndarray:
+    """(size, size, 3) uint8: a fine two-colour checkerboard, stripes or dots, the same everywhere."""
+    a, b = rng.integers(0, 256, size=(2, 3)).astype(np.float32)
+    period = size / rng.uniform(8, 32)
+    ys, xs = np.mgrid[0:size, 0:size] / period
+    pattern = rng.integers(3)
+    if pattern == 0:
+        on = (np.floor(xs) + np.floor(ys)) % 2 == 0
+    elif pattern == 1:
+        on = np.floor(xs + ys * rng.uniform(-1, 1)) % 2 == 0
+    else:
+        on = (xs % 1 - 0.5) ** 2 + (ys % 1 - 0.5) ** 2 < rng.uniform(0.04, 0.16)
+    im = np.where(on[..., None], a, b) + rng.normal(0, 4, size=(size, size, 3))
     return np.clip(im, 0, 255).astype(np.uint8)
 
 
@@ -211,12 +237,26 @@ def _moved_symmetries(info: dict, shift: np.ndarray, scale: float) -> dict:
     return out
 
 
-def procedural_object(obj_id: int, rng: np.random.Generator, kind: str | None = None, textured: bool | None = None) -> ObjectModel:
-    """One random object in metres, with its models_info entry (mm) in ``.info``."""
-    kind = kind or KINDS[int(rng.integers(len(KINDS)))]
+BUILDERS = {"superquadric": superquadric, "revolution": revolution, "extrusion": extrusion, "composite": composite,
+            **PART_BUILDERS}
+_FLAT_SHADED = ("extrusion", "composite", "plate", "tool")
+
+
+def procedural_object(obj_id: int, rng: np.random.Generator, kind: str | None = None, textured: bool | None = None,
+                      variety: str = "basic") -> ObjectModel:
+    """One random object in metres, with its models_info entry (mm) in ``.info``.
+
+    ``variety``: ``"basic"`` or ``"rich"`` (see the module docstring).
+    """
+    if variety not in VARIETIES:
+        raise ValueError(f"variety must be one of {VARIETIES}, got {variety!r}")
+    kinds = KINDS if variety == "basic" else RICH_KINDS
+    kind = kind or kinds[int(rng.integers(len(kinds)))]
+    if kind not in BUILDERS:
+        raise ValueError(f"kind must be one of {tuple(BUILDERS)}, got {kind!r}")
     textured = bool(rng.random() < 0.5) if textured is None else textured
-    mesh, info = {"superquadric": superquadric, "revolution": revolution, "extrusion": extrusion, "composite": composite}[kind](rng)
-    if kind in ("extrusion", "composite"):
+    mesh, info = BUILDERS[kind](rng)
+    if kind in _FLAT_SHADED:
         mesh = _unshare(mesh)
     # Centre on the bounding box and scale to the drawn diameter (symmetries follow along).
     centre = (mesh.vertices.min(0) + mesh.vertices.max(0)) / 2
@@ -225,27 +265,42 @@ def procedural_object(obj_id: int, rng: np.random.Generator, kind: str | None = 
     scale = diameter / float(mesh_diameter(mesh.vertices))
     mesh.apply_scale(scale)
     info = _moved_symmetries(info, centre, scale / 0.001)
+    rich = variety == "rich"
     if textured:
         if mesh.visual.kind != "texture" or mesh.visual.uv is None:
-            mesh = _box_uv(mesh)
-        image = Image.fromarray(random_texture(rng))
+            mesh = _box_uv(_unshare(mesh) if kind not in _FLAT_SHADED else mesh)
+        texture = repetitive_texture if rich and rng.random() < 0.4 else random_texture
+        image = Image.fromarray(texture(rng))
         mesh.visual = trimesh.visual.TextureVisuals(uv=mesh.visual.uv, image=image)
         info = {}  # the texture breaks the shape's symmetry
     else:
-        colour = np.append(rng.integers(30, 256, size=3), 255).astype(np.uint8)
+        low = 5 if rich and rng.random() < 0.3 else 30  # rich: some near-black objects
+        high = 60 if low == 5 else 256
+        colour = np.append(rng.integers(low, high, size=3), 255).astype(np.uint8)
         mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.tile(colour, (len(mesh.vertices), 1)))
     info["kind"] = kind
     info["textured"] = textured
+    if rich:
+        metallic = rng.random() < 0.25
+        info["material"] = {"metallic": float(rng.uniform(0.7, 1.0) if metallic else rng.uniform(0.0, 0.3)),
+                            "roughness": float(rng.uniform(0.15, 0.4) if metallic else rng.uniform(0.5, 1.0))}
     return make_object(mesh, obj_id, info=info, info_scale=0.001)
 
 
-def procedural_objects(count: int = 8, seed: int = 0) -> dict[int, ObjectModel]:
-    """``count`` objects with ids 1..count, covering every shape family, deterministic in ``seed``."""
+def procedural_objects(count: int = 8, seed: int = 0, variety: str = "basic") -> dict[int, ObjectModel]:
+    """``count`` objects with ids 1..count, covering every shape family, deterministic in ``seed``.
+
+    The first two rounds of the families are textured, then not; later objects toss a coin.
+    """
     if count < 1:
         raise ValueError(f"count must be at least 1, got {count}")
+    if variety not in VARIETIES:
+        raise ValueError(f"variety must be one of {VARIETIES}, got {variety!r}")
+    kinds = KINDS if variety == "basic" else RICH_KINDS
     rng = np.random.default_rng(seed)
     out = {}
     for i in range(count):
-        kind = KINDS[i % len(KINDS)]
-        out[i + 1] = procedural_object(i + 1, rng, kind=kind, textured=(i // len(KINDS)) % 2 == 0 if i < 2 * len(KINDS) else None)
+        kind = kinds[i % len(kinds)]
+        textured = (i // len(kinds)) % 2 == 0 if i < 2 * len(kinds) else None
+        out[i + 1] = procedural_object(i + 1, rng, kind=kind, textured=textured, variety=variety)
     return out

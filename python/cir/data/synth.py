@@ -12,6 +12,12 @@ image included, from a render on a 3x larger canvas, as the BOP toolkit does).
 
 Everything is drawn from ``numpy.random.default_rng([seed, scene_id])``, so
 the same arguments give the same files.
+
+``variety="rich"`` (training data) also draws the objects and distractors from
+the rich procedural set (:mod:`cir.data.procedural`), renders each object's
+surface material, puts 2-7 distractors in the scene with up to two of them
+between the camera and the cluster (heavy occlusion), and varies the light
+more widely; ``"basic"`` (the default, and every held-out set) is unchanged.
 """
 from __future__ import annotations
 
@@ -27,7 +33,7 @@ import numpy as np
 
 from .bop_writer import BopWriter, write_camera, write_models
 from .objects import ObjectModel, load_objects
-from .procedural import procedural_object, procedural_objects, random_texture
+from .procedural import VARIETIES, procedural_object, procedural_objects, random_texture
 from .sensor import sensor_depth
 
 BACKGROUND = "background"
@@ -79,9 +85,14 @@ def background_plane(rng: np.random.Generator, distance: float, half_size: float
     return mesh, T
 
 
-def random_lighting(rng: np.random.Generator):
+def random_lighting(rng: np.random.Generator, variety: str = "basic"):
     from ..render import Lighting
 
+    if variety == "rich":  # dim to harsh, from the side as well as from the front
+        d = np.array([*rng.uniform(-1.5, 1.5, size=2), 1.0])
+        tint = 1.0 - rng.uniform(0, 0.3, size=3)
+        return Lighting(ambient=float(rng.uniform(0.05, 0.7)), intensity=float(rng.uniform(0.8, 8.0)), direction=d,
+                        color=tint)
     d = np.array([*rng.uniform(-0.7, 0.7, size=2), 1.0])
     tint = 1.0 - rng.uniform(0, 0.15, size=3)
     return Lighting(ambient=float(rng.uniform(0.15, 0.6)), intensity=float(rng.uniform(1.5, 5.0)), direction=d, color=tint)
@@ -127,15 +138,27 @@ def bbox_xywh(mask: np.ndarray, offset: tuple[int, int] = (0, 0)) -> list[int]:
 class SceneGenerator:
     """Renders synthetic images of a set of objects (see the module docstring)."""
 
-    def __init__(self, objects: dict[int, ObjectModel], width: int = 640, height: int = 480, *, min_visib_fract: float = 0.1):
+    def __init__(self, objects: dict[int, ObjectModel], width: int = 640, height: int = 480, *, min_visib_fract: float = 0.1,
+                 variety: str = "basic"):
         from ..render import Renderer
 
+        if variety not in VARIETIES:
+            raise ValueError(f"variety must be one of {VARIETIES}, got {variety!r}")
         self.objects = objects
         self.width, self.height = int(width), int(height)
         self.K = intrinsics(self.width, self.height)
         self.min_visib_fract = min_visib_fract
+        self.variety = variety
         self.renderer = Renderer(objects, self.width, self.height, zfar=10.0)
+        for key, obj in objects.items():
+            self._set_material(key, obj)
         self._extras: list = []
+        self._occluders = 0
+
+    def _set_material(self, key, obj: ObjectModel) -> None:
+        material = obj.info.get("material") if self.variety == "rich" else None
+        if material:
+            self.renderer.set_material(key, metallic=material["metallic"], roughness=material["roughness"])
 
     def new_scene(self, rng: np.random.Generator) -> None:
         """Draw this scene's background plane and distractors."""
@@ -146,10 +169,15 @@ class SceneGenerator:
         plane, self.plane_pose = background_plane(rng, distance, half)
         self.renderer.add_object(BACKGROUND, plane)
         self._extras = [BACKGROUND]
-        for i in range(int(rng.integers(1, 4))):
+        rich = self.variety == "rich"
+        for i in range(int(rng.integers(2, 8) if rich else rng.integers(1, 4))):
             key = f"distractor{i}"
-            self.renderer.add_object(key, procedural_object(0, rng).mesh)
+            distractor = procedural_object(0, rng, variety=self.variety)
+            self.renderer.add_object(key, distractor.mesh)
+            self._set_material(key, distractor)
             self._extras.append(key)
+        # rich: how many distractors stand between the camera and the cluster, in every image
+        self._occluders = int(rng.integers(0, 3)) if rich else 0
 
     def image(self, rng: np.random.Generator, n_objects: int) -> dict:
         """One image: rgb, depth (sensor-like, m), obj_ids, poses, masks, masks_visib, gt_info."""
@@ -160,11 +188,15 @@ class SceneGenerator:
             poses = place_objects(rng, [self.objects[i].diameter for i in obj_ids], self.K, (self.width, self.height))
             # Distractors sit around the cluster, sometimes in front of it.
             extra_keys, extra_poses = [BACKGROUND], [self.plane_pose]
-            for key in self._extras[1:]:
+            for k, key in enumerate(self._extras[1:]):
                 T = np.eye(4)
                 T[:3, :3] = random_rotation(rng)
-                z = max(0.35, float(np.mean([p[2, 3] for p in poses])) + rng.uniform(-0.25, 0.3))
-                T[:3, 3] = [*rng.uniform(-0.4, 0.4, size=2) * z, z]
+                if k < self._occluders:  # in front of a random object of the cluster
+                    target = poses[int(rng.integers(len(poses)))][:3, 3]
+                    T[:3, 3] = target * rng.uniform(0.55, 0.85) + rng.normal(0, 0.02, size=3)
+                else:
+                    z = max(0.35, float(np.mean([p[2, 3] for p in poses])) + rng.uniform(-0.25, 0.3))
+                    T[:3, 3] = [*rng.uniform(-0.4, 0.4, size=2) * z, z]
                 extra_keys.append(key)
                 extra_poses.append(T)
             result = self._render(rng, obj_ids, poses, extra_keys, extra_poses)
@@ -175,7 +207,8 @@ class SceneGenerator:
 
     def _render(self, rng, obj_ids, poses, extra_keys, extra_poses) -> dict:
         r, K, w, h = self.renderer, self.K, self.width, self.height
-        scene = r.render_scene(obj_ids + extra_keys, np.stack(poses + extra_poses), K, labels=False, lighting=random_lighting(rng))
+        scene = r.render_scene(obj_ids + extra_keys, np.stack(poses + extra_poses), K, labels=False,
+                               lighting=random_lighting(rng, self.variety))
         masks, masks_visib, infos = [], [], []
         for obj_id, pose in zip(obj_ids, poses):
             depth_i = r.render(obj_id, pose, K, rgb=False).depth[0]
@@ -224,6 +257,7 @@ def generate(
     split: str = "test",
     num_procedural: int = 10,
     objects_per_image: tuple[int, int] = (3, 8),
+    variety: str = "basic",
     progress: bool = True,
 ) -> SynthSummary:
     """Write a complete BOP-format dataset to ``out``.
@@ -235,6 +269,7 @@ def generate(
         split: name of the split folder (``out/<split>/000001/...``).
         num_procedural: how many procedural objects to make.
         objects_per_image: inclusive range of annotated objects per image.
+        variety: ``"basic"`` or ``"rich"`` objects and scenes (see the module docstring).
     """
     from tqdm import tqdm
 
@@ -249,13 +284,13 @@ def generate(
     os.makedirs(out, exist_ok=True)
     models_dir = os.path.join(out, "models")
     if objects == "procedural":
-        models = procedural_objects(num_procedural, seed=seed)
+        models = procedural_objects(num_procedural, seed=seed, variety=variety)
         write_models(models_dir, models)
     else:
         models = load_objects(objects)
         if os.path.abspath(objects) != os.path.abspath(models_dir):
             shutil.copytree(objects, models_dir, dirs_exist_ok=True)
-    generator = SceneGenerator(models, width, height)
+    generator = SceneGenerator(models, width, height, variety=variety)
     depth_scale = 1.0  # depth PNGs in whole millimetres: the sensor's 1 mm quantum
     write_camera(out, generator.K, width, height, depth_scale)
 
@@ -297,6 +332,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--num-objects", type=int, default=10, help="number of procedural objects (default 10)")
     parser.add_argument("--min-per-image", type=int, default=3)
     parser.add_argument("--max-per-image", type=int, default=8)
+    parser.add_argument("--variety", choices=VARIETIES, default="basic",
+                        help="basic (default): the held-out sets' objects and scenes; rich: training data with "
+                             "plates, rings, cups, tools, dark and metallic surfaces, more clutter and occlusion")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     det = parser.add_argument_group("detections", "a detector stand-in: noisy detections from the ground truth "
                                                   "(see cir.data.noisy_detections)")
@@ -316,7 +354,7 @@ def run(args: argparse.Namespace) -> int:
         summary = generate(
             args.out, objects=args.objects, scenes=args.scenes, images=args.images, seed=args.seed,
             width=args.width, height=args.height, split=args.split, num_procedural=args.num_objects,
-            objects_per_image=(args.min_per_image, args.max_per_image), progress=not args.quiet,
+            objects_per_image=(args.min_per_image, args.max_per_image), variety=args.variety, progress=not args.quiet,
         )
     except (ValueError, KeyError, OSError, RuntimeError) as err:
         print(f"cir synth: error: {err}", file=sys.stderr)

@@ -210,6 +210,7 @@ class Renderer:
         self._meshes: dict[Hashable, trimesh.Trimesh] = {}
         for key, obj in items:
             self._meshes[key] = _as_trimesh(obj, key)
+        self._materials: dict[Hashable, tuple[float, float]] = {}  # key -> (metallic, roughness)
         self._pid: int | None = None  # process whose GL state we hold
 
     # -- object set -------------------------------------------------------
@@ -229,10 +230,29 @@ class Renderer:
             self._add_to_scene(key, mesh)
 
     @_exclusive(current=False)
+    def set_material(self, key: Hashable, *, metallic: float = 0.2, roughness: float = 0.8) -> None:
+        """Surface of an object in the next renders: metallic and roughness in [0, 1] (glTF's
+        metallic-roughness model; the default 0.2 / 0.8 is a matte plastic)."""
+        self._check_key(key)
+        for name, value in (("metallic", metallic), ("roughness", roughness)):
+            if not 0.0 <= float(value) <= 1.0:
+                raise ValueError(f"set_material: {name} must be in [0, 1], got {value!r}")
+        self._materials[key] = (float(metallic), float(roughness))
+        if self._pid == os.getpid():
+            self._apply_material(key)
+
+    def _apply_material(self, key: Hashable) -> None:
+        metallic, roughness = self._materials.get(key, (0.2, 0.8))
+        for primitive in self._entries[key].mesh.primitives:
+            primitive.material.metallicFactor = metallic
+            primitive.material.roughnessFactor = roughness
+
+    @_exclusive(current=False)
     def remove_object(self, key: Hashable) -> None:
         """Forget an object (its GPU buffers are freed on the next render)."""
         self._check_key(key)
         del self._meshes[key]
+        self._materials.pop(key, None)
         if self._pid == os.getpid():
             for node in self._entries.pop(key).nodes:
                 self._scene.remove_node(node)
@@ -273,14 +293,18 @@ class Renderer:
         entry = _Entry(pmesh)
         entry.nodes.append(self._scene.add(pmesh, pose=np.eye(4)))
         self._entries[key] = entry
+        if key in self._materials:
+            self._apply_material(key)
 
     def __getstate__(self) -> dict:
         # GL objects cannot cross processes; the meshes can.
-        keep = ("width", "height", "znear", "zfar", "lighting", "smooth", "antialias", "cull_faces", "unlit", "_meshes")
+        keep = ("width", "height", "znear", "zfar", "lighting", "smooth", "antialias", "cull_faces", "unlit", "_meshes",
+                "_materials")
         return {k: self.__dict__[k] for k in keep}
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
+        self.__dict__.setdefault("_materials", {})
         self._pid = None
 
     def _set_lighting(self, lighting: Lighting) -> None:

@@ -33,6 +33,11 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weight-decay", type=float, default=1e-5)
     parser.add_argument("--clip", type=float, default=10.0, help="gradient-norm clip")
     parser.add_argument("--checkpoint-every", type=int, default=500)
+    parser.add_argument("--noise-scale", type=float, default=1.0, metavar="S",
+                        help="curriculum: each sample's perturbation is the paper's times a factor drawn in [1, S] "
+                             "(default 1: the paper's alone)")
+    parser.add_argument("--noise-ramp", type=int, default=0, metavar="STEPS",
+                        help="S grows linearly from 1 over the first STEPS steps (default 0: from the start)")
     parser.add_argument("--num-views", type=int, default=1)
     parser.add_argument("--inner-loops", type=int, default=10)
     parser.add_argument("--solver-steps", type=int, default=3)
@@ -82,7 +87,8 @@ def run(args: argparse.Namespace) -> int:
             rgb_only=args.rgb, init_from=args.init_from, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
             warmup_steps=args.warmup,
             decay_every=args.decay_every, weight_decay=args.weight_decay, clip_norm=args.clip,
-            checkpoint_every=args.checkpoint_every, seed=args.seed, device=args.device, progress=not args.no_progress,
+            checkpoint_every=args.checkpoint_every, noise_scale=args.noise_scale, noise_ramp_steps=args.noise_ramp,
+            seed=args.seed, device=args.device, progress=not args.no_progress,
             tensorboard=not args.no_tensorboard, validation=validation,
             step=TrainConfig(num_views=args.num_views, inner_loops=args.inner_loops,
                              solver_steps=args.solver_steps, backend=args.backend),

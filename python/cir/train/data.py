@@ -176,14 +176,18 @@ class InstanceSampler:
     def __len__(self) -> int:
         return len(self.items)
 
-    def sample(self, rng: np.random.Generator) -> Sample:
-        """A random sample; an image that fails to load is logged, never drawn again, and another is drawn."""
+    def sample(self, rng: np.random.Generator, noise_scale: float = 1.0) -> Sample:
+        """A random sample; an image that fails to load is logged, never drawn again, and another is drawn.
+
+        ``noise_scale`` >= 1: the perturbation's stds are multiplied by a factor drawn uniformly in
+        [1, noise_scale] (1: the paper's noise, and no draw).
+        """
         while True:
             key = self.items[int(rng.integers(len(self.items)))]
             if key[:2] in self.bad_images:
                 continue
             try:
-                return self._sample(key, rng)
+                return self._sample(key, rng, noise_scale)
             except (OSError, ValueError, KeyError) as err:  # a corrupt or missing file of one image
                 from ..io import describe_error
 
@@ -193,15 +197,16 @@ class InstanceSampler:
                 if len(self.bad_images) >= len({k[:2] for k in self.items}):
                     raise ValueError("dataset: no training image can be loaded (see the messages above)") from None
 
-    def _sample(self, key: tuple[int, int, int], rng: np.random.Generator) -> Sample:
+    def _sample(self, key: tuple[int, int, int], rng: np.random.Generator, noise_scale: float = 1.0) -> Sample:
         scene_id, im_id, gt_id = key
         image = self.dataset.image(scene_id, im_id)
         inst = next(i for i in image.instances if i.gt_id == gt_id)
         raw = image.rgb()  # both images read before any random draw: a bad one costs the same draws every run
         depth = None if self.rgb_only else fill_depth_holes(image.depth())
         rgb = augment(raw.astype(np.float32) / 255.0, rng, self.augment, lambda: self._foreground(image))
-        init = perturb_poses(inst.pose[None], rng, euler_std_deg=self.euler_std_deg,
-                             translation_std_m=self.translation_std_m)[0]
+        scale = float(rng.uniform(1.0, noise_scale)) if noise_scale > 1.0 else 1.0
+        init = perturb_poses(inst.pose[None], rng, euler_std_deg=self.euler_std_deg * scale,
+                             translation_std_m=np.asarray(self.translation_std_m) * scale)[0]
         return Sample(rgb=np.ascontiguousarray(rgb.transpose(2, 0, 1)), depth=depth, K=np.asarray(image.K),
                       obj_id=inst.obj_id, gt=inst.pose, init=init, key=(scene_id, im_id, gt_id))
 
@@ -214,5 +219,5 @@ class InstanceSampler:
             return None
         return np.logical_or.reduce([m > 0 for m in masks]) if masks else None
 
-    def batch(self, rng: np.random.Generator, size: int) -> list[Sample]:
-        return [self.sample(rng) for _ in range(size)]
+    def batch(self, rng: np.random.Generator, size: int, noise_scale: float = 1.0) -> list[Sample]:
+        return [self.sample(rng, noise_scale) for _ in range(size)]

@@ -55,6 +55,8 @@ class TrainerConfig:
     weight_decay: float = 1e-5
     clip_norm: float = 10.0  # the authors' (their loss has the same scale)
     checkpoint_every: int = 500
+    noise_scale: float = 1.0  # curriculum: perturbations up to this multiple of the paper's ...
+    noise_ramp_steps: int = 0  # ... reached linearly over these steps (0: from the start)
     seed: int = 0
     device: str = "cpu"  # "cpu", "cuda" (under torchrun: GPU LOCAL_RANK, NCCL) or "auto"
     progress: bool = True
@@ -68,7 +70,10 @@ class TrainerConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"TrainerConfig: {name} must be a positive int, got {v!r}")
-        for name in ("warmup_steps", "decay_every"):
+        if not 1.0 <= self.noise_scale <= 10.0:
+            raise ValueError(f"TrainerConfig: noise_scale must be in [1, 10] (a multiple of the paper's "
+                             f"perturbation), got {self.noise_scale!r}")
+        for name in ("warmup_steps", "decay_every", "noise_ramp_steps"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 raise ValueError(f"TrainerConfig: {name} must be an int >= 0, got {v!r}")
@@ -197,10 +202,16 @@ class Trainer:
         return learning_rate(step, lr=c.lr, warmup_steps=c.warmup_steps, decay_every=c.decay_every,
                              decay_factor=c.decay_factor)
 
+    def noise_scale_at(self, step: int) -> float:
+        """The largest perturbation multiple drawn at ``step``: 1 (the paper's) growing to ``noise_scale``."""
+        c = self.config
+        ramp = 1.0 if c.noise_ramp_steps == 0 else min(1.0, step / c.noise_ramp_steps)
+        return 1.0 + (c.noise_scale - 1.0) * ramp
+
     def batch_at(self, step: int) -> tuple[Batch, torch.Tensor, list]:
         key = [self.config.seed, step] + ([self.dist.rank] if self.dist.enabled else [])
         rng = np.random.default_rng(key)
-        return self.inputs(self.sampler.batch(rng, self.config.batch_size))
+        return self.inputs(self.sampler.batch(rng, self.config.batch_size, self.noise_scale_at(step)))
 
     def inputs(self, samples: Sequence) -> tuple[Batch, torch.Tensor, list]:
         """(batch, model points, symmetries) of a list of samples, as ``gradients`` takes them."""
