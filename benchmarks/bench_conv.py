@@ -1,7 +1,7 @@
 """The network's convolutions at inference: oneDNN (channels-last, channels-first) against NNPACK's Winograd.
 
     python benchmarks/bench_conv.py [--config small] [--crop 144x192] [--renders 7] [--repeats 5]
-                                    [--threads 1] [--out benchmarks/results]   (bench_conv.json / .md)
+                                    [--threads 1] [--out benchmarks/out]   (bench_conv.json / .md)
 
 One object with N renders (2N pairs) through one ``begin`` and one ``revise`` of
 :class:`~cir.model.NetworkEstimator` records every convolution the network runs,
@@ -144,7 +144,7 @@ def main(argv=None) -> None:
     p.add_argument("--renders", type=int, default=7)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
+    p.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "out"))
     a = p.parse_args(argv)
     if a.threads < 1 or a.repeats < 1 or a.renders < 1:
         p.error("--threads, --repeats and --renders must be >= 1")

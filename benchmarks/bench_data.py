@@ -11,7 +11,7 @@ for a fixed number of images with exactly 4 annotated objects each.
 
     PYTHONPATH=python python benchmarks/bench_data.py [--repeats 30] [--images 20]
 
-Prints a table and writes benchmarks/results/bench_data.json.
+Prints a table and writes benchmarks/out/bench_data.json.
 """
 from __future__ import annotations
 
@@ -106,8 +106,8 @@ def main() -> None:
     print(f"target 7 views < 50 ms: {'met' if seven['median_ms'] < 50 else 'NOT met'} ({seven['median_ms']:.1f} ms); "
           f"target synth >= 2 img/s: {'met' if synth['images_per_s'] >= 2 else 'NOT met'} ({synth['images_per_s']:.2f} img/s)")
 
-    os.makedirs(os.path.join(os.path.dirname(__file__), "results"), exist_ok=True)
-    path = os.path.join(os.path.dirname(__file__), "results", "bench_data.json")
+    os.makedirs(os.path.join(os.path.dirname(__file__), "out"), exist_ok=True)
+    path = os.path.join(os.path.dirname(__file__), "out", "bench_data.json")
     with open(path, "w") as f:
         json.dump({"machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
                                "gl_platform": os.environ.get("PYOPENGL_PLATFORM")},

@@ -30,7 +30,7 @@ Besides AR, each row reports, on the objects whose shape is symmetric but whose 
 (procedural textured superquadrics and solids of revolution; a ``heldout_meshes.py`` set's list),
 the share of detections whose rotation is within 15 degrees of the truth, symmetries ignored:
 what only appearance can get right.
-Prints a table, writes benchmarks/results/NAME.json and .md.
+Prints a table, writes benchmarks/out/NAME.json and .md.
 """
 from __future__ import annotations
 
@@ -114,7 +114,7 @@ def main() -> None:
     ap.add_argument("--data", default=None, help="reuse/keep the synthetic dataset here")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--name", default="bench_estimate")
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "out"))
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 

@@ -7,7 +7,7 @@ checked against the loop's.
 
     PYTHONPATH=python python benchmarks/bench_eval.py [--poses 1000] [--points 1000] [--device cpu]
 
-Prints a table and writes benchmarks/results/bench_eval.json.
+Prints a table and writes benchmarks/out/bench_eval.json.
 """
 from __future__ import annotations
 
@@ -71,7 +71,7 @@ def main() -> None:
     ap.add_argument("--distributions", default=",".join(DISTRIBUTIONS))
     ap.add_argument("--threads", type=int, default=1,
                     help="torch CPU threads (default 1, like the single-threaded numpy loop)")
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "bench_eval.json"))
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "out", "bench_eval.json"))
     args = ap.parse_args()
 
     torch.set_num_threads(args.threads)

@@ -1,6 +1,6 @@
 """Native kernels against their torch twins, side by side in one run.
 
-    python benchmarks/bench_kernels.py [--repeats 5] [--out benchmarks/results/kernels.json]
+    python benchmarks/bench_kernels.py [--repeats 5] [--out benchmarks/out/kernels.json]
 
 Shapes are the refiner's: correlation B=14 image-render pairs, C=128 features
 on a 60x80 grid, 4 levels, radius 3; BD-PnP B=1 object, N=7 renders, 60x80,
@@ -287,7 +287,7 @@ def print_table(rows: list[dict], memory: dict | None, limits: dict) -> None:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--out", default="benchmarks/results/kernels.json")
+    parser.add_argument("--out", default="benchmarks/out/kernels.json")
     parser.add_argument("--skip-on-the-fly-torch", action="store_true", help="skip the slow torch on-the-fly twin")
     parser.add_argument("--skip-memory", action="store_true", help="skip the peak-memory probes")
     parser.add_argument("--only", default=None,

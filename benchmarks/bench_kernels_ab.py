@@ -89,7 +89,7 @@ def main(argv=None) -> int:
     ap.add_argument("--on-the-fly", action="store_true",
                     help="also the on-the-fly lookup (its torch twin takes ~20 s a run)")
     ap.add_argument("--only", default=None, help="bench_kernels --only: a subset of corr, on_the_fly, bilinear, bdpnp")
-    ap.add_argument("--out", default="benchmarks/results")
+    ap.add_argument("--out", default="benchmarks/out")
     args = ap.parse_args(argv)
     if len(args.install) != 2:
         raise SystemExit(f"--install: give exactly two (old, then new), got {len(args.install)}")

@@ -2,7 +2,7 @@
 
     python benchmarks/bench_model.py [--inner 8] [--repeats 3] [--renders 7] [--threads T]
                                      [--candidates] [--train]
-                                     [--out benchmarks/results/bench_model.json]   (+ .txt table)
+                                     [--out benchmarks/out/bench_model.json]   (+ .txt table)
 
 One object (B=1) with N renders (7: the pose and +-22.5 deg about x, y, z), on
 synthetic inputs at each config's crop size. Per config and backend:
@@ -201,7 +201,7 @@ def main(argv=None) -> None:
     p.add_argument("--configs", default="paper,small", help="comma-separated presets")
     p.add_argument("--train", action="store_true", help="also time one training step (forward + backward)")
     p.add_argument("--train-inner", type=int, default=3, help="revises in the timed training step")
-    p.add_argument("--out", default="benchmarks/results/bench_model.json")
+    p.add_argument("--out", default="benchmarks/out/bench_model.json")
     p.add_argument("--threads", type=int, default=None,
                    help="torch (and native kernel) threads; 1 is steadiest when other jobs share the cores")
     a = p.parse_args(argv)

@@ -25,7 +25,7 @@ invocation.
 or a checkpoint file. The objects of the default test set (seed 7) are not
 those ``small-synth`` trained on (``cir synth --seed 1000``): held-out shapes.
 
-Prints a table and writes benchmarks/results/bench_refine.json and .md.
+Prints a table and writes benchmarks/out/bench_refine.json and .md.
 """
 from __future__ import annotations
 
@@ -46,6 +46,7 @@ from cir.data.synth import generate
 from cir.eval import score_estimates
 from cir.refine.cli_refine import make_refiner, refine_estimates
 from cir.refine.noise import perturbed_ground_truth
+from cir.refine.presets import parse_value
 
 try:  # an install from before cir.model.conv (old against new, side by side)
     from cir.model.conv import winograd_available
@@ -82,7 +83,7 @@ def main() -> None:
     ap.add_argument("--threads", default="1",
                     help="torch threads (1: the CPUs are shared, see below); a list such as '1,2' runs every "
                          "configuration at each count in turn and reports the time ratio to the first")
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "out"))
     args = ap.parse_args()
     threads = parse_threads(args.threads)
     torch.set_num_threads(threads[0])
@@ -190,19 +191,6 @@ def _loops(config: dict) -> str:
     return text
 
 
-def _value(text: str):
-    if text.lower() == "none":
-        return None
-    if text.lower() in ("true", "false"):
-        return text.lower() == "true"
-    if "x" in text:
-        return tuple(int(v) for v in text.split("x"))
-    try:
-        return int(text)
-    except ValueError:
-        return float(text)
-
-
 def parse_threads(spec: str) -> list[int]:
     """``'1,2'`` -> [1, 2]: distinct positive thread counts, in the order given."""
     try:
@@ -247,10 +235,7 @@ def parse_variants(spec: str | None) -> dict[str, dict]:
             if key.strip() in ESTIMATOR_FIELDS:
                 changes[key.strip()] = value.strip()
                 continue
-            try:
-                changes[key.strip()] = _value(value.strip())
-            except ValueError:
-                raise SystemExit(f"--variants: {item!r} in {name!r}: {value!r} is not a number, AxB or none") from None
+            changes[key.strip()] = parse_value(value)
         out[name] = changes
     return out
 

@@ -12,7 +12,7 @@ does not. ``--max-images`` keeps the first N images of the set (the learned mode
 half a minute per object on one core here). The two runs go one after the other, so both see
 the same machine; on a 2-core machine two ranks of one thread each can at best halve the time.
 
-Prints a table and writes benchmarks/results/bench_sharded.json and .md.
+Prints a table and writes benchmarks/out/bench_sharded.json and .md.
 """
 from __future__ import annotations
 
@@ -73,7 +73,7 @@ def main() -> None:
     ap.add_argument("--mode", default="rgbd", choices=("rgbd", "rgb"))
     ap.add_argument("--procs", type=int, default=2, help="torchrun ranks (K)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads per process")
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "out"))
     args = ap.parse_args()
     if args.procs < 2 or args.threads < 1 or (args.max_images is not None and args.max_images < 1):
         raise SystemExit("bench_sharded: --procs must be >= 2, --threads and --max-images >= 1")

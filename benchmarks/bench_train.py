@@ -12,7 +12,7 @@ backends on the same batch, alternating which goes first, after one warm-up
 step each; the table gives medians and minima (the least disturbed run, as the
 machine is shared) and the ratio torch / native of each.
 
-Writes benchmarks/results/bench_train.json and .md.
+Writes benchmarks/out/bench_train.json and .md.
 """
 from __future__ import annotations
 
@@ -41,7 +41,7 @@ def main() -> None:
     ap.add_argument("--crops", default="224x160,128x96", help="crop sizes WxH: the small preset's and the shipped model's")
     ap.add_argument("--batch-size", type=int, default=4)
     ap.add_argument("--inner", type=int, default=10)
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "out"))
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if "native" not in cir.ops.backends():

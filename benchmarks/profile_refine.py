@@ -8,7 +8,7 @@ ground truth) once to warm up and once under ``torch.profiler``. Prints the loop
 timings, the network's phases (``begin``: features, pyramids and context once per outer loop;
 ``revise``: one GRU step per inner iteration, of which ``update`` is the update block) and the
 top operators by self CPU time. ``--set`` changes schedule fields (and the estimator's ``precision``) as
-``bench_refine.py --variants`` does; ``--shapes`` splits the operators by input shape. Writes benchmarks/results/profile_refine.json and .md.
+``bench_refine.py --variants`` does; ``--shapes`` splits the operators by input shape. Writes benchmarks/out/profile_refine.json and .md.
 """
 from __future__ import annotations
 
@@ -68,7 +68,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--top", type=int, default=12)
     ap.add_argument("--shapes", action="store_true", help="group the operators by their input shapes too")
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "out"))
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 

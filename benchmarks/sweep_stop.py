@@ -17,7 +17,7 @@ The time column is the share of outer loops run (each outer loop costs about the
 ``bench_refine.py --variants``.
 
     python benchmarks/sweep_stop.py --data D --seed 11 --mode rgbd [--views N] [--thresholds 2,5,10]
-    python benchmarks/sweep_stop.py --trace benchmarks/results/sweep_stop_trace.npz   # re-analyse
+    python benchmarks/sweep_stop.py --trace benchmarks/out/sweep_stop_trace.npz   # re-analyse
 
 Writes NAME.json / NAME.md and NAME_trace.npz (the poses) under --out.
 """
@@ -161,7 +161,7 @@ def main() -> None:
     ap.add_argument("--criteria", default="outer,last3,last5")
     ap.add_argument("--trace", default=None, help="re-analyse this NAME_trace.npz instead of refining")
     ap.add_argument("--name", default="sweep_stop")
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "out"))
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     thresholds = [float(x) for x in args.thresholds.split(",")]

@@ -1,7 +1,10 @@
-"""Regenerate the tables of benchmarks/README.md from the JSON results kept beside it.
+"""Regenerate the tables of benchmarks/README.md from the JSON results of the current version.
 
-Each table sits between ``<!-- table:NAME -->`` and ``<!-- /table:NAME -->`` in the README and is
-made from the JSON files its builder names; nothing in a table is typed by hand.
+Results are kept per release in ``benchmarks/results/<version>/`` (the version in pyproject.toml):
+``refine_*.json`` (bench_refine.py), ``estimate_*.json`` (bench_estimate.py) and
+``levers/*.json`` (bench_refine.py variants). Each table sits between ``<!-- table:NAME -->`` and
+``<!-- /table:NAME -->`` in the README and is made from the JSON files its builder names; nothing
+in a table is typed by hand. Every file is checked against :data:`SCHEMA` first.
 
     python benchmarks/tables.py          # rewrite the tables
     python benchmarks/tables.py --check  # exit 1 if a table differs from its JSON (the tests run this)
@@ -17,24 +20,68 @@ import sys
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 README = os.path.join(HERE, "README.md")
-FAST_PATH = os.path.join(HERE, "fast_path")
-
-REFINE_KEYS = ("method", "variant", "mode", "preset", "threads", "objects", "ar_after", "s_per_object")
-ESTIMATE_KEYS = ("method", "mode", "hypotheses", "refine_top", "fine_top", "pick", "ar", "s_per_image",
-                 "symmetric_textured_within_15deg")
 
 
-def _load(pattern: str) -> list[tuple[str, dict]]:
-    return [(os.path.basename(p), json.load(open(p))) for p in sorted(glob.glob(os.path.join(FAST_PATH, pattern)))]
+def package_version() -> str:
+    """The ``version`` of pyproject.toml (read as text: no install needed)."""
+    with open(os.path.join(os.path.dirname(HERE), "pyproject.toml")) as f:
+        match = re.search(r'^version\s*=\s*"([^"]+)"', f.read(), re.M)
+    if not match:
+        raise ValueError("pyproject.toml: no version")
+    return match.group(1)
 
 
-def _check_rows(name: str, result: dict, keys: tuple[str, ...]) -> None:
-    if not isinstance(result.get("command"), str) or not isinstance(result.get("rows"), list) or not result["rows"]:
-        raise ValueError(f"{name}: expected a 'command' string and a non-empty 'rows' list")
+RESULTS = os.path.join(HERE, "results", package_version())
+
+NUMBER = (int, float)
+# key -> type (or tuple of types) of every result file and of each of its rows; a row may hold more
+RESULT_KEYS = {"command": str, "dataset": dict, "machine": dict, "rows": list}
+REFINE_ROW = {"method": str, "variant": str, "mode": str, "preset": str, "threads": int, "objects": int,
+              "ar_after": NUMBER, "ar_before": NUMBER, "s_per_object": NUMBER, "iterations_per_object": NUMBER,
+              "config": dict}
+ESTIMATE_ROW = {"method": str, "mode": str, "hypotheses": int, "refine_top": int, "pick": str, "ar": NUMBER,
+                "s_per_image": (NUMBER, type(None)), "symmetric_textured_within_15deg": dict}
+SCHEMA = {"refine_*.json": REFINE_ROW, "estimate_*.json": ESTIMATE_ROW, os.path.join("levers", "*.json"): REFINE_ROW}
+
+
+def _types(t) -> tuple:
+    out = ()
+    for x in t if isinstance(t, tuple) else (t,):
+        out += _types(x) if isinstance(x, tuple) else (x,)
+    return out
+
+
+def check_result(name: str, result: object, row_keys: dict) -> None:
+    """Raise ValueError naming the file, the row and the key that do not match the schema."""
+    if not isinstance(result, dict):
+        raise ValueError(f"{name}: expected a JSON object, got {type(result).__name__}")
+    for key, t in RESULT_KEYS.items():
+        if not isinstance(result.get(key), _types(t)):
+            raise ValueError(f"{name}: expected a {key!r} of type {t.__name__}, got {result.get(key)!r:.60}")
+    if not result["rows"]:
+        raise ValueError(f"{name}: 'rows' is empty")
     for i, row in enumerate(result["rows"]):
-        missing = [k for k in keys if k not in row]
+        missing = [k for k in row_keys if k not in row]
         if missing:
             raise ValueError(f"{name}: rows[{i}] lacks {missing}")
+        for key, t in row_keys.items():
+            types = _types(t)
+            value = row[key]
+            if not isinstance(value, types) or (isinstance(value, bool) and bool not in types):
+                raise ValueError(f"{name}: rows[{i}][{key!r}] = {value!r:.60} is not "
+                                 f"{' or '.join(x.__name__ for x in types)}")
+
+
+def results(pattern: str) -> list[tuple[str, dict]]:
+    """(file name, checked result) of the current version's files matching ``pattern`` (a SCHEMA key)."""
+    out = []
+    for path in sorted(glob.glob(os.path.join(RESULTS, pattern))):
+        name = os.path.relpath(path, RESULTS)
+        with open(path) as f:
+            result = json.load(f)
+        check_result(name, result, SCHEMA[pattern])
+        out.append((name, result))
+    return out
 
 
 def _set_name(result: dict) -> str:
@@ -56,8 +103,7 @@ def refine_table() -> str:
     """AR and time per object of every refinement row, with its time against DIS's in the same run."""
     lines = ["| test set | mode | method | variant | schedule | objects | AR | s/object | x DIS (same run) | command |",
              "|---|---|---|---|---|---|---|---|---|---|"]
-    for name, result in _load("refine_*.json"):
-        _check_rows(name, result, REFINE_KEYS)
+    for name, result in results("refine_*.json"):
         rows = result["rows"]
         for r in rows:
             dis = next((q for q in rows if q["method"] == "dis" and q["mode"] == r["mode"]
@@ -74,8 +120,7 @@ def estimate_table() -> str:
     """AR, seconds per image and the shape-symmetric textured objects' rotations, per estimator row."""
     lines = ["| test set | mode | method | refined | pick | AR | s/image | rotations within 15° (symmetric shape, "
              "textured) | command |", "|---|---|---|---|---|---|---|---|---|"]
-    for name, result in _load("estimate_*.json"):
-        _check_rows(name, result, ESTIMATE_KEYS)
+    for name, result in results("estimate_*.json"):
         for r in result["rows"]:
             refined = f"top {r['refine_top']}" + (f" by DIS, best {r['fine_top']} by {r['method']}"
                                                    if r.get("fine_top") else f" by {r['method']}")
@@ -92,8 +137,7 @@ def levers_table() -> str:
     """The schedule variants tried on the way (levers/*.json), each row's loops as run."""
     lines = ["| method | variant | schedule | AR | s/object (loaded) | inner iterations/object | command |",
              "|---|---|---|---|---|---|---|"]
-    for name, result in _load(os.path.join("levers", "*.json")):
-        _check_rows(name, result, REFINE_KEYS)
+    for name, result in results(os.path.join("levers", "*.json")):
         for r in result["rows"]:
             lines.append(f"| {r['method']} | {r['variant']} | {_schedule(r['config'])} | **{r['ar_after']:.3f}** | "
                          f"{r['s_per_object']:.2f} | {r['iterations_per_object']:.1f} | `{result['command']}` |")

@@ -9,6 +9,8 @@ import cir
 from cir.eval import score_estimates
 from cir.model import NetworkEstimator
 from cir.model.pretrained import PRETRAINED, WEIGHTS_DIR, get_pretrained, load_estimators
+from cir.refine.presets import RefineConfig, Schedule
+from cir.refine.shipped import SHIPPED_SCHEDULES
 from cir.refine.cli_refine import refine_estimates
 from cir.refine.noise import perturbed_ground_truth
 from conftest import synth_dataset
@@ -31,12 +33,11 @@ def test_from_pretrained_small_synth():
     assert ref.name == rgbd.name == rgb.name == "small-synth" and not rgb.fallback
     assert isinstance(rgbd.estimator, NetworkEstimator) and not rgbd.estimator.config.rgb_only
     assert isinstance(rgb.estimator, NetworkEstimator) and rgb.estimator.config.rgb_only
-    assert rgbd.config.crop_size == rgb.config.crop_size == model.crop_size
-    for preset, fields in model.schedules.items():
-        for rgb_only, mode in ((False, "rgbd"), (True, "rgb")):
+    assert rgbd.config.crop_size == rgb.config.crop_size == (192, 144)
+    for preset, schedule in SHIPPED_SCHEDULES["small-synth"].items():
+        for rgb_only in (False, True):
             cfg = cir.Refiner.from_pretrained("small-synth", preset=preset).setup(rgb_only).config
-            want = {k: v for k, v in fields.items() if k not in ("rgbd", "rgb")} | fields.get(mode, {})
-            assert all(getattr(cfg, k) == v for k, v in want.items()), (preset, mode)
+            assert cfg == schedule.config_for(rgb_only), (preset, rgb_only)
     # a mode's own fields: RGB keeps its 7 views in the default schedule
     assert cir.Refiner.from_pretrained("small-synth").setup(True).config.views_for(True) == 7
     # the schedule before the fast path stays, as "accurate", with every outer loop
@@ -88,7 +89,7 @@ def test_a_shipped_model_without_rgb_network_hands_rgb_images_to_dis(held_out, m
     ref = cir.Refiner.from_pretrained("small-synth", objects=cir.Objects(held_out.load_objects()), preset="fast")
     rgb = ref.setup(rgb_only=True)
     assert rgb.fallback and rgb.name == "dis" and ref.setup(rgb_only=False).name == "small-synth"
-    assert rgb.config.crop_size == (320, 240) and ref.config.crop_size == PRETRAINED["small-synth"].crop_size
+    assert rgb.config.crop_size == (320, 240) and ref.config.crop_size == (192, 144)
     init = perturbed_ground_truth(held_out, seed=0)
     with pytest.warns(UserWarning, match="no RGB network; refining images without depth with DIS flow"):
         run = refine_estimates(held_out, init, ref, mode="rgb", progress=False, report=lambda m: None)
@@ -96,19 +97,24 @@ def test_a_shipped_model_without_rgb_network_hands_rgb_images_to_dis(held_out, m
     assert after.average_recall > before.average_recall, (before.average_recall, after.average_recall)
 
 
-def test_a_shipped_models_mode_options_reach_each_modes_schedule(monkeypatch):
-    from dataclasses import replace
+def test_each_mode_runs_its_own_typed_schedule_and_configure_can_change_one(monkeypatch):
+    from cir.refine import shipped
 
-    from cir.refine import estimators
-
-    model = replace(PRETRAINED["small-synth"], rgbd_options={"object_batch": 2}, rgb_options={"num_views": 5})
-    monkeypatch.setitem(estimators.PRETRAINED, "small-synth", model)
-    modes = estimators.resolve_model("small-synth", preset="fast")
-    fast_views = model.schedules["fast"]["num_views"]
-    assert modes[False].config.object_batch == 2 and modes[False].config.views_for(False) == fast_views
-    assert modes[True].config.views_for(True) == 5 and modes[True].config.object_batch != 2  # RGB-D's only
-    fast = model.schedules["fast"]
-    assert (modes[True].config.outer_loops, modes[True].config.inner_loops) == (fast["outer_loops"], fast["inner_loops"])
+    rgbd = RefineConfig(outer_loops=2, inner_loops=4, num_views=3, object_batch=2, crop_size=(160, 120))
+    rgb = RefineConfig(outer_loops=1, inner_loops=6, num_views=5, object_batch=1, crop_size=(160, 120))
+    monkeypatch.setitem(shipped.SHIPPED_SCHEDULES, "small-synth", {"fast": Schedule(rgbd=rgbd, rgb=rgb)})
+    ref = cir.Refiner.from_pretrained("small-synth", preset="fast")
+    assert ref.setup(False).config == rgbd and ref.setup(True).config == rgb
+    ref.configure(mode="rgb", num_views=7)
+    assert ref.setup(True).config.num_views == 7 and ref.setup(False).config.num_views == 3
+    ref.configure(inner_loops=2)
+    assert ref.setup(True).config.inner_loops == ref.setup(False).config.inner_loops == 2
+    with pytest.raises(ValueError, match="mode must be 'rgbd', 'rgb' or None"):
+        ref.configure(mode="depth", num_views=3)
+    with pytest.raises(ValueError, match="'views' is not a refinement setting"):
+        ref.configure(views=3)
+    # a preset the model does not tune is the learned preset
+    assert cir.Refiner.from_pretrained("small-synth", preset="authors").config.crop_size == (320, 240)
 
 
 def test_precision_reaches_both_networks_and_dis_ignores_it():

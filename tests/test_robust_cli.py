@@ -360,3 +360,32 @@ def test_refine_and_estimate_pass_precision_to_the_refiner(monkeypatch, capsys, 
     _init_csv(ds, tmp_path / "init.csv")
     assert _refine(ds, tmp_path / "init.csv", tmp_path / "out.csv", "--precision", "bfloat16") == 0
     assert seen == ["bfloat16"]
+
+
+def test_set_changes_the_schedule_and_a_bad_item_is_named(monkeypatch, capsys, tmp_path):
+    from cir.refine import cli_refine
+
+    made = []
+    real = cli_refine.make_refiner
+
+    def spy(*a, **k):
+        made.append(real(*a, **k))
+        return made[-1]
+
+    monkeypatch.setattr(cli_refine, "make_refiner", spy)
+    from cir.data.synth import generate
+
+    root = tmp_path / "ds"
+    generate(root, scenes=1, images=1, seed=3, width=320, height=240, objects_per_image=(1, 1), num_procedural=1,
+             progress=False)
+    ds = BopDataset(root)
+    _init_csv(ds, tmp_path / "init.csv")
+    assert _refine(ds, tmp_path / "init.csv", tmp_path / "out.csv", "--flow", "dis", "--set", "outer_loops=1",
+                   "--set", "num_views=3") == 0
+    cfg = made[-1].setup(False).config
+    assert (cfg.outer_loops, cfg.num_views) == (1, 3)
+    for item, message in (("views=3", "'views' is not a refinement setting; the settings are outer_loops"),
+                          ("num_views", "expected FIELD=VALUE"),
+                          ("num_views=30", "num_views must be None, an int in 1..13")):
+        rc = _refine(ds, tmp_path / "init.csv", tmp_path / "bad.csv", "--flow", "dis", "--set", item)
+        assert rc == 2 and message in capsys.readouterr().err, item

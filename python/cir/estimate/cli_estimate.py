@@ -26,7 +26,7 @@ from ..io import OutputPathError, check_output_file, describe_error
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
-    from ..refine.cli_refine import add_precision_argument
+    from ..refine.cli_refine import add_precision_argument, add_schedule_argument
     from ..refine.presets import PRESET_NAMES
     from .hypotheses import DEFAULT_HYPOTHESES
 
@@ -40,6 +40,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                                           "(default: the shipped small-synth)")
     source.add_argument("--flow", choices=("dis",), default=None, help="training-free DIS flow refiner instead")
     parser.add_argument("--preset", choices=PRESET_NAMES, default="default", help="the refiner's speed / accuracy preset")
+    add_schedule_argument(parser)
     parser.add_argument("--hypotheses", type=int, default=DEFAULT_HYPOTHESES,
                         help=f"rotations in the SO(3) grid before symmetry reduction (default {DEFAULT_HYPOTHESES})")
     parser.add_argument("--refine-top", type=int, default=4, help="hypotheses refined per detection (default 4)")
@@ -222,7 +223,7 @@ def run(args: argparse.Namespace) -> int:
         refiner = None
         if args.refine_top > 0:
             refiner = make_refiner(objects, weights=args.weights, flow=args.flow, preset=args.preset,
-                                   threads=args.threads or None, precision=args.precision)
+                                   threads=args.threads or None, precision=args.precision, schedule=args.schedule)
         elif args.threads:
             import torch
 

@@ -2,17 +2,15 @@
 
 ``small-synth`` is the ``small`` network at 128 x 96 crops, trained by ``cir
 train`` on ``cir synth`` data with procedural objects only (no BOP data, no
-outside weights); the README gives the command and its scores on held-out
-objects. It has an RGB-D and an RGB network; the refiner picks by whether an
-image comes with depth. Each named model also names its refinement schedules
-(outer x inner loops per preset): the learned presets of ``cir.refine.presets``
-are the paper's 4 x 40 for full-size networks, more than a CPU-trained small
-network needs.
+outside weights); docs/shipped-model.md gives the commands and its scores on
+held-out objects. It has an RGB-D and an RGB network; the refiner picks by
+whether an image comes with depth. How each preset refines with it is
+:mod:`cir.refine.shipped`.
 """
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 WEIGHTS_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "weights")
@@ -23,13 +21,6 @@ class PretrainedModel:
     name: str
     rgbd_file: str  # inside WEIGHTS_DIR
     rgb_file: str | None
-    # preset -> RefineConfig fields of both modes (outer_loops, inner_loops, num_views, skip_mm, ...), and
-    # under "rgbd" / "rgb" a dict of one mode's own
-    schedules: dict[str, dict[str, Any]] = field(default_factory=dict)
-    crop_size: tuple[int, int] | None = None  # (width, height) at test time; None: the size it trained at
-    # RefineConfig fields for every preset of one mode, over the preset's
-    rgbd_options: dict[str, Any] = field(default_factory=dict)
-    rgb_options: dict[str, Any] = field(default_factory=dict)
     precision: str = "float32"  # both networks' NetworkEstimator.precision
 
     def path(self, rgb: bool = False) -> str:
@@ -45,16 +36,6 @@ class PretrainedModel:
 PRETRAINED: dict[str, PretrainedModel] = {
     "small-synth": PretrainedModel(
         name="small-synth", rgbd_file="small-synth-rgbd.pth", rgb_file="small-synth-rgb.pth",
-        # "accurate": the schedule picked on the seed-11 set (3 x 10 loops, 7 views) with every outer loop
-        # run; "default": the fast path, measured against it (benchmarks/README.md, "The fast path")
-        schedules={
-            "fast": {"outer_loops": 2, "inner_loops": 10, "num_views": 3},
-            # RGB keeps 7 views: 3 lost 0.04 on seed 7
-            "default": {"outer_loops": 3, "inner_loops": 10, "num_views": (3, 3, 7), "skip_mm": 3.0, "skip_window": 3,
-                        "rgb": {"num_views": 7, "skip_mm": None}},
-            "accurate": {"outer_loops": 3, "inner_loops": 10, "num_views": 7},
-        },
-        crop_size=(192, 144),  # trained at 128 x 96; larger test crops measured better (AR 0.573 vs 0.551 at 160 x 120)
         # mixed (bfloat16 but the feature encoder) where the CPU has bfloat16 instructions, else float32:
         # measured on seeds 11, 7 and 13 in both modes and a fresh seed 19 (README, "Mixed precision")
         precision="auto",

@@ -41,6 +41,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                                           "(default: the shipped small-synth)")
     source.add_argument("--flow", choices=("dis",), default=None, help="training-free DIS correspondences instead")
     parser.add_argument("--preset", choices=PRESET_NAMES, default="default", help="speed / accuracy trade-off")
+    add_schedule_argument(parser)
     parser.add_argument("--targets-only", action="store_true", help="only images listed in test_targets_bop19.json")
     parser.add_argument("--detections", metavar="DETS.json", default=None,
                         help="a detector's BOP default-detections JSON: each initial pose gets the visible mask of the "
@@ -57,6 +58,13 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true",
                         help="continue an interrupted run from OUT.partial, skipping the images it holds")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def add_schedule_argument(parser: argparse.ArgumentParser) -> None:
+    """``--set FIELD=VALUE``, shared by ``cir refine`` and ``cir estimate``."""
+    parser.add_argument("--set", dest="schedule", action="append", default=[], metavar="FIELD=VALUE",
+                        help="change one setting of the preset's schedule (cir.RefineConfig), in both modes; "
+                             "repeatable, e.g. --set num_views=3 --set inner_loops=3x10 --set skip_mm=none")
 
 
 def add_precision_argument(parser: argparse.ArgumentParser) -> None:
@@ -254,11 +262,15 @@ def _detection_masks(detections, good, objects, K, size, where_im, report):
 
 
 def make_refiner(objects: Any, *, weights: str | None = None, flow: str | None = None, preset: str = "default",
-                 threads: int | None = None, precision: str | None = None):
+                 threads: int | None = None, precision: str | None = None, schedule: list[str] | None = None):
+    """The refiner of a dataset command; ``schedule``: ``--set`` items (ValueError naming a bad one)."""
+    from .presets import parse_overrides
     from .refiner import Refiner
 
+    changes = parse_overrides(schedule or ())
     # neither: the shipped default model
-    return Refiner(model=weights or flow, preset=preset, objects=objects, threads=threads, precision=precision)
+    refiner = Refiner(model=weights or flow, preset=preset, objects=objects, threads=threads, precision=precision)
+    return refiner.configure(**changes) if changes else refiner
 
 
 def _check_outputs(args: argparse.Namespace) -> str | None:
@@ -296,7 +308,7 @@ def run(args: argparse.Namespace) -> int:
         used = sorted({e.obj_id for e in estimates if e.obj_id in known})
         objects = Objects(ds.load_objects(used))
         refiner = make_refiner(objects, weights=args.weights, flow=args.flow, preset=args.preset,
-                               threads=args.threads or None, precision=args.precision)
+                               threads=args.threads or None, precision=args.precision, schedule=args.schedule)
         detections = None
         if args.detections:
             from ..data.detections import by_image, read_detections

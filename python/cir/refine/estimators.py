@@ -13,9 +13,10 @@ from dataclasses import dataclass, replace
 from typing import Any, Callable
 
 from ..model import NetworkEstimator
-from ..model.pretrained import DEFAULT_MODEL, PRETRAINED, PretrainedModel
+from ..model.pretrained import DEFAULT_MODEL, PRETRAINED
 from .dis import DisEstimator
 from .presets import DIS_OPTIONS, RefineConfig, preset as named_preset
+from .shipped import shipped_schedule
 
 _FACTORIES: dict[str, Callable[..., Any]] = {}
 
@@ -66,16 +67,6 @@ def _dis(preset: str, config: RefineConfig | None) -> ModeSetup:
     return _setup("dis", est, config or named_preset(preset))
 
 
-def _shipped_schedule(model: PretrainedModel, preset: str, rgb_only: bool) -> RefineConfig:
-    if preset not in model.schedules:
-        return named_preset(preset, learned=True)  # names the valid presets in its error
-    fields = dict(model.schedules[preset])
-    mode_fields = fields.pop("rgb", {}) if rgb_only else fields.pop("rgbd", {})
-    fields.pop("rgbd" if rgb_only else "rgb", None)
-    options = model.rgb_options if rgb_only else model.rgbd_options
-    return named_preset(preset, learned=True, **({"crop_size": model.crop_size} | fields | mode_fields | options))
-
-
 def resolve_model(model: str | os.PathLike | None = None, *, preset: str = "default", config: RefineConfig | None = None,
                   estimator: Any = None, rgb_estimator: Any = None) -> dict[bool, ModeSetup]:
     """``{False: RGB-D setup, True: RGB setup}`` for a Refiner.
@@ -101,11 +92,11 @@ def resolve_model(model: str | os.PathLike | None = None, *, preset: str = "defa
     if isinstance(model, str) and model in PRETRAINED:
         shipped = PRETRAINED[model]
         rgbd_est = make_estimator("network", path=shipped.path(False), precision=shipped.precision)
-        rgbd = _setup(model, rgbd_est, config or _shipped_schedule(shipped, preset, False))
+        rgbd = _setup(model, rgbd_est, config or shipped_schedule(model, preset, False))
         if shipped.rgb_file is None:
             return {False: rgbd, True: replace(_dis(preset, None), fallback=True)}
         rgb_est = make_estimator("network", path=shipped.path(True), precision=shipped.precision)
-        return {False: rgbd, True: _setup(model, rgb_est, config or _shipped_schedule(shipped, preset, True))}
+        return {False: rgbd, True: _setup(model, rgb_est, config or shipped_schedule(model, preset, True))}
     path = os.fspath(model)
     if not os.path.exists(path):
         what = f"Refiner: model {path!r} is neither 'dis', a shipped model ({', '.join(sorted(PRETRAINED))}) nor"

@@ -1,8 +1,8 @@
 """Refinement settings and the named presets that trade speed for accuracy."""
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
-from typing import Any
+from dataclasses import dataclass, fields, replace
+from typing import Any, Iterable
 
 DEFAULT_CROP_SIZE = (320, 240)  # (width, height): the authors' crops, used when the estimator has no size
 
@@ -123,6 +123,60 @@ class RefineConfig:
         if w % self.stride or h % self.stride or w < 4 * self.stride or h < 4 * self.stride:
             raise ValueError(f"RefineConfig.crop_size {self.crop_size} must be multiples of stride {self.stride}")
         return self
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """How a shipped model refines under one preset: a :class:`RefineConfig` per mode."""
+
+    rgbd: RefineConfig
+    rgb: RefineConfig
+
+    @classmethod
+    def both(cls, config: RefineConfig) -> "Schedule":
+        """The same schedule with and without depth."""
+        return cls(rgbd=config, rgb=config)
+
+    def config_for(self, rgb_only: bool) -> RefineConfig:
+        return self.rgb if rgb_only else self.rgbd
+
+
+FIELD_NAMES = tuple(f.name for f in fields(RefineConfig))
+
+
+def parse_value(text: str) -> Any:
+    """A schedule value written as text: ``none``, ``true``/``false``, ``3x3x7`` or ``192x144`` (a
+    tuple), an int or a float; anything else stays text (``coarse=dis``)."""
+    text = text.strip()
+    if text.lower() == "none":
+        return None
+    if text.lower() in ("true", "false"):
+        return text.lower() == "true"
+    try:
+        if "x" in text:
+            return tuple(int(v) for v in text.split("x"))
+        return int(text)
+    except ValueError:
+        pass
+    try:
+        return float(text)
+    except ValueError:
+        return text
+
+
+def parse_overrides(items: Iterable[str], what: str = "--set") -> dict[str, Any]:
+    """``["num_views=3", "inner_loops=3x10"]`` -> RefineConfig fields; ValueError naming the bad item."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ValueError(f"{what} {item!r}: expected FIELD=VALUE (e.g. num_views=3)")
+        if key not in FIELD_NAMES:
+            raise ValueError(f"{what} {item!r}: {key!r} is not a refinement setting; the settings are "
+                             f"{', '.join(FIELD_NAMES)}")
+        out[key] = parse_value(value)
+    return out
 
 
 def fit_per_loop(value: Any, outer_loops: int) -> Any:

@@ -21,7 +21,7 @@ import torch
 from ..data.objects import stacked_points
 from .estimators import ModeSetup, resolve_model
 from .loop import refine_objects
-from .presets import RefineConfig, fit_per_loop
+from .presets import FIELD_NAMES, RefineConfig, fit_per_loop
 from .views import GRID_OFFSET
 from . import validate as _validate  # the module: refine's argument check_depth hides its function
 
@@ -131,11 +131,23 @@ class Refiner:
                 setup.estimator.precision = precision
         return self
 
-    def configure(self, **changes: Any) -> "Refiner":
-        """Change schedule fields (e.g. ``num_views=7``) in every mode; returns self. A new
-        ``outer_loops`` refits the per-loop tuples it is not given (``num_views=(3, 3, 7)`` becomes
-        ``(3, 7)`` for two loops: the last loop keeps its count)."""
+    def configure(self, mode: str | None = None, **changes: Any) -> "Refiner":
+        """Change :class:`RefineConfig` fields (e.g. ``num_views=7``); returns self.
+
+        ``mode``: ``"rgbd"`` or ``"rgb"`` changes that mode's schedule only; None (default) both. A
+        new ``outer_loops`` refits the per-loop tuples it is not given (``num_views=(3, 3, 7)``
+        becomes ``(3, 7)`` for two loops: the last loop keeps its count). An unknown field or a bad
+        value is a ValueError naming it.
+        """
+        if mode not in (None, "rgbd", "rgb"):
+            raise ValueError(f"Refiner.configure: mode must be 'rgbd', 'rgb' or None (both), got {mode!r}")
+        unknown = sorted(set(changes) - set(FIELD_NAMES))
+        if unknown:
+            raise ValueError(f"Refiner.configure: {', '.join(map(repr, unknown))} is not a refinement setting; "
+                             f"the settings are {', '.join(FIELD_NAMES)}")
         for rgb_only, setup in self._modes.items():
+            if mode is not None and rgb_only != (mode == "rgb"):
+                continue
             fitted = {}
             n = changes.get("outer_loops")
             if isinstance(n, int) and not isinstance(n, bool) and n >= 1:
