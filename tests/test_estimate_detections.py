@@ -6,7 +6,7 @@ import pytest
 from pycocotools import mask as mask_utils
 
 import cir
-from cir.estimate.detections import (Detection, as_detections, decode_rle, encode_rle, filter_detections,
+from cir.data.detections import (Detection, as_detections, decode_rle, encode_rle, filter_detections,
                                      read_detections, rle_area, write_detections)
 
 

@@ -9,8 +9,8 @@ import pytest
 import cir
 from cir.cli import main
 from cir.data.results import read_results
-from cir.estimate.detections import by_image, read_detections
-from cir.estimate.noisy_detections import noisy_detections, write_noisy_detections
+from cir.data.detections import by_image, read_detections
+from cir.data.noisy_detections import noisy_detections, write_noisy_detections
 from conftest import synth_dataset
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")

@@ -150,6 +150,30 @@ def test_the_funnel_refines_the_best_coarse_results_with_the_refiner():
     assert fine.calls == [] and np.allclose(kept.poses[0], kept.coarse_poses[0, kept.ranks[0]])
 
 
+def test_the_image_is_checked_once_for_every_stage(monkeypatch):
+    from cir.refine import validate
+
+    objects = _cube(textured=True)
+    _, rgb, depth, _ = _scene(objects)
+    det = _detection(depth)
+    counts = {"rgb": 0, "depth": 0, "pose": 0}
+    for name, key in (("check_rgb", "rgb"), ("check_depth", "depth"), ("pose_problem", "pose")):
+        real = getattr(validate, name)
+
+        def counted(*a, _real=real, _key=key, **k):
+            counts[_key] += 1
+            return _real(*a, **k)
+
+        monkeypatch.setattr(validate, name, counted)
+    coarse = cir.Refiner(model="dis", preset="fast", objects=objects)
+    fine = cir.Refiner(model="dis", preset="fast", objects=objects)
+    est = cir.Estimator(objects=objects, refiner=fine, coarse=coarse, refine_top=3, fine_top=1)
+    est.estimate(rgb, depth, K, [det, det])
+    # one image check for the coarse and the fine refinement; each pose checked once: the 6
+    # hypotheses, then the 6 coarse results
+    assert counts == {"rgb": 1, "depth": 1, "pose": 12}
+
+
 @pytest.mark.parametrize("kwargs, match", [(dict(fine_top=0), "fine_top"), (dict(fine_top=True), "fine_top"),
                                            (dict(appearance_weight=1.5), "appearance_weight"),
                                            (dict(appearance_weight=None), "appearance_weight"),

@@ -286,3 +286,19 @@ def test_damp_before_schur_is_the_authors_order(backend):
     # without depth_as_variable there is no Schur complement: the option changes nothing
     plain = bdpnp(*p.args(), iters=2, lm=0.5, backend=backend)
     assert torch.equal(plain, bdpnp(*p.args(), iters=2, lm=0.5, damp_before_schur=True, backend=backend))
+
+
+def test_options_are_keyword_only_so_none_can_be_swapped():
+    import inspect
+
+    from cir.ops.bdpnp import _solve, bdpnp_unchecked
+
+    p = bdpnp_problem(B=1, N=1, H=4, W=5, seed=0)
+    for solve in (bdpnp, bdpnp_unchecked):
+        with pytest.raises(TypeError):
+            solve(*p.args(), 3)  # iters given by position
+    public, private = inspect.signature(bdpnp).parameters, inspect.signature(_solve).parameters
+    options = [n for n, q in public.items() if q.kind is q.KEYWORD_ONLY]
+    assert len(public) - len(options) == 9
+    assert all(private[n].kind is private[n].KEYWORD_ONLY and private[n].default == public[n].default
+               for n in options)

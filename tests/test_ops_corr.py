@@ -223,12 +223,16 @@ def test_native_volume_levels_are_advised_huge_pages(monkeypatch):
 def test_native_lookup_prefetches():
     """The all-pairs lookup waits on memory without its prefetches; GCC once deleted every one of
     them unseen (a helper holding only prefetches looked free of side effects), so look for them in
-    the built library."""
+    the built library. Its functions are hidden (no symbols to find them by), and nothing else in
+    it prefetches (pybind11 and Eigen's code here never do), so the whole library is searched."""
+    import platform
     import shutil
     import subprocess
 
     import cir._native
 
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        pytest.skip(f"prefetcht0 is an x86-64 instruction; this is {platform.machine()}")
     if shutil.which("objdump") is None:
         pytest.skip("objdump (binutils) is not installed")
     code = subprocess.run(["objdump", "-d", "--no-show-raw-insn", cir._native.__file__], capture_output=True,

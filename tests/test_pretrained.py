@@ -12,7 +12,7 @@ from cir.model.pretrained import PRETRAINED, WEIGHTS_DIR, get_pretrained, load_e
 from cir.refine.presets import RefineConfig, Schedule
 from cir.refine.shipped import SHIPPED_SCHEDULES
 from cir.refine.cli_refine import refine_estimates
-from cir.refine.noise import perturbed_ground_truth
+from cir.data.perturb import perturbed_ground_truth
 from conftest import synth_dataset
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")

@@ -7,7 +7,7 @@ import pytest
 
 from cir.cli import main
 from cir.data.results import HEADER, read_results, write_results
-from cir.refine.noise import perturbed_ground_truth
+from cir.data.perturb import perturbed_ground_truth
 from conftest import synth_dataset
 
 

@@ -9,7 +9,7 @@ from cir.data.detections import Detection, box_iou, match_detections
 from cir.data.noisy_detections import write_noisy_detections
 from cir.data.results import write_results
 from cir.refine import cli_refine
-from cir.refine.noise import perturbed_ground_truth
+from cir.data.perturb import perturbed_ground_truth
 from conftest import synth_dataset
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")

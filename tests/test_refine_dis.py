@@ -5,7 +5,7 @@ import pytest
 import cir
 from cir.eval import mssd
 from cir.geometry.symmetry import symmetries
-from cir.refine.noise import perturbed_ground_truth
+from cir.data.perturb import perturbed_ground_truth
 from conftest import synth_dataset
 
 

@@ -109,7 +109,7 @@ def dataset(tmp_path_factory):
 
 def test_refine_saves_and_viz_draws_heatmaps(dataset, small_weights, tmp_path, monkeypatch, capsys):
     from cir.data.results import write_results
-    from cir.refine.noise import perturbed_ground_truth
+    from cir.data.perturb import perturbed_ground_truth
 
     make = cli_refine.make_refiner
 
@@ -156,7 +156,7 @@ def test_refine_saves_and_viz_draws_heatmaps(dataset, small_weights, tmp_path, m
 
 def test_heatmap_bad_input(dataset, tmp_path, capsys):
     from cir.data.results import write_results
-    from cir.refine.noise import perturbed_ground_truth
+    from cir.data.perturb import perturbed_ground_truth
 
     init_csv = tmp_path / "init.csv"
     write_results(init_csv, perturbed_ground_truth(dataset, seed=0))

@@ -8,7 +8,7 @@ import torch
 from cir.data.procedural import procedural_objects
 from cir.geometry import se3_inv, so3_log
 from cir.refine.loop import refine_objects
-from cir.refine.noise import perturb_poses
+from cir.data.perturb import perturb_poses
 from cir.testing import OracleEstimator
 from cir.refine.presets import RefineConfig, preset
 from cir.refine.views import grid_intrinsics, render_poses, to_grid

@@ -16,7 +16,7 @@ import torch
 from cir.cli import main
 from cir.data.bop import BopDataset
 from cir.data.results import PoseEstimate, read_results, write_results
-from cir.refine.noise import perturbed_ground_truth
+from cir.data.perturb import perturbed_ground_truth
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

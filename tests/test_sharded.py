@@ -9,7 +9,7 @@ import pytest
 from cir.data.noisy_detections import write_noisy_detections
 from cir.data.results import HEADER, PoseEstimate, read_results, write_results
 from cir.distributed import DistInfo, ShardedResults, leftover_problem, shard
-from cir.refine.noise import perturbed_ground_truth
+from cir.data.perturb import perturbed_ground_truth
 from conftest import synth_dataset
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")

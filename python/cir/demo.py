@@ -93,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
     from .eval import score_estimates
     from .render import Renderer
     from .refine.cli_refine import refine_estimates
-    from .refine.noise import perturbed_ground_truth
+    from .data.perturb import perturbed_ground_truth
     from .refine.viz import overlay, write_png
 
     if getattr(args, "from_detections", False):
@@ -154,9 +154,9 @@ def run_from_detections(args: argparse.Namespace) -> int:
     from .data.objects import Objects
     from .data.results import PoseEstimate, write_results
     from .estimate.cli_estimate import estimate_dataset
-    from .estimate.detections import filter_detections, write_detections
+    from .data.detections import filter_detections, write_detections
     from .estimate.estimator import Estimator
-    from .estimate.noisy_detections import noisy_detections
+    from .data.noisy_detections import noisy_detections
     from .eval import score_estimates
     from .render import Renderer
     from .refine.viz import overlay, write_png

@@ -118,7 +118,7 @@ def estimate_dataset(dataset: Any, detections: list, estimator: Any, *, mode: st
 
     from ..data.results import PoseEstimate
     from ..refine.validate import check_depth
-    from .detections import by_image
+    from ..data.detections import by_image
 
     run = EstimateRun([])
     all_images = set(dataset.image_keys)
@@ -177,7 +177,7 @@ def run(args: argparse.Namespace) -> int:
     from ..data.objects import Objects
     from ..distributed import ShardedResults, from_environment, leftover_problem, rank_reporter, run_sharded
     from ..refine.cli_refine import make_refiner
-    from .detections import filter_detections, read_detections
+    from ..data.detections import filter_detections, read_detections
     from .estimator import Estimator
 
     try:
@@ -256,6 +256,6 @@ def run(args: argparse.Namespace) -> int:
     print(f"{info.label('cir estimate')}: {len(result.estimates)} pose(s) in "
           f"{result.images} image(s) ({per_image:.2f} s/image: {stages}), {result.skipped_images} image(s) skipped"
           + sharded.outcome(out))
-    # the exit codes of every command (README): 0 all done, 1 some skipped, 2 nothing done
+    # the exit codes of every command (cir.io): 0 all done, 1 some skipped, 2 nothing done
     own = 2 if kept and not result.estimates and not out.kept else 1 if skipped(result) else 0
     return sharded.exit_code(out, own)

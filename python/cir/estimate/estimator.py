@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from ..data.objects import stacked_points
-from .detections import as_detections
+from ..data.detections import as_detections
 from .hypotheses import (DEFAULT_HYPOTHESES, grid_spacing, initial_translation, model_centre, reduce_by_symmetry,
                          rotation_angle, rotation_grid, symmetry_rotations)
 from .scoring import HypothesisScorer
@@ -174,17 +174,15 @@ class Estimator:
             depth: (H, W) metres (0 = missing), or None: RGB only (translation from the box).
             K: (3, 3) intrinsics.
             detections: a list of :class:`cir.Detection` (box x, y, w, h; optional visible mask)
-                or a mapping of arrays (see :func:`cir.estimate.detections.as_detections`).
+                or a mapping of arrays (see :func:`cir.data.detections.as_detections`).
 
         Raises ``ValueError`` naming the bad argument or detection.
         """
-        from ..refine.validate import check_depth, check_K, check_rgb, pose_problem
+        from ..refine.validate import check_image, pose_problem
 
         t_start = time.perf_counter()
-        img = check_rgb(rgb)
-        size = img.shape[:2]
-        Kn = check_K(K, size)
-        d = None if depth is None else check_depth(depth, size)
+        image = check_image(rgb, depth, K)  # once: every refinement stage below takes it as it is
+        img, d, Kn, size = image.rgb, image.depth, image.K, image.size
         dets = as_detections(detections)
         timings = {s: 0.0 for s in STAGES}
         M = len(dets)
@@ -238,11 +236,16 @@ class Estimator:
         coarse_poses = None
         candidates = [(i, j) for i in range(M) for j in range(k) if hyp_index[i, j] >= 0]
         if self.refine_top > 0:
-            jobs = [(i, j) for i, j in candidates
-                    if not pose_problem(init[i, j], Kn, size, np.asarray(self.objects[dets[i].obj_id].points, np.float64))]
+            def fine(i: int, j: int, pose: np.ndarray) -> bool:  # a pose the refiner can start from
+                return not pose_problem(pose, Kn, size, np.asarray(self.objects[dets[i].obj_id].points, np.float64))
+
+            jobs = [(i, j) for i, j in candidates if fine(i, j, init[i, j])]
             if self.coarse is not None and jobs:
                 t0 = time.perf_counter()
-                self._refine(self.coarse, img, d, Kn, dets, jobs, refined, None)
+                self._refine(self.coarse, image, dets, jobs, refined, None)
+                for i, j in jobs:  # a coarse pose that left the image falls back to its hypothesis
+                    if not fine(i, j, refined[i, j]):
+                        refined[i, j] = init[i, j]
                 coarse_poses = refined.copy()
                 timings["coarse"] += time.perf_counter() - t0
                 t0 = time.perf_counter()
@@ -258,7 +261,7 @@ class Estimator:
                 timings["rescore"] += time.perf_counter() - t0
             t0 = time.perf_counter()
             if jobs:
-                self._refine(self.refiner, img, d, Kn, dets, jobs, refined, conf)
+                self._refine(self.refiner, image, dets, jobs, refined, conf)
             timings["refine"] += time.perf_counter() - t0
 
         t0 = time.perf_counter()
@@ -291,11 +294,16 @@ class Estimator:
         order = [int(j) for j in np.argsort(-np.where(np.isfinite(scores), scores, -np.inf), kind="stable")]
         return [j for j in order if np.isfinite(scores[j])][:n]
 
-    def _refine(self, refiner: Any, img: np.ndarray, depth: np.ndarray | None, K: np.ndarray, dets: list,
-                jobs: list[tuple[int, int]], poses: np.ndarray, conf: np.ndarray | None) -> None:
-        """Refine poses[i, j] for the (i, j) in jobs in one batch, in place (and their confidences)."""
-        out = refiner.refine(img, depth, K, [dets[i].obj_id for i, _ in jobs], np.stack([poses[i, j] for i, j in jobs]),
-                             objects=self.objects)
+    def _refine(self, refiner: Any, image: Any, dets: list, jobs: list[tuple[int, int]], poses: np.ndarray,
+                conf: np.ndarray | None) -> None:
+        """Refine poses[i, j] for the (i, j) in jobs in one batch, in place (and their confidences).
+        The jobs' poses passed ``pose_problem`` and the image ``check_image``: a cir Refiner takes
+        them unchecked (another refiner gets its ``refine`` arguments)."""
+        ids, start = [dets[i].obj_id for i, _ in jobs], np.stack([poses[i, j] for i, j in jobs])
+        if hasattr(refiner, "refine_checked"):
+            out = refiner.refine_checked(image, ids, start, objects=self.objects, poses_checked=True)
+        else:
+            out = refiner.refine(image.rgb, image.depth, image.K, ids, start, objects=self.objects)
         for (i, j), pose, c in zip(jobs, out.poses, out.scores):
             if np.all(np.isfinite(pose)):
                 poses[i, j] = pose

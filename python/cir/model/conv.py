@@ -19,7 +19,7 @@ input, weight and bias through oneDNN (float32 accumulation), and come back as f
 with bfloat16 dot-product instructions (AVX512-BF16, AMX) about half the time of the float32
 convolution. Everything between convolutions (the GRU's gates, the hidden state, the heads'
 outputs) stays float32. It rounds each convolution's inputs and output to 8 significant bits,
-so it is a different trade-off, measured for recall in the README, not a rounding detail.
+so it is a different trade-off, to be measured for recall, not a rounding detail.
 """
 from __future__ import annotations
 

@@ -36,8 +36,7 @@ class PretrainedModel:
 PRETRAINED: dict[str, PretrainedModel] = {
     "small-synth": PretrainedModel(
         name="small-synth", rgbd_file="small-synth-rgbd.pth", rgb_file="small-synth-rgb.pth",
-        # mixed (bfloat16 but the feature encoder) where the CPU has bfloat16 instructions, else float32:
-        # measured on seeds 11, 7 and 13 in both modes and a fresh seed 19 (README, "Mixed precision")
+        # mixed (bfloat16 but the feature encoder) where the CPU has bfloat16 instructions, else float32
         precision="auto",
     ),
 }

@@ -193,6 +193,7 @@ def bdpnp(
     invd_i: Optional[torch.Tensor],
     tgt_i2r: Optional[torch.Tensor],
     w_i2r: Optional[torch.Tensor],
+    *,
     iters: int = DEFAULT_ITERS,
     lm: float = DEFAULT_LM,
     ep: float = DEFAULT_EP,
@@ -228,7 +229,8 @@ def bdpnp(
             the native backend falls back to the twin for this option.
         backend: "auto" | "native" | "torch".
 
-    Pass ``None`` for both target and weight of a direction to leave it out.
+    Pass ``None`` for both target and weight of a direction to leave it out. The options after
+    the nine tensors are keyword-only.
     """
     return _solve(
         G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r, iters=iters, lm=lm, ep=ep,
@@ -255,9 +257,9 @@ bdpnp_unchecked.__signature__ = inspect.signature(bdpnp).replace(return_annotati
 
 
 # The defaults are bdpnp's (bdpnp passes every argument; bdpnp_unchecked callers may not).
-def _solve(G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r, iters=DEFAULT_ITERS, lm=DEFAULT_LM,
+def _solve(G0, Gr, K, invd_r, tgt_r2i, w_r2i, invd_i, tgt_i2r, w_i2r, *, iters=DEFAULT_ITERS, lm=DEFAULT_LM,
            ep=DEFAULT_EP, depth_as_variable=False, min_depth=DEFAULT_MIN_DEPTH, depth_damping=None, depth_ep=None,
-           backend="auto", damp_before_schur=False, *, scan: bool) -> BdpnpSolution:
+           damp_before_schur=False, backend="auto", scan: bool) -> BdpnpSolution:
     """Checks the arguments (with the full-tensor scans when ``scan``) and solves."""
     op = "bdpnp"
     use_r2i = tgt_r2i is not None or w_r2i is not None

@@ -72,7 +72,7 @@ def add_precision_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--precision", choices=PRECISION_CHOICES, default=None,
                         help="the learned network's convolution precision on the CPU: float32, bfloat16, mixed "
                              "(bfloat16 but the feature encoder; both faster only on CPUs with bfloat16 "
-                             "instructions, see the README) or auto (mixed where the CPU has them); default: the "
+                             "instructions, see docs/refining.md) or auto (mixed where the CPU has them); default: the "
                              "model's own (auto for the shipped model, float32 for a checkpoint)")
 
 

@@ -194,13 +194,24 @@ class Refiner:
         Raises ``ValueError`` naming the first bad input (and the object index for poses). Warns
         about objects more than ~100 diameters from the camera.
         """
+        if (objects if objects is not None else self.objects) is None:
+            raise ValueError("Refiner.refine: no objects; pass objects=cir.Objects.from_bop_models(...) here or to Refiner(...)")
+        return self.refine_checked(_validate.check_image(rgb, depth, K), obj_ids, init_poses, objects=objects,
+                                   check_depth=check_depth, masks=masks)
+
+    def refine_checked(self, image: "_validate.CheckedImage", obj_ids: Sequence[int], init_poses: Any, *,
+                       objects: Any = None, check_depth: bool = True, masks: Any = None,
+                       poses_checked: bool = False) -> RefineOutput:
+        """:meth:`refine` of an image already checked by :func:`cir.refine.validate.check_image`.
+
+        ``poses_checked``: the caller has found no :func:`~cir.refine.validate.pose_problem` in
+        ``init_poses`` (the estimator filters its hypotheses so); their checks and far-object
+        warnings are skipped. Everything else is checked as :meth:`refine` does.
+        """
         objects = objects if objects is not None else self.objects
         if objects is None:
             raise ValueError("Refiner.refine: no objects; pass objects=cir.Objects.from_bop_models(...) here or to Refiner(...)")
-        img = _validate.check_rgb(rgb)
-        size = img.shape[:2]
-        Kn = _validate.check_K(K, size)
-        d = None if depth is None else _validate.check_depth(depth, size)
+        img, d, Kn, size = image.rgb, image.depth, image.K, image.size
         obj_ids = [int(o) for o in obj_ids]
         poses = np.asarray(init_poses.detach().cpu().numpy() if hasattr(init_poses, "detach") else init_poses, dtype=np.float64)
         if poses.shape == (4, 4) and len(obj_ids) == 1:
@@ -213,6 +224,8 @@ class Refiner:
         for i, o in enumerate(obj_ids):
             if o not in objects:
                 raise ValueError(f"obj_ids[{i}] = {o} is not among the objects {sorted(objects)}")
+            if poses_checked:
+                continue
             problem = _validate.pose_problem(poses[i], Kn, size, np.asarray(objects[o].points, np.float64))
             if problem:
                 raise ValueError(f"init_poses[{i}] (obj_id {o}): {problem}")

@@ -1,6 +1,7 @@
 """Input checks of the refiner, each with a message that says what is wrong and how to fix it."""
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, Sequence
 
 import numpy as np
@@ -70,6 +71,28 @@ def check_K(K: Any, size: tuple[int, int]) -> np.ndarray:
     if not (0 <= a[0, 2] <= W and 0 <= a[1, 2] <= H):
         raise ValueError(f"K: principal point ({a[0, 2]:.4g}, {a[1, 2]:.4g}) lies outside the {W}x{H} image")
     return a
+
+
+@dataclass(frozen=True)
+class CheckedImage:
+    """An image that passed :func:`check_image`: what ``Refiner.refine_checked`` takes, so that a
+    caller refining one image several times (the estimator's stages) checks it once."""
+
+    rgb: np.ndarray  # (H, W, 3) float32 in [0, 1]
+    depth: np.ndarray | None  # (H, W) float64 metres, 0 = missing; None: RGB only
+    K: np.ndarray  # (3, 3) float64
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return self.rgb.shape[:2]
+
+
+def check_image(rgb: Any, depth: Any, K: Any) -> CheckedImage:
+    """Check an image, its depth (None: RGB only) and intrinsics; ValueError/TypeError naming the bad one."""
+    img = check_rgb(rgb)
+    size = img.shape[:2]
+    Kn = check_K(K, size)
+    return CheckedImage(img, None if depth is None else check_depth(depth, size), Kn)
 
 
 def pose_problem(pose: Any, K: np.ndarray, size: tuple[int, int], points: np.ndarray) -> str | None:

@@ -16,7 +16,7 @@ import numpy as np
 from scipy import ndimage
 
 from ..data.procedural import random_texture
-from ..refine.noise import EULER_STD_DEG, TRANSLATION_STD_M, perturb_poses
+from ..data.perturb import EULER_STD_DEG, TRANSLATION_STD_M, perturb_poses
 
 MIN_VISIB_FRACT = 0.1
 

@@ -41,7 +41,7 @@ class Validator:
         from ..data.bop import BopDataset
         from ..data.objects import Objects
         from ..eval import score_estimates
-        from ..refine.noise import perturbed_ground_truth
+        from ..data.perturb import perturbed_ground_truth
 
         self.config = config.validate()
         self.rgb_only = rgb_only

@@ -37,7 +37,7 @@ def perturbed_ground_truth(dataset, seed: int = 0, *, targets_only: bool = True,
 
     With ``targets_only`` (and a test_targets_bop19.json) only the target images are used.
     """
-    from ..data.results import PoseEstimate
+    from .results import PoseEstimate
 
     rng = np.random.default_rng(seed)
     out = []
