@@ -7,7 +7,7 @@ count against fewer; top-1 against top-k.
 
 The test set is bench_refine's (``cir synth --seed 7``, 2 scenes x 5 images: objects the shipped
 model never saw, it trained on seed 1000). The detections come from its ground truth through
-:func:`cir.estimate.noisy_detections.noisy_detections` (boxes jittered by 5 % per edge, masks
+:func:`cir.data.noisy_detections.noisy_detections` (boxes jittered by 5 % per edge, masks
 eroded or dilated by up to 3 px, 5 % missed, 0.3 false positives per image), then the targets
 filter (``test_targets_bop19.json``), as ``cir estimate`` does. Nothing else of the ground truth
 is used before scoring.
@@ -49,12 +49,12 @@ import cir
 from cir.data.bop import BopDataset
 from cir.data.results import PoseEstimate
 from cir.data.synth import generate
-from cir.estimate.cli_estimate import estimate_dataset
-from cir.estimate.detections import filter_detections
+from cir.estimate.dataset import estimate_dataset
+from cir.data.detections import filter_detections
 from cir.estimate.estimator import STAGES, Estimator
-from cir.estimate.noisy_detections import noisy_detections
+from cir.data.noisy_detections import noisy_detections
 from cir.eval import score_estimates
-from cir.refine.cli_refine import make_refiner
+from cir.refine.dataset import make_refiner
 
 
 def _picks(run, k):

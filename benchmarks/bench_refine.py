@@ -44,8 +44,8 @@ import cir
 from cir.data.bop import BopDataset
 from cir.data.synth import generate
 from cir.eval import score_estimates
-from cir.refine.cli_refine import make_refiner, refine_estimates
-from cir.refine.noise import perturbed_ground_truth
+from cir.refine.dataset import make_refiner, refine_estimates
+from cir.data.perturb import perturbed_ground_truth
 from cir.refine.presets import parse_value
 
 try:  # an install from before cir.model.conv (old against new, side by side)

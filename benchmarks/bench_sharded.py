@@ -32,7 +32,7 @@ import cir
 from cir.data.bop import BopDataset
 from cir.data.results import read_results, write_results
 from cir.data.synth import generate
-from cir.refine.noise import perturbed_ground_truth
+from cir.data.perturb import perturbed_ground_truth
 
 
 def _key(e):

@@ -24,8 +24,8 @@ import cir
 from cir.data.bop import BopDataset
 from cir.model.estimator import NetworkEstimator
 from cir.model.update import UpdateBlock
-from cir.refine.cli_refine import make_refiner, refine_estimates
-from cir.refine.noise import perturbed_ground_truth
+from cir.refine.dataset import make_refiner, refine_estimates
+from cir.data.perturb import perturbed_ground_truth
 
 
 class _Phases:

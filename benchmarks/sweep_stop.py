@@ -37,8 +37,8 @@ from cir.data.bop import BopDataset
 from cir.data.results import PoseEstimate
 from cir.data.synth import generate
 from cir.eval import score_estimates
-from cir.refine.cli_refine import make_refiner, refine_estimates
-from cir.refine.noise import perturbed_ground_truth
+from cir.refine.dataset import make_refiner, refine_estimates
+from cir.data.perturb import perturbed_ground_truth
 
 
 class RecordingEstimator:

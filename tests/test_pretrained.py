@@ -11,7 +11,7 @@ from cir.model import NetworkEstimator
 from cir.model.pretrained import PRETRAINED, WEIGHTS_DIR, get_pretrained, load_estimators
 from cir.refine.presets import RefineConfig, Schedule
 from cir.refine.shipped import SHIPPED_SCHEDULES
-from cir.refine.cli_refine import refine_estimates
+from cir.refine.dataset import refine_estimates
 from cir.data.perturb import perturbed_ground_truth
 from conftest import synth_dataset
 

@@ -315,7 +315,7 @@ def test_train_interrupt_saves_the_last_step(capsys):
 def test_refine_summary_names_objects_whose_solver_stalled(pristine):
     """A refiner whose output has a per-object ``stalled`` flag gets those objects in the summary."""
     import cir
-    from cir.refine.cli_refine import refine_estimates
+    from cir.refine.dataset import refine_estimates
 
     dataset = BopDataset(pristine)
     key = dataset.image_keys[0]

@@ -12,7 +12,7 @@ ROOT = os.path.dirname(cir.__file__)
 # lower number = lower layer; a module may import from its own layer or below
 LAYERS = {
     "geometry": 0, "render": 0, "_native": 0, "io": 0,
-    "ops": 1, "data": 1, "correspondence": 1, "distributed": 2,
+    "ops": 1, "data": 1, "correspondence": 1, "distributed": 2, "dataset_run": 2,
     "model": 2, "eval": 2,
     "refine": 3,
     "estimate": 4, "train": 4, "testing": 4,  # the Estimator runs a Refiner
@@ -67,6 +67,48 @@ def test_no_module_imports_from_a_layer_above_it():
             if LAYERS.get(imported, -1) > own:
                 upward.append(f"{os.path.relpath(path, ROOT)}:{line} imports cir.{imported}")
     assert not upward, "\n".join(upward)
+
+
+def _is_cli(path: str) -> bool:
+    name = os.path.basename(path).removesuffix(".py")
+    return name == "cli" or name.startswith("cli_") or name == "__main__"
+
+
+def _imported_modules(path: str):
+    """(line, dotted cir module) of every import in the file, function-local ones included."""
+    tree = ast.parse(open(path, encoding="utf-8").read(), path)
+    package = os.path.relpath(os.path.dirname(path), os.path.dirname(ROOT)).split(os.sep)
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            base = package[: len(package) - node.level + 1] if node.level else []
+            parts = base + (node.module.split(".") if node.module else [])
+            for a in node.names:
+                yield node.lineno, ".".join(parts + [a.name])
+                yield node.lineno, ".".join(parts)
+        elif isinstance(node, ast.Import):
+            for a in node.names:
+                yield node.lineno, a.name
+
+
+def test_library_code_never_imports_a_command_line_module():
+    found = []
+    for path in _modules():
+        if _is_cli(path):
+            continue
+        for line, module in _imported_modules(path):
+            last = module.split(".")[-1]
+            if module.startswith("cir.") and (last == "cli" or last.startswith("cli_")):
+                found.append(f"{os.path.relpath(path, ROOT)}:{line} imports {module}")
+    assert not found, "\n".join(sorted(set(found)))
+
+
+def test_the_cli_check_sees_a_library_module_importing_a_command(tmp_path, monkeypatch):
+    bad = tmp_path / "cir" / "train"
+    bad.mkdir(parents=True)
+    (bad / "validate.py").write_text("def f():\n    from ..refine.cli_refine import refine_estimates\n")
+    monkeypatch.setattr(sys.modules[__name__], "ROOT", str(tmp_path / "cir"))
+    assert (2, "cir.refine.cli_refine") in set(_imported_modules(str(bad / "validate.py")))
+    assert not _is_cli(str(bad / "validate.py")) and _is_cli("cir/estimate/cli_estimate.py")
 
 
 def test_the_layer_check_sees_an_upward_import(tmp_path, monkeypatch):

@@ -73,7 +73,7 @@ def _synthesise(args: argparse.Namespace, data: str):
 
 def _refiner(args: argparse.Namespace, objects):
     """The refiner the options name, or None after printing why not."""
-    from .refine.cli_refine import make_refiner
+    from .refine.dataset import make_refiner
 
     try:
         if args.weights and args.flow:
@@ -92,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
     from .data.results import write_results
     from .eval import score_estimates
     from .render import Renderer
-    from .refine.cli_refine import refine_estimates
+    from .refine.dataset import refine_estimates
     from .data.perturb import perturbed_ground_truth
     from .refine.viz import overlay, write_png
 
@@ -153,7 +153,7 @@ def run_from_detections(args: argparse.Namespace) -> int:
 
     from .data.objects import Objects
     from .data.results import PoseEstimate, write_results
-    from .estimate.cli_estimate import estimate_dataset
+    from .estimate.dataset import estimate_dataset
     from .data.detections import filter_detections, write_detections
     from .estimate.estimator import Estimator
     from .data.noisy_detections import noisy_detections

@@ -62,7 +62,7 @@ class Validator:
 
         from ..eval import score_estimates
         from ..model import NetworkEstimator
-        from ..refine.cli_refine import refine_estimates
+        from ..refine.dataset import refine_estimates
         from ..refine.presets import RefineConfig
         from ..refine.refiner import Refiner
 
