@@ -1,6 +1,6 @@
 """Rendering and synthetic-data speed.
 
-Targets (issue 3, on the 2-core development machine):
+Targets (on a 2-core x86-64 CPU):
   * 7 views at 320x240 of a 10k-face textured mesh in under 50 ms in total;
   * the synthetic generator at >= 2 images/s at 640x480 with 4 objects.
 

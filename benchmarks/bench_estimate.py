@@ -1,6 +1,6 @@
 """Pose estimation from detections, no initial pose, on a ``cir synth`` test set of held-out objects.
 
-Targets (issue 13, on the 2-core development machine, one thread): RGB-D average recall (mean of
+Targets (on a 2-core x86-64 CPU, one thread): RGB-D average recall (mean of
 VSD, MSSD, MSPD recall) >= 0.6 with the shipped model from noisy ground-truth-derived detections;
 DIS beside it; s/image split per stage (hypotheses, scoring, refine, final); the full hypothesis
 count against fewer; top-1 against top-k.

@@ -34,7 +34,7 @@ except ImportError:  # installs before cir.testing (bench_kernels_ab.py runs thi
     from cir.ops.problems import bdpnp_problem
 
 TARGETS = {  # native speed-up over torch required by the issues
-    "corr_all_pairs_fwd": 4.0,  # the lookup inference uses (speed issue)
+    "corr_all_pairs_fwd": 4.0,  # the lookup inference uses
     "corr_all_pairs_fwd_bwd": 4.0,
     "bilinear_fwd_bwd": 2.0,
     "bilinear_fwd_bwd_coords": 2.0,

@@ -1,6 +1,6 @@
 """Refinement accuracy and speed on a ``cir synth`` test set: DIS flow and learned models side by side.
 
-Targets (issue 5, on the 2-core development machine):
+Targets (on a 2-core x86-64 CPU):
   * RGB-D, default preset: BOP19 average recall (mean of VSD, MSSD, MSPD recall)
     from the initial ~0.3 to >= 0.6, with the paper's noise on the ground truth
     (Euler angles std 15 deg, translation std 1, 1, 5 cm); RGB reported beside it;

@@ -92,6 +92,35 @@ def test_flow_loss_zero_at_ground_truth_and_grows():
         prev = cur
 
 
+def test_flow_loss_at_the_nearest_symmetry_has_the_minimums_value_and_gradient():
+    pairs, G = _flow_setup()
+    syms = torch.stack([_rz(a) for a in torch.linspace(0, 2 * math.pi, 9, dtype=torch.float64)[:-1]])
+    gt_r2i, gt_i2r = ground_truth_flow(G, syms.expand(2, 8, 4, 4), pairs.Gr, pairs.K, pairs.render_invd,
+                                       pairs.crop_invd)
+    g = torch.Generator().manual_seed(5)
+    m = (pairs.render_mask, pairs.crop_mask[:, None])
+
+    def reference(t_r2i, t_i2r):  # the minimum over every symmetry, with its graph
+        def one(tgt, gt, mask):
+            w = mask.to(tgt.dtype)[:, None]
+            err = (tgt[:, None, ..., :2] - gt[..., :2]).abs().sum(-1)
+            return (err * w).sum((2, 3, 4)), w.sum((2, 3, 4))
+        e1, n1 = one(t_r2i, gt_r2i, m[0])
+        e2, n2 = one(t_i2r, gt_i2r, m[1])
+        return ((e1 + e2) / (n1 + n2).clamp(min=1)).min(dim=1).values
+
+    base_r2i = gt_r2i[:, 3] + 0.4 * torch.randn(gt_r2i[:, 3].shape, generator=g, dtype=torch.float64)
+    base_i2r = gt_i2r[:, 3] + 0.4 * torch.randn(gt_i2r[:, 3].shape, generator=g, dtype=torch.float64)
+    grads = []
+    for loss in (flow_loss, reference):
+        t_r2i, t_i2r = base_r2i.clone().requires_grad_(), base_i2r.clone().requires_grad_()
+        value = loss(t_r2i, t_i2r, gt_r2i, gt_i2r, *m) if loss is flow_loss else loss(t_r2i, t_i2r)
+        value.sum().backward()
+        grads.append((value.detach(), t_r2i.grad, t_i2r.grad))
+    for a, b in zip(*grads):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+
+
 def test_flow_loss_symmetry_invariant():
     pairs, G = _flow_setup()
     syms = SYM.expand(2, 2, 4, 4)

@@ -95,15 +95,28 @@ def ground_truth_flow(G_gt: torch.Tensor, symmetries: torch.Tensor | None, Gr: t
 def flow_loss(tgt_r2i: torch.Tensor, tgt_i2r: torch.Tensor, gt_r2i: torch.Tensor, gt_i2r: torch.Tensor,
               mask_r2i: torch.Tensor, mask_i2r: torch.Tensor) -> torch.Tensor:
     """(B,) masked mean L1 (u, v) error of revised targets (B, N, H, W, 3) against the ground truth
-    (B, S, N, H, W, 3), minimised over the symmetries S. Masks: (B, N, H, W)."""
-    def one(tgt, gt, mask):
+    (B, S, N, H, W, 3), minimised over the symmetries S. Masks: (B, N, H, W).
+
+    The nearest symmetry is found without a graph, then the loss is taken at it alone: the same
+    value and gradient as a minimum over all S (whose gradient is the argmin's), without keeping
+    S error maps per iteration for backward (a solid of revolution has hundreds of symmetries).
+    """
+    def per_symmetry(tgt, gt, mask):
         m = mask.to(tgt.dtype)[:, None]  # (B, 1, N, H, W)
         err = (tgt[:, None, ..., :2] - gt[..., :2].to(tgt.dtype)).abs().sum(-1)  # (B, S, N, H, W)
         return (err * m).sum((2, 3, 4)), m.sum((2, 3, 4))
-    e1, n1 = one(tgt_r2i, gt_r2i, mask_r2i)
-    e2, n2 = one(tgt_i2r, gt_i2r, mask_i2r)
-    per_sym = (e1 + e2) / (n1 + n2).clamp(min=1)
-    return per_sym.min(dim=1).values
+
+    def mean_error(t_r2i, g_r2i, t_i2r, g_i2r):
+        e1, n1 = per_symmetry(t_r2i, g_r2i, mask_r2i)
+        e2, n2 = per_symmetry(t_i2r, g_i2r, mask_i2r)
+        return (e1 + e2) / (n1 + n2).clamp(min=1)  # (B, S)
+
+    if gt_r2i.shape[1] == 1:
+        return mean_error(tgt_r2i, gt_r2i, tgt_i2r, gt_i2r)[:, 0]
+    with torch.no_grad():
+        best = mean_error(tgt_r2i.detach(), gt_r2i, tgt_i2r.detach(), gt_i2r).argmin(dim=1)
+    rows = torch.arange(len(best), device=best.device)
+    return mean_error(tgt_r2i, gt_r2i[rows, best][:, None], tgt_i2r, gt_i2r[rows, best][:, None])[:, 0]
 
 
 def iteration_weights(n: int, gamma: float) -> list[float]:
