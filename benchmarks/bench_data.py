@@ -9,9 +9,14 @@ depth only) after a warm-up call, median over repeats. The synth row times
 ``cir.data.synth.generate`` end to end (rendering, sensor noise, PNG writing)
 for a fixed number of images with exactly 4 annotated objects each.
 
-    PYTHONPATH=python python benchmarks/bench_data.py [--repeats 30] [--images 20]
+``--cli``: instead, the ``cir synth`` command as a user runs it, start-up (imports, making and
+writing the models) included: the defaults (10 images of 3-8 of 10 procedural objects) and the
+rich variety with 40 objects, each ``--cli-repeats`` times (the median).
 
-Prints a table and writes benchmarks/out/bench_data.json.
+    PYTHONPATH=python python benchmarks/bench_data.py [--repeats 30] [--images 20]
+    python benchmarks/bench_data.py --cli [--cli-repeats 3] [--name data_synth]
+
+Prints a table and writes benchmarks/out/bench_data.json (``--cli``: NAME.json).
 """
 from __future__ import annotations
 
@@ -89,11 +94,85 @@ def time_synth(images: int) -> dict:
             "seconds": total, "images_per_s": images / total}
 
 
+SYNTH_COMMANDS = {
+    "basic": ["--images", "10"],
+    "rich": ["--images", "20", "--variety", "rich", "--num-objects", "40"],
+}
+
+
+# Runs ``cir`` from another source tree (its python/ folder, with cir/_native*.so in it): the editable
+# install's import hook is taken out first, so that tree's cir is the one imported.
+_FROM_TREE = ("import runpy, sys; sys.meta_path = [f for f in sys.meta_path if 'editable' not in "
+              "type(f).__module__.lower()]; sys.path.insert(0, sys.argv.pop(1)); "
+              "runpy.run_module('cir', run_name='__main__', alter_sys=True)")
+
+
+def time_synth_cli(repeats: int, baseline: str | None = None) -> list[dict]:
+    """Wall time of ``cir synth`` in a fresh process per run, start-up included (median of ``repeats``).
+
+    ``baseline``: a source tree's python/ folder whose ``cir synth`` runs interleaved with this one's
+    (the order alternating each repeat), so the two share the machine's drift."""
+    import subprocess
+    import sys
+
+    versions = {"current": [sys.executable, "-m", "cir"]}
+    if baseline:
+        versions = {"baseline": [sys.executable, "-c", _FROM_TREE, baseline], **versions}
+    rows = []
+    for variety, extra in SYNTH_COMMANDS.items():
+        if variety == "rich" and baseline:
+            versions_here = {"current": versions["current"]}  # the rich variety is new
+        else:
+            versions_here = versions
+        times: dict[str, list[float]] = {v: [] for v in versions_here}
+        for r in range(repeats):
+            order = list(versions_here) if r % 2 == 0 else list(versions_here)[::-1]
+            for version in order:
+                out = tempfile.mkdtemp(prefix="bench_synth_cli_")
+                try:
+                    t = time.perf_counter()
+                    subprocess.run([*versions_here[version], "synth", os.path.join(out, "ds"), *extra, "--quiet"],
+                                   check=True, capture_output=True)
+                    times[version].append(time.perf_counter() - t)
+                finally:
+                    shutil.rmtree(out, ignore_errors=True)
+        images = int(extra[1])
+        for version, ts in times.items():
+            seconds = statistics.median(ts)
+            rows.append({"variety": variety, "version": version, "command": "cir synth OUT " + " ".join(extra),
+                         "images": images, "seconds": seconds, "images_per_s": images / seconds, "times_s": ts,
+                         "loadavg_end": list(os.getloadavg())})
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--images", type=int, default=20)
+    parser.add_argument("--cli", action="store_true", help="time the cir synth command, start-up included")
+    parser.add_argument("--cli-repeats", type=int, default=3)
+    parser.add_argument("--name", default="data_synth", help="--cli: the JSON's name in benchmarks/out")
+    parser.add_argument("--baseline", default=None, metavar="PYTHON_DIR",
+                        help="--cli: also time another source tree's cir synth (its python/ folder, with the "
+                             "native extension copied into cir/), interleaved with this one")
     args = parser.parse_args()
+    if args.cli:
+        rows = time_synth_cli(args.cli_repeats, args.baseline)
+        for row in rows:
+            print(f"{row['version']:9s} {row['command']:60s} {row['images_per_s']:6.2f} img/s "
+                  f"({row['seconds']:.1f} s, start-up included)")
+        out = os.path.join(os.path.dirname(os.path.abspath(__file__)), "out")
+        os.makedirs(out, exist_ok=True)
+        path = os.path.join(out, f"{args.name}.json")
+        command = ("python benchmarks/bench_data.py --cli"
+                   + (f" --cli-repeats {args.cli_repeats}" if args.cli_repeats != 3 else "")
+                   + (" --baseline OLD/python" if args.baseline else ""))
+        with open(path, "w") as f:
+            json.dump({"command": command, "dataset": {}, "machine": {"platform": platform.platform(),
+                                                                       "cpus": os.cpu_count()},
+                       "rows": rows}, f, indent=1)
+        print(f"wrote {path}")
+        return
 
     renders = time_renders(args.repeats)
     synth = time_synth(args.images)

@@ -41,7 +41,9 @@ REFINE_ROW = {"method": str, "variant": str, "mode": str, "preset": str, "thread
               "config": dict}
 ESTIMATE_ROW = {"method": str, "mode": str, "hypotheses": int, "refine_top": int, "pick": str, "ar": NUMBER,
                 "s_per_image": (NUMBER, type(None)), "symmetric_textured_within_15deg": dict}
-SCHEMA = {"refine_*.json": REFINE_ROW, "estimate_*.json": ESTIMATE_ROW, os.path.join("levers", "*.json"): REFINE_ROW}
+DATA_ROW = {"variety": str, "version": str, "command": str, "images": int, "seconds": NUMBER, "images_per_s": NUMBER}
+SCHEMA = {"refine_*.json": REFINE_ROW, "estimate_*.json": ESTIMATE_ROW, os.path.join("levers", "*.json"): REFINE_ROW,
+          "data_*.json": DATA_ROW}
 
 
 def _types(t) -> tuple:
@@ -144,7 +146,22 @@ def levers_table() -> str:
     return "\n".join(lines)
 
 
-TABLES = {"fast_path_refine": refine_table, "fast_path_estimate": estimate_table, "fast_path_levers": levers_table}
+def data_table() -> str:
+    """``cir synth``'s images per second, start-up included, each version of a run side by side."""
+    lines = ["| command | version | images | s (start-up included) | images/s | x baseline (same run) | run by |",
+             "|---|---|---|---|---|---|---|"]
+    for name, result in results("data_*.json"):
+        rows = result["rows"]
+        for r in rows:
+            base = next((q for q in rows if q["version"] == "baseline" and q["command"] == r["command"]), None)
+            ratio = f"{r['images_per_s'] / base['images_per_s']:.2f}x" if base else "—"
+            lines.append(f"| `{r['command']}` | {r['version']} | {r['images']} | {r['seconds']:.1f} | "
+                         f"**{r['images_per_s']:.2f}** | {ratio} | `{result['command']}` |")
+    return "\n".join(lines)
+
+
+TABLES = {"fast_path_refine": refine_table, "fast_path_estimate": estimate_table, "fast_path_levers": levers_table,
+          "data_synth": data_table}
 
 
 def render(text: str) -> str:
