@@ -312,10 +312,15 @@ def main(argv=None) -> int:
         rows += bench_bdpnp(args.repeats, limits)
     memory = None if args.skip_memory else bench_memory()
     print_table(rows, memory, limits)
+    command = ("python benchmarks/bench_kernels.py" + (f" --repeats {args.repeats}" if args.repeats != 5 else "")
+               + (" --skip-on-the-fly-torch" if args.skip_on_the_fly_torch else "")
+               + (" --skip-memory" if args.skip_memory else "") + (f" --only {args.only}" if args.only else ""))
     result = {
+        "command": command,
+        "dataset": {},
         "machine": {**limits, "threads": torch.get_num_threads(), "cpu_count": os.cpu_count(),
                     "platform": platform.platform(), "torch": torch.__version__, "cir": cir.__version__},
-        "kernels": rows,
+        "rows": rows,
         "peak_memory_bytes": memory,
         "all_targets_met": all(r["speedup"] >= r["target"] for r in rows if r["target"])
         and (memory is None or memory["forward_ratio"] < 0.1),

@@ -50,11 +50,11 @@ def run_once(python: str, repeats: int, tmp: Path, tag: str, on_the_fly: bool, o
 
 
 def summarise(runs: dict[str, list[dict]], old: str, new: str) -> list[dict]:
-    names = [r["name"] for r in runs[old][0]["kernels"]]
+    names = [r["name"] for r in runs[old][0]["rows"]]
     rows = []
     for name in names:
         def series(install, key):
-            return [next(k[key] for k in run["kernels"] if k["name"] == name) for run in runs[install]]
+            return [next(k[key] for k in run["rows"] if k["name"] == name) for run in runs[install]]
         row = {"name": name}
         for install in (old, new):
             row[f"{install}_native_ms"] = statistics.median(series(install, "native_ms"))

@@ -1,6 +1,6 @@
 """Do two installs' native kernels give the same bits? Outputs and gradients side by side.
 
-    python benchmarks/kernels_equal_ab.py --install old=PY --install new=PY [--threads 1] [--out benchmarks/kernels/equal.json]
+    python benchmarks/kernels_equal_ab.py --install old=PY --install new=PY [--threads 1] [--out benchmarks/out/equal.json]
 
 Each install (a Python interpreter with cir) runs the same inputs through the native
 correlation lookup (all-pairs and on-the-fly), bilinear sampling and BD-PnP (RGB-D and

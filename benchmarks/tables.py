@@ -42,8 +42,10 @@ REFINE_ROW = {"method": str, "variant": str, "mode": str, "preset": str, "thread
 ESTIMATE_ROW = {"method": str, "mode": str, "hypotheses": int, "refine_top": int, "pick": str, "ar": NUMBER,
                 "s_per_image": (NUMBER, type(None)), "symmetric_textured_within_15deg": dict}
 DATA_ROW = {"variety": str, "version": str, "command": str, "images": int, "seconds": NUMBER, "images_per_s": NUMBER}
+KERNEL_ROW = {"name": str, "native_ms": NUMBER, "torch_ms": NUMBER, "speedup": NUMBER,
+              "target": (NUMBER, type(None)), "machine_bound_ms": NUMBER}
 SCHEMA = {"refine_*.json": REFINE_ROW, "estimate_*.json": ESTIMATE_ROW, os.path.join("levers", "*.json"): REFINE_ROW,
-          "data_*.json": DATA_ROW}
+          "data_*.json": DATA_ROW, "kernels*.json": KERNEL_ROW}
 
 
 def _types(t) -> tuple:
@@ -160,7 +162,32 @@ def data_table() -> str:
     return "\n".join(lines)
 
 
-TABLES = {"fast_path_refine": refine_table, "fast_path_estimate": estimate_table, "fast_path_levers": levers_table,
+def kernels_table() -> str:
+    """Each native kernel against its torch twin (same run), and the correlation's peak memory."""
+    lines = ["| kernel | native ms | torch twin ms | speed-up | target | machine bound ms | native / bound | command |",
+             "|---|---|---|---|---|---|---|---|"]
+    for name, result in results("kernels*.json"):
+        for r in result["rows"]:
+            target = f"{r['target']:g}x" if r["target"] else "—"
+            over = f"{r['native_ms'] / r['machine_bound_ms']:.1f}" if r["machine_bound_ms"] else "—"
+            lines.append(f"| {r['name']} | {r['native_ms']:.2f} | {r['torch_ms']:.2f} | **{r['speedup']:.1f}x** | "
+                         f"{target} | {r['machine_bound_ms']:.2f} | {over} | `{result['command']}` |")
+    return "\n".join(lines)
+
+
+def kernels_memory_table() -> str:
+    """Peak memory the correlation adds: computed on the fly against the all-pairs volume."""
+    lines = ["| correlation | on the fly MiB | all pairs MiB | ratio | command |", "|---|---|---|---|---|"]
+    for name, result in results("kernels*.json"):
+        memory = result.get("peak_memory_bytes")
+        for phase in ("forward", "forward_backward") if memory else ():
+            lines.append(f"| {phase.replace('_', ' + ')} | {memory[phase + '_on_the_fly'] / 2**20:.0f} | "
+                         f"{memory[phase + '_all_pairs'] / 2**20:.0f} | **{memory[phase + '_ratio']:.3f}** | "
+                         f"`{result['command']}` |")
+    return "\n".join(lines)
+
+
+TABLES = {"kernels": kernels_table, "kernels_memory": kernels_memory_table, "fast_path_refine": refine_table, "fast_path_estimate": estimate_table, "fast_path_levers": levers_table,
           "data_synth": data_table}
 
 
