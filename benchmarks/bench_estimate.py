@@ -111,11 +111,16 @@ def main() -> None:
     ap.add_argument("--max-images", type=int, default=0, help="only the first N target images (0: all)")
     ap.add_argument("--preset", default="default", help="the refiner's preset")
     ap.add_argument("--coarse-preset", default="fast", help="the funnel's DIS refiner's preset")
+    ap.add_argument("--set", dest="schedule", action="append", default=[], metavar="FIELD=VALUE",
+                    help="change the refiner's schedule (as cir estimate --set); repeatable")
+    ap.add_argument("--coarse-set", dest="coarse_schedule", action="append", default=[], metavar="FIELD=VALUE",
+                    help="change the funnel's DIS refiner's schedule; repeatable")
     ap.add_argument("--data", default=None, help="reuse/keep the synthetic dataset here")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--name", default="bench_estimate")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "out"))
     args = ap.parse_args()
+    args.flags = _flags(ap, args)
     torch.set_num_threads(args.threads)
 
     root = args.data or os.path.join(tempfile.gettempdir(), f"cir_bench_refine_{args.scenes}x{args.images}_s{args.seed}")
@@ -135,11 +140,12 @@ def main() -> None:
     for config in args.configs.split(","):
         method, mode, n_hyp, k, *funnel = config.split(":")
         n_hyp, k = int(n_hyp), int(k)
-        refiner = (make_refiner(objects, flow="dis", preset=args.preset) if method == "dis"
-                   else make_refiner(objects, weights=method, preset=args.preset))
+        refiner = (make_refiner(objects, flow="dis", preset=args.preset, schedule=args.schedule) if method == "dis"
+                   else make_refiner(objects, weights=method, preset=args.preset, schedule=args.schedule))
         options = {"coarse": None}  # no funnel unless FINE_TOP is given
         if funnel and funnel[0]:
-            options = dict(coarse=make_refiner(objects, flow="dis", preset=args.coarse_preset), fine_top=int(funnel[0]))
+            coarse = make_refiner(objects, flow="dis", preset=args.coarse_preset, schedule=args.coarse_schedule)
+            options = dict(coarse=coarse, fine_top=int(funnel[0]))
         if len(funnel) > 1 and funnel[1]:
             options["appearance_weight"] = float(funnel[1])
         if len(funnel) > 2 and funnel[2]:
@@ -212,11 +218,22 @@ def report(args, root: str, dets: list, keys: list, rows: list[dict], final: boo
                     "torch": torch.__version__, "cir": cir.__version__},
         "dataset": {"root": root, "scenes": args.scenes, "images_per_scene": args.images, "seed": args.seed,
                     "det_seed": args.det_seed, "detections": len(dets), "images": len(keys), "preset": args.preset},
-        "command": "python benchmarks/bench_estimate.py " + " ".join(
-            f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v not in (None, "", 0) and k != "out"),
+        "command": "python benchmarks/bench_estimate.py " + " ".join(args.flags),
         "rows": rows,
     }
     write_report(args.out, args.name, result, "Pose estimation from noisy detections (held-out objects)", table)
+
+
+def _flags(parser, args) -> list[str]:
+    """The command line of this run, each option as given (a repeated one repeated)."""
+    out = []
+    for action in parser._actions:
+        value = getattr(args, action.dest, None)
+        if action.dest in ("help", "out") or value in (None, "", 0, []):
+            continue
+        for v in value if isinstance(value, list) else [value]:
+            out.append(f"{action.option_strings[0]} {v}")
+    return out
 
 
 if __name__ == "__main__":
