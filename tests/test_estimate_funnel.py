@@ -165,13 +165,27 @@ def test_the_image_is_checked_once_for_every_stage(monkeypatch):
             return _real(*a, **k)
 
         monkeypatch.setattr(validate, name, counted)
+    from cir.data import detections as det_module
+    from cir.estimate.scoring import HypothesisScorer
+
+    for name, key, owner in (("decode_rle", "decode", det_module), ("observe", "observe", HypothesisScorer)):
+        real = getattr(owner, name)
+        counts[key] = 0
+
+        def counted(*a, _real=real, _key=key, **k):
+            counts[_key] += 1
+            return _real(*a, **k)
+
+        monkeypatch.setattr(owner, name, counted)
     coarse = cir.Refiner(model="dis", preset="fast", objects=objects)
     fine = cir.Refiner(model="dis", preset="fast", objects=objects)
     est = cir.Estimator(objects=objects, refiner=fine, coarse=coarse, refine_top=3, fine_top=1)
-    est.estimate(rgb, depth, K, [det, det])
+    rle = det_module.encode_rle(det.get_mask())
+    dets = [cir.Detection(obj_id=1, box=det.box, rle=rle), cir.Detection(obj_id=1, box=det.box, rle=rle)]
+    est.estimate(rgb, depth, K, dets)
     # one image check for the coarse and the fine refinement; each pose checked once: the 6
-    # hypotheses, then the 6 coarse results
-    assert counts == {"rgb": 1, "depth": 1, "pose": 12}
+    # hypotheses, then the 6 coarse results; each detection's mask decoded and observed once
+    assert counts == {"rgb": 1, "depth": 1, "pose": 12, "decode": 2, "observe": 2}
 
 
 @pytest.mark.parametrize("kwargs, match", [(dict(fine_top=0), "fine_top"), (dict(fine_top=True), "fine_top"),

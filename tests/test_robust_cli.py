@@ -336,43 +336,23 @@ def test_refine_summary_names_objects_whose_solver_stalled(pristine):
     assert "1 object(s) whose solver stalled" in run.summary.lines()[0]
 
 
-def test_refine_and_estimate_pass_precision_to_the_refiner(monkeypatch, capsys, tmp_path):
-    from cir.refine import cli_refine
-
-    with pytest.raises(SystemExit) as exc:
-        main(["refine", "--dataset", str(tmp_path), "--init", "x.csv", "--out", str(tmp_path / "o.csv"),
-              "--precision", "half"])
-    assert exc.value.code == 2 and "--precision: invalid choice: 'half'" in capsys.readouterr().err
-    seen = []
-    real = cli_refine.make_refiner
-
-    def spy(*a, **k):
-        seen.append(k.get("precision"))
-        return real(*a, **k)
-
-    monkeypatch.setattr(cli_refine, "make_refiner", spy)
-    from cir.data.synth import generate
-
-    root = tmp_path / "ds"
-    generate(root, scenes=1, images=1, seed=3, width=320, height=240, objects_per_image=(1, 1), num_procedural=1,
-             progress=False)
-    ds = BopDataset(root)
-    _init_csv(ds, tmp_path / "init.csv")
-    assert _refine(ds, tmp_path / "init.csv", tmp_path / "out.csv", "--precision", "bfloat16") == 0
-    assert seen == ["bfloat16"]
-
-
-def test_set_changes_the_schedule_and_a_bad_item_is_named(monkeypatch, capsys, tmp_path):
+@pytest.fixture
+def made_refiners(monkeypatch):
+    """(keyword arguments, refiner) of every refiner cir refine makes."""
     from cir.refine import cli_refine
 
     made = []
     real = cli_refine.make_refiner
 
     def spy(*a, **k):
-        made.append(real(*a, **k))
-        return made[-1]
+        made.append((k, real(*a, **k)))
+        return made[-1][1]
 
     monkeypatch.setattr(cli_refine, "make_refiner", spy)
+    return made
+
+
+def _one_object_set(tmp_path):
     from cir.data.synth import generate
 
     root = tmp_path / "ds"
@@ -380,9 +360,24 @@ def test_set_changes_the_schedule_and_a_bad_item_is_named(monkeypatch, capsys, t
              progress=False)
     ds = BopDataset(root)
     _init_csv(ds, tmp_path / "init.csv")
+    return ds
+
+
+def test_refine_and_estimate_pass_precision_to_the_refiner(made_refiners, capsys, tmp_path):
+    with pytest.raises(SystemExit) as exc:
+        main(["refine", "--dataset", str(tmp_path), "--init", "x.csv", "--out", str(tmp_path / "o.csv"),
+              "--precision", "half"])
+    assert exc.value.code == 2 and "--precision: invalid choice: 'half'" in capsys.readouterr().err
+    ds = _one_object_set(tmp_path)
+    assert _refine(ds, tmp_path / "init.csv", tmp_path / "out.csv", "--precision", "bfloat16") == 0
+    assert [k.get("precision") for k, _ in made_refiners] == ["bfloat16"]
+
+
+def test_set_changes_the_schedule_and_a_bad_item_is_named(made_refiners, capsys, tmp_path):
+    ds = _one_object_set(tmp_path)
     assert _refine(ds, tmp_path / "init.csv", tmp_path / "out.csv", "--flow", "dis", "--set", "outer_loops=1",
                    "--set", "num_views=3") == 0
-    cfg = made[-1].setup(False).config
+    cfg = made_refiners[-1][1].setup(False).config
     assert (cfg.outer_loops, cfg.num_views) == (1, 3)
     for item, message in (("views=3", "'views' is not a refinement setting; the settings are outer_loops"),
                           ("num_views", "expected FIELD=VALUE"),
