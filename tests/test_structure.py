@@ -138,3 +138,12 @@ def test_make_estimator_names_the_registered_ones():
 
     with pytest.raises(ValueError, match="unknown estimator 'raft'; registered: .*dis.*network"):
         make_estimator("raft")
+
+
+def test_synth_and_a_bare_import_do_not_load_torch():
+    """cir synth needs numpy, trimesh and the renderer only: importing torch would cost it a second."""
+    code = ("import sys, cir, cir.data.synth, cir.data.objects, cir.geometry.symmetry; "
+            "assert 'torch' not in sys.modules, 'torch imported'; "
+            "cir.geometry.se3_inv; assert 'torch' in sys.modules")  # and the torch parts still load on use
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-2000:]

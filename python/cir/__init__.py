@@ -8,9 +8,9 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
-from . import geometry, ops  # noqa: F401  (light imports; rendering and data load lazily)
-
-# Heavier entry points load on first use, so `import cir` stays fast and needs no GL.
+# Everything loads on first use, so `import cir` stays fast, needs no GL, and the commands that need
+# no torch (`cir synth`) do not pay for importing it.
+_SUBMODULES = ("geometry", "ops")
 _LAZY = {
     "Refiner": ("cir.refine.refiner", "Refiner"),
     "Objects": ("cir.data.objects", "Objects"),
@@ -20,12 +20,18 @@ _LAZY = {
 
 
 def __getattr__(name: str):
-    if name in _LAZY:
-        import importlib
+    import importlib
 
+    if name in _SUBMODULES:
+        return importlib.import_module(f"{__name__}.{name}")
+    if name in _LAZY:
         module, attr = _LAZY[name]
         return getattr(importlib.import_module(module), attr)
     raise AttributeError(f"module 'cir' has no attribute {name!r}")
 
 
 __all__ = ["geometry", "ops", "Refiner", "Objects", "Detection", "Estimator", "__version__"]
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
