@@ -214,6 +214,20 @@ def test_cli_writes_json_table_and_plot(dataset, tmp_path, capsys):
     assert plot.stat().st_size > 1000 and plot.read_bytes()[:4] == b"\x89PNG"
 
 
+def test_cli_tracking_metrics_in_the_table_and_the_json(dataset, tmp_path, capsys):
+    from cir.cli import main
+
+    out = tmp_path / "scores.json"
+    rc = main(["eval", "--dataset", str(dataset), "--results", str(_write(tmp_path, _gt_lines())),
+               "--out", str(out), "--no-progress", "--tracking"])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "ADD-S" in printed and "100.00" in printed
+    tracking = json.loads(out.read_text())["tracking"]
+    assert tracking["auc_add"] == tracking["auc_adds"] == 1.0 and tracking["missing"] == 0
+    assert tracking["object_frames"] >= 1
+
+
 def test_cli_reports_bad_input_without_a_traceback(dataset, tmp_path, capsys):
     from cir.cli import main
 

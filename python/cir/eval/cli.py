@@ -25,6 +25,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vsd-delta", type=float, default=None,
                         help="VSD visibility tolerance in mm (default: 5 for ITODD, else 15, as BOP19)")
     parser.add_argument("--device", default=None, help="torch device for MSSD/MSPD, e.g. cuda (default: cpu)")
+    parser.add_argument("--tracking", action="store_true",
+                        help="also the tracking metrics, each scene a sequence: AUC of ADD and ADD-S over 0-10 cm "
+                             "and the frames to recover after an object comes back into view (cir.eval.tracking)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -78,6 +81,11 @@ def run(args: argparse.Namespace) -> int:
         dataset = BopDataset(args.dataset, args.split, models=args.models or default_models_folder(args.dataset))
         scores = score_estimates(dataset, estimates, settings=settings, progress=not args.no_progress,
                                  device=args.device)
+        tracking = None
+        if args.tracking:
+            from .tracking import tracking_scores
+
+            tracking = tracking_scores(dataset, estimates)
     except (ValueError, OSError, KeyError) as err:
         print(f"cir eval: error: {describe_error(err)}", file=sys.stderr)
         return EXIT_FAILED
@@ -87,10 +95,15 @@ def run(args: argparse.Namespace) -> int:
     for message in scores.skipped:
         print(f"cir eval: {message}", file=sys.stderr)
     print(format_table(scores))
+    if tracking is not None:
+        print(format_tracking(tracking))
     try:  # a full disk or an I/O error leaves any previous file whole
         if args.out:
+            out = scores.to_json()
+            if tracking is not None:
+                out["tracking"] = tracking.to_json()
             with atomic_write(args.out) as f:
-                json.dump(scores.to_json(), f, indent=2)
+                json.dump(out, f, indent=2)
             print(f"scores written to {args.out}")
         if args.plot:
             from .plot import plot_recall
@@ -121,4 +134,18 @@ def format_table(scores) -> str:
     lines.append("-" * len(header))
     lines.append(f"{'all':>8} " + " ".join(f"{scores.average_recall_of(m):7.4f}" for m in metrics)
                  + f" {scores.average_recall:7.4f}")
+    return "\n".join(lines)
+
+
+def format_tracking(tracking) -> str:
+    """The tracking table ``cir eval --tracking`` prints (AUC x 100, as papers give it)."""
+    lines = [f"tracking: {tracking.frames} object-frames, {tracking.missing} without an estimate",
+             f"{'object':>8} {'ADD':>7} {'ADD-S':>7} {'frames':>7}", "-" * 32]
+    for obj_id, row in tracking.per_object.items():
+        lines.append(f"{obj_id:>8} {100 * row['auc_add']:7.2f} {100 * row['auc_adds']:7.2f} {row['frames']:7d}")
+    lines += ["-" * 32, f"{'all':>8} {100 * tracking.auc_add:7.2f} {100 * tracking.auc_adds:7.2f} {tracking.frames:7d}"]
+    summary = tracking.to_json()
+    if summary["returns"]:
+        lines.append(f"returns into view: {summary['returns']}, recovered {summary['recovered']}, frames to recover: "
+                     f"median {summary['frames_to_recover_median']}, max {summary['frames_to_recover_max']}")
     return "\n".join(lines)
