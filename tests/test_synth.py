@@ -100,6 +100,9 @@ def check_annotations(root):
             info = inst.info
             assert info["px_count_visib"] == visib.sum()
             assert info["px_count_all"] >= mask.sum()
+            if info["px_count_all"] == 0:  # out of view altogether (a video's leaving object)
+                assert info["visib_fract"] == 0.0 and not mask.any()
+                continue
             assert info["visib_fract"] == pytest.approx(info["px_count_visib"] / info["px_count_all"])
             if info["visib_fract"] < 0.95:
                 occluded += 1
@@ -184,3 +187,30 @@ def test_sensor_depth_model():
     assert (edge == 0).mean() > 0.3 and (near == 0).mean() < 0.01
     holed = sensor_depth(clean, np.random.default_rng(1), DepthNoise(holes=(5, 5), dropout=0.01))
     assert (holed[10:] == 0).mean() > (noisy[10:] == 0).mean()
+
+
+@pytest.fixture(scope="module")
+def video_root(tmp_path_factory):
+    root = str(tmp_path_factory.mktemp("synth_video") / "ds")
+    rc = main(["synth", root, "--video", "--scenes", "1", "--images", "9", "--seed", "4", "--width", str(W),
+               "--height", str(H), "--num-objects", "6", "--min-per-image", "4", "--max-per-image", "4", "--quiet"])
+    assert rc == 0
+    return root
+
+
+def test_video_frames_move_a_little_and_one_object_leaves_and_returns(video_root):
+    check_annotations(video_root)
+    ds = BopDataset(video_root, "test")
+    frames = [ds.image(1, i) for i in range(9)]
+    assert all(len(f.instances) == 4 for f in frames)  # every object annotated in every frame
+    visib = np.array([[inst.visib_fract for inst in f.instances] for f in frames])  # (frames, objects)
+    gone = [o for o in range(4) if visib[0, o] > 0.3 and visib[4, o] < 0.05 and visib[-1, o] > 0.3]
+    assert len(gone) == 1, visib.round(2)
+    for a, b in zip(frames, frames[1:]):  # the others move little from frame to frame
+        for o, (ia, ib) in enumerate(zip(a.instances, b.instances)):
+            if o in gone:
+                continue
+            step = np.linalg.norm(ia.pose[:3, 3] - ib.pose[:3, 3])
+            R = ia.pose[:3, :3].T @ ib.pose[:3, :3]
+            angle = np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
+            assert step < 0.04 and angle < 8.0, (o, step, angle)

@@ -205,10 +205,11 @@ class SceneGenerator:
                 break
         return result
 
-    def _render(self, rng, obj_ids, poses, extra_keys, extra_poses) -> dict:
+    def _render(self, rng, obj_ids, poses, extra_keys, extra_poses, lighting=None) -> dict:
+        """One frame's images and annotations; ``lighting`` None: a random one (drawn from ``rng``)."""
         r, K, w, h = self.renderer, self.K, self.width, self.height
         scene = r.render_scene(obj_ids + extra_keys, np.stack(poses + extra_poses), K, labels=False,
-                               lighting=random_lighting(rng, self.variety))
+                               lighting=lighting or random_lighting(rng, self.variety))
         masks, masks_visib, infos = [], [], []
         for obj_id, pose in zip(obj_ids, poses):
             depth_i = r.render(obj_id, pose, K, rgb=False).depth[0]
@@ -258,6 +259,7 @@ def generate(
     num_procedural: int = 10,
     objects_per_image: tuple[int, int] = (3, 8),
     variety: str = "basic",
+    video: bool = False,
     progress: bool = True,
 ) -> SynthSummary:
     """Write a complete BOP-format dataset to ``out``.
@@ -270,6 +272,8 @@ def generate(
         num_procedural: how many procedural objects to make.
         objects_per_image: inclusive range of annotated objects per image.
         variety: ``"basic"`` or ``"rich"`` objects and scenes (see the module docstring).
+        video: each scene a sequence of ``images`` frames with a moving camera and moving objects
+            (:mod:`cir.data.sequences`); ``objects_per_image`` then counts the objects of a sequence.
     """
     from tqdm import tqdm
 
@@ -290,7 +294,12 @@ def generate(
         models = load_objects(objects)
         if os.path.abspath(objects) != os.path.abspath(models_dir):
             shutil.copytree(objects, models_dir, dirs_exist_ok=True)
-    generator = SceneGenerator(models, width, height, variety=variety)
+    if video:
+        from .sequences import SequenceGenerator
+
+        generator = SequenceGenerator(models, width, height, variety=variety)
+    else:
+        generator = SceneGenerator(models, width, height, variety=variety)
     depth_scale = 1.0  # depth PNGs in whole millimetres: the sensor's 1 mm quantum
     write_camera(out, generator.K, width, height, depth_scale)
 
@@ -300,8 +309,11 @@ def generate(
         for scene_id in range(1, scenes + 1):
             rng = np.random.default_rng([seed, scene_id])
             generator.new_scene(rng)
-            for im_id in range(images):
-                im = generator.image(rng, int(rng.integers(lo, hi + 1)))
+            if video:
+                frames = generator.sequence(rng, int(rng.integers(lo, hi + 1)), images)
+            else:
+                frames = (generator.image(rng, int(rng.integers(lo, hi + 1))) for _ in range(images))
+            for im_id, im in enumerate(frames):
                 writer.add_image(scene_id, im_id, rgb=im["rgb"], depth=im["depth"], depth_scale=depth_scale, K=im["K"],
                                  obj_ids=im["obj_ids"], poses=im["poses"], masks=im["masks"],
                                  masks_visib=im["masks_visib"], gt_info=im["gt_info"])
@@ -335,6 +347,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--variety", choices=VARIETIES, default="basic",
                         help="basic (default): the held-out sets' objects and scenes; rich: training data with "
                              "plates, rings, cups, tools, dark and metallic surfaces, more clutter and occlusion")
+    parser.add_argument("--video", action="store_true",
+                        help="each scene a sequence of --images frames for tracking: a moving camera, one object "
+                             "carried through the scene, one that leaves the view and comes back (cir.data.sequences)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     det = parser.add_argument_group("detections", "a detector stand-in: noisy detections from the ground truth "
                                                   "(see cir.data.noisy_detections)")
@@ -354,7 +369,8 @@ def run(args: argparse.Namespace) -> int:
         summary = generate(
             args.out, objects=args.objects, scenes=args.scenes, images=args.images, seed=args.seed,
             width=args.width, height=args.height, split=args.split, num_procedural=args.num_objects,
-            objects_per_image=(args.min_per_image, args.max_per_image), variety=args.variety, progress=not args.quiet,
+            objects_per_image=(args.min_per_image, args.max_per_image), variety=args.variety, video=args.video,
+            progress=not args.quiet,
         )
     except (ValueError, KeyError, OSError, RuntimeError) as err:
         print(f"cir synth: error: {err}", file=sys.stderr)
