@@ -15,7 +15,7 @@ LAYERS = {
     "ops": 1, "data": 1, "correspondence": 1, "distributed": 2, "dataset_run": 2,
     "model": 2, "eval": 2,
     "refine": 3,
-    "estimate": 4, "train": 4, "testing": 4,  # the Estimator runs a Refiner
+    "estimate": 4, "train": 4, "testing": 4, "track": 4,  # the Estimator runs a Refiner; the Tracker both
     "cli": 5, "demo": 5, "__init__": 5, "__main__": 5,
 }
 

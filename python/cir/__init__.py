@@ -16,6 +16,7 @@ _LAZY = {
     "Objects": ("cir.data.objects", "Objects"),
     "Detection": ("cir.data.detections", "Detection"),
     "Estimator": ("cir.estimate.estimator", "Estimator"),
+    "Tracker": ("cir.track.tracker", "Tracker"),
 }
 
 
@@ -30,7 +31,7 @@ def __getattr__(name: str):
     raise AttributeError(f"module 'cir' has no attribute {name!r}")
 
 
-__all__ = ["geometry", "ops", "Refiner", "Objects", "Detection", "Estimator", "__version__"]
+__all__ = ["geometry", "ops", "Refiner", "Objects", "Detection", "Estimator", "Tracker", "__version__"]
 
 
 def __dir__() -> list[str]:

@@ -131,6 +131,15 @@ class Refiner:
                 setup.estimator.precision = precision
         return self
 
+    def copy(self) -> "Refiner":
+        """A refiner sharing this one's networks and renderers whose schedule :meth:`configure`
+        changes on its own (a tracker's cheap per-frame schedule beside an estimator's full one)."""
+        import copy
+
+        other = copy.copy(self)
+        other._modes = dict(self._modes)
+        return other
+
     def configure(self, mode: str | None = None, **changes: Any) -> "Refiner":
         """Change :class:`RefineConfig` fields (e.g. ``num_views=7``); returns self.
 

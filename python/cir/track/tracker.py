@@ -1,0 +1,226 @@
+"""``cir.Tracker``: 6D poses through a video, from one registration, that notice when they are lost.
+
+Each frame, every tracked object is refined from its previous pose (optionally moved on by its
+last frame-to-frame motion, ``motion="constant_velocity"``) with a cheap schedule of the same
+refiner: by default one outer loop with 3 views (:data:`TRACK_SCHEDULE`; a schedule, not another
+loop). Then each object is judged on evidence a user can check (:mod:`cir.track.evidence`):
+
+* it is **lost** when less than ``min_in_view`` of its rendered silhouette falls inside the
+  image, when (with depth) less than ``min_depth_agreement`` of its rendered pixels with a
+  measured depth agree with it rather than lie in front of a surface seen behind them, or when
+  the refiner's confidence drops below ``min_score``;
+* a lost object is not reported (``TrackState.lost``) and not refined until it is found again:
+  :meth:`Tracker.reacquire` (or the ``detections`` of :meth:`Tracker.update`) runs the estimator
+  on the frame's detections of the lost objects alone, and an object whose estimate passes the
+  same checks is tracked again.
+
+Example::
+
+    tracker = cir.Tracker(objects=objects)                  # the shipped model; refiner=cir.Refiner(model="dis")
+    state = tracker.start(rgb0, depth0, K, obj_ids, poses0)
+    for rgb, depth in frames:
+        state = tracker.update(rgb, depth, K)                # or update(..., detections=dets) to re-acquire
+        state.poses[~state.lost], state.scores
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+
+from ..refine.validate import check_image, pose_problem
+from .evidence import Evidence, evidence
+
+MOTIONS = (None, "constant_velocity")
+TRACK_SCHEDULE = {"outer_loops": 1, "num_views": 3}  # RefineConfig fields of the per-frame refinement
+
+
+@dataclass
+class TrackState:
+    """The tracks after a frame."""
+
+    frame: int  # frames seen, the first being 0
+    obj_ids: list[int]
+    poses: np.ndarray  # (M, 4, 4) object-to-camera poses; a lost object's is its last good one
+    scores: np.ndarray  # (M,) the refiner's confidence in [0, 1] (0 while lost)
+    lost: np.ndarray  # (M,) bool
+    evidence: list[Evidence | None] = field(default_factory=list)  # per object, this frame's (None: lost, not judged)
+    reacquired: list[int] = field(default_factory=list)  # indices found again in this frame
+    timings: dict[str, float] = field(default_factory=dict)  # seconds: refine, judge, reacquire, total
+
+    @property
+    def tracked(self) -> np.ndarray:
+        """Indices of the objects reported in this frame."""
+        return np.flatnonzero(~self.lost)
+
+
+class Tracker:
+    """Tracks M known objects through the frames of one camera (see the module docstring).
+
+    Args:
+        objects: the models (``cir.Objects``); default: the refiner's.
+        refiner: a ``cir.Refiner``; default: the shipped model. It is left as it is: the tracker
+            refines with a copy (:meth:`cir.Refiner.copy`) whose schedule ``schedule`` changes.
+        schedule: ``RefineConfig`` fields changed for the per-frame refinement (default
+            :data:`TRACK_SCHEDULE`: one outer loop, 3 views).
+        estimator: a ``cir.Estimator`` for :meth:`reacquire`; default one made on first use with
+            ``refiner`` as it is.
+        motion: None or ``"constant_velocity"`` (each object's last frame-to-frame motion applied
+            again before refining).
+        min_in_view, min_depth_agreement, min_score: the lost criteria (module docstring).
+    """
+
+    def __init__(self, objects: Any = None, refiner: Any = None, *, schedule: dict | None = None,
+                 estimator: Any = None, motion: str | None = None, min_in_view: float = 0.2,
+                 min_depth_agreement: float = 0.5, min_score: float = 0.0):
+        from ..refine.refiner import Refiner
+
+        if motion not in MOTIONS:
+            raise ValueError(f"Tracker: motion must be one of {MOTIONS}, got {motion!r}")
+        for name, value in (("min_in_view", min_in_view), ("min_depth_agreement", min_depth_agreement),
+                            ("min_score", min_score)):
+            if not (isinstance(value, (int, float)) and not isinstance(value, bool) and 0 <= value <= 1):
+                raise ValueError(f"Tracker: {name} must be a number in [0, 1], got {value!r}")
+        self.base = refiner if refiner is not None else Refiner(objects=objects)
+        self.objects = objects if objects is not None else self.base.objects
+        if self.objects is None:
+            raise ValueError("Tracker: no objects; pass objects=cir.Objects.from_bop_models(...)")
+        self.refiner = self.base.copy().configure(**(TRACK_SCHEDULE if schedule is None else dict(schedule)))
+        self._estimator = estimator
+        self.motion = motion
+        self.min_in_view, self.min_depth_agreement, self.min_score = min_in_view, min_depth_agreement, min_score
+        self.state: TrackState | None = None
+        self._previous: np.ndarray | None = None  # (M, 4, 4) poses one frame before, for the motion prior
+        self._image = None  # the last frame, for reacquire
+
+    # -- the tracks ---------------------------------------------------------
+    def start(self, rgb: Any, depth: Any, K: Any, obj_ids: Sequence[int], poses: Any) -> TrackState:
+        """Start tracking ``obj_ids`` from their poses (M, 4, 4) in this frame (frame 0); they are judged
+        as every later frame is, so an object whose pose the image does not bear out starts lost."""
+        image = check_image(rgb, depth, K)
+        obj_ids = [int(o) for o in obj_ids]
+        poses = np.asarray(poses, np.float64).reshape(-1, 4, 4)
+        if len(poses) != len(obj_ids):
+            raise ValueError(f"Tracker.start: {len(obj_ids)} obj_ids but {len(poses)} poses")
+        for i, (o, pose) in enumerate(zip(obj_ids, poses)):
+            if o not in self.objects:
+                raise ValueError(f"Tracker.start: obj_ids[{i}] = {o} is not among the objects {sorted(self.objects)}")
+            problem = pose_problem(pose, image.K, image.size, np.asarray(self.objects[o].points, np.float64))
+            if problem:
+                raise ValueError(f"Tracker.start: poses[{i}] (obj_id {o}): {problem}")
+        start = time.perf_counter()
+        ev = [self._judge(image, o, p) for o, p in zip(obj_ids, poses)]
+        lost = np.array([not self._good(e, 1.0) for e in ev], bool)
+        self.state = TrackState(0, obj_ids, poses.copy(), np.where(lost, 0.0, 1.0), lost, ev,
+                                timings={"judge": time.perf_counter() - start})
+        self._previous = None
+        self._image = image
+        return self.state
+
+    def update(self, rgb: Any, depth: Any, K: Any, detections: Any = None) -> TrackState:
+        """Track into the next frame; with ``detections`` (``cir.Detection`` list) the lost objects
+        that have one are re-acquired in this frame."""
+        if self.state is None:
+            raise RuntimeError("Tracker.update before Tracker.start")
+        t0 = time.perf_counter()
+        image = check_image(rgb, depth, K)
+        s = self.state
+        poses, scores, lost = s.poses.copy(), np.zeros(len(s.obj_ids)), s.lost.copy()
+        evidence_now: list[Evidence | None] = [None] * len(s.obj_ids)
+        live = [i for i in range(len(s.obj_ids)) if not lost[i]]
+        start = self._predict(live)
+        ok = [i for i in live if not pose_problem(start[i], image.K, image.size,
+                                                  np.asarray(self.objects[s.obj_ids[i]].points, np.float64))]
+        for i in set(live) - set(ok):  # the prediction left the image: lost
+            lost[i] = True
+        timings: dict[str, float] = {}
+        if ok:
+            out = self.refiner.refine_checked(image, [s.obj_ids[i] for i in ok], np.stack([start[i] for i in ok]),
+                                              objects=self.objects, check_depth=False, poses_checked=True)
+            for i, pose, score in zip(ok, out.poses, out.scores):
+                if np.all(np.isfinite(pose)):
+                    poses[i], scores[i] = pose, float(score)
+                else:
+                    lost[i] = True
+        t1 = time.perf_counter()
+        timings["refine"] = t1 - t0
+        for i in ok:
+            if lost[i]:
+                continue
+            evidence_now[i] = self._judge(image, s.obj_ids[i], poses[i])
+            if not self._good(evidence_now[i], scores[i]):
+                lost[i] = True
+                poses[i] = s.poses[i]  # keep the last good pose
+        timings["judge"] = time.perf_counter() - t1
+        self._previous = np.where(s.lost[:, None, None], poses, s.poses)  # the motion prior's last poses
+        self.state = TrackState(s.frame + 1, s.obj_ids, poses, np.where(lost, 0.0, scores), lost, evidence_now,
+                                timings=timings)
+        self._image = image
+        if detections is not None and lost.any():
+            self.reacquire(detections)
+        self.state.timings["total"] = time.perf_counter() - t0
+        return self.state
+
+    def reacquire(self, detections: Any) -> list[int]:
+        """Estimate the lost objects that have a detection in the last frame; returns the indices found
+        again (those whose estimate passes the lost checks are tracked from it)."""
+        from ..data.detections import as_detections
+
+        if self.state is None or self._image is None:
+            raise RuntimeError("Tracker.reacquire before Tracker.start")
+        s = self.state
+        t0 = time.perf_counter()
+        lost_ids = {s.obj_ids[i] for i in np.flatnonzero(s.lost)}
+        dets = [d for d in as_detections(detections) if d.obj_id in lost_ids]
+        found: list[int] = []
+        if dets:
+            image = self._image
+            out = self.estimator.estimate(image.rgb, image.depth, image.K, dets)
+            taken = set()
+            for det, pose, score in sorted(zip(dets, out.poses, out.scores), key=lambda x: -x[2]):
+                i = next((j for j in np.flatnonzero(s.lost) if s.obj_ids[j] == det.obj_id and j not in taken), None)
+                if i is None:
+                    continue
+                ev = self._judge(image, det.obj_id, pose)
+                if self._good(ev, float(score)):
+                    taken.add(i)
+                    s.poses[i], s.scores[i], s.lost[i] = pose, float(score), False
+                    s.evidence[i] = ev
+                    if self._previous is not None:
+                        self._previous[i] = pose  # no motion carried over a loss
+                    found.append(int(i))
+        s.reacquired = found
+        s.timings["reacquire"] = time.perf_counter() - t0
+        return found
+
+    # -- parts --------------------------------------------------------------
+    @property
+    def estimator(self) -> Any:
+        if self._estimator is None:
+            from ..estimate.estimator import Estimator
+
+            self._estimator = Estimator(objects=self.objects, refiner=self.base)
+        return self._estimator
+
+    def _predict(self, live: list[int]) -> np.ndarray:
+        """Start poses of this frame: the last ones, moved on by their last motion with the prior."""
+        s = self.state
+        start = s.poses.copy()
+        if self.motion == "constant_velocity" and self._previous is not None:
+            for i in live:
+                step = s.poses[i] @ np.linalg.inv(self._previous[i])  # camera-frame motion, applied on the left
+                start[i] = step @ s.poses[i]
+        return start
+
+    def _judge(self, image: Any, obj_id: int, pose: np.ndarray) -> Evidence:
+        renderer = self.refiner.renderer_for(self.objects)
+        return evidence(renderer, obj_id, self.objects[obj_id], pose, image.K, image.size, image.depth)
+
+    def _good(self, ev: Evidence, score: float) -> bool:
+        if ev.in_view < self.min_in_view:
+            return False
+        if ev.depth_agreement is not None and ev.depth_agreement < self.min_depth_agreement:
+            return False
+        return score >= self.min_score

@@ -1,0 +1,79 @@
+"""cir.Tracker on a synthetic video: it follows, notices the object that leaves, and finds it again."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import cir
+from cir.data.bop import BopDataset
+from cir.data.synth import generate
+from cir.eval.tracking import add_error
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+@pytest.fixture(scope="module")
+def video(tmp_path_factory):
+    root = tmp_path_factory.mktemp("track") / "ds"
+    generate(root, scenes=1, images=9, seed=4, width=320, height=240, num_procedural=6, objects_per_image=(4, 4),
+             video=True, progress=False)
+    ds = BopDataset(root)
+    return ds, [ds.image(1, i) for i in range(9)], cir.Objects(ds.load_objects())
+
+
+def _detections(image):
+    """Detections from the ground truth: the visible mask and its box, for objects in view."""
+    out = []
+    for inst in image.instances:
+        if inst.visib_fract is None or inst.visib_fract < 0.3:
+            continue
+        m = image.mask_visib(inst.gt_id) > 0
+        ys, xs = np.nonzero(m)
+        out.append(cir.Detection(obj_id=inst.obj_id, box=(xs.min(), ys.min(), np.ptp(xs) + 1, np.ptp(ys) + 1), mask=m))
+    return out
+
+
+def test_the_tracker_follows_loses_the_leaving_object_and_finds_it_with_detections(video):
+    ds, frames, objects = video
+    refiner = cir.Refiner(model="dis", objects=objects)
+    before = refiner.setup(False).config
+    tracker = cir.Tracker(objects=objects, refiner=refiner)
+    assert refiner.setup(False).config == before and tracker.refiner.config.outer_loops == 1  # a copy refines
+    first = frames[0]
+    state = tracker.start(first.rgb(), first.depth(), first.K, [i.obj_id for i in first.instances],
+                          np.stack([i.pose for i in first.instances]))
+    assert not state.lost.any()
+    visib = np.array([[i.visib_fract for i in f.instances] for f in frames])
+    leaver = int(np.argmin(visib[4]))
+    errors, lost = [], []
+    for f in frames[1:]:
+        state = tracker.update(f.rgb(), f.depth(), f.K, detections=_detections(f))
+        lost.append(state.lost.copy())
+        for j, inst in enumerate(f.instances):
+            if not state.lost[j] and j != leaver and inst.visib_fract > 0.5:
+                pts = objects[inst.obj_id].points
+                errors.append(add_error(state.poses[j][:3, :3], state.poses[j][:3, 3], inst.pose[:3, :3],
+                                        inst.pose[:3, 3], pts))
+    lost = np.array(lost)  # (8, M), frames 1..8
+    out_of_view = visib[1:, leaver] < 0.05
+    assert out_of_view.any() and lost[out_of_view, leaver].all()  # lost while out of view ...
+    back = np.flatnonzero(~out_of_view & (np.arange(8) > np.flatnonzero(out_of_view).max()))
+    assert back.size and not lost[back[-1], leaver]  # ... and tracked again once back, from the detections
+    assert np.median(errors) < 0.01, np.median(errors)  # the others followed to within a centimetre
+    assert set(state.timings) >= {"refine", "judge", "total"}
+
+
+def test_bad_use_is_named(video):
+    ds, frames, objects = video
+    tracker = cir.Tracker(objects=objects, refiner=cir.Refiner(model="dis", objects=objects))
+    f = frames[0]
+    with pytest.raises(RuntimeError, match="update before Tracker.start"):
+        tracker.update(f.rgb(), f.depth(), f.K)
+    with pytest.raises(ValueError, match=r"obj_ids\[0\] = 99 is not among the objects"):
+        tracker.start(f.rgb(), f.depth(), f.K, [99], np.eye(4)[None])
+    with pytest.raises(ValueError, match="2 obj_ids but 1 poses"):
+        tracker.start(f.rgb(), f.depth(), f.K, [1, 2], np.eye(4)[None])
+    with pytest.raises(ValueError, match="motion must be one of"):
+        cir.Tracker(objects=objects, refiner=cir.Refiner(model="dis", objects=objects), motion="kalman")
+    with pytest.raises(ValueError, match="min_in_view must be a number in"):
+        cir.Tracker(objects=objects, refiner=cir.Refiner(model="dis", objects=objects), min_in_view=2)
