@@ -2,53 +2,58 @@
 
     python tests/data/authors/make_reference.py --authors PATH_TO_THEIR_CHECKOUT --out DIR [--only NAME ...]
 
-``PATH_TO_THEIR_CHECKOUT`` is a checkout of princeton-vl/Coupled-Iterative-Refinement
-(commit 9c17ccd024d2cbe216bd323945dd5fcc8af4e461). Their modules are imported from there at
-run time only; nothing of theirs is copied here or into ``cir``. They need ``lietorch`` and
-``torch_scatter`` (CUDA extensions) and a few packages that the forward pass never uses
-(gin, fastcore, torchvision, transforms3d): pure-torch / no-op stand-ins for all of them are
-installed into ``sys.modules`` before their modules are imported (see :func:`install_stand_ins`).
-Everything runs on the CPU.
+``PATH_TO_THEIR_CHECKOUT`` is a checkout of princeton-vl/Coupled-Iterative-Refinement at commit
+9c17ccd024d2cbe216bd323945dd5fcc8af4e461. Their modules are imported from there at run time
+only (nothing of theirs is copied here or into ``cir``), and everything runs on the CPU. Their
+code needs ``lietorch`` and ``torch_scatter`` (CUDA extensions): pure-torch stand-ins for the
+parts it calls are installed into ``sys.modules`` first, with no-op stand-ins for the packages
+that their modules import but the forward pass never uses (gin, fastcore, torchvision,
+transforms3d); their ``utils`` and ``pose_models`` packages are entered without their
+``__init__`` (which would import their PyTorch3D renderer, datasets and EfficientNet).
 
-Each problem is one call of their forward (model in eval mode, as their test.py), with
+Each problem is one call of their forward in eval mode, as their test.py makes it, with
 
-* the weights of ``authors_state_dict`` in tests/test_authors_reference.py (imported from there),
-  loaded strictly into their ``RaftSe3(hdim=128, cdim=128, fdim=128)`` with ``solver_method``
-  "BD-PnP" (RGB-D) or "Modified BD-PnP" (RGB), CorrBlock with 4 levels of radius 3 (their base.gin);
-* the inputs of the stored problem: ``images`` (uint8, divided by 255 in the run's dtype),
-  ``depths``, ``masks``, ``poses`` (object-to-camera, renders first, the image's initial pose
-  last) and ``K``, for ``N`` renders and one image crop of 96 x 128;
-* for RGB, a renderer standing in for their Pytorch3DRenderer: the depth of the analytic ellipsoid
-  with semi-axes ELLIPSOID (metres, object frame) at the pose and intrinsics asked for, K scaled
-  by ``scale_res`` and rays through integer pixel coordinates, computed in float64 and returned in
-  the pose's dtype (0 off the object);
-* ``*_f64``: float64 throughout (default dtype float64, the model and every input in float64, and
-  ``Tensor.float`` giving float64 during the run, since their code calls ``.float()`` on the
-  feature maps); the others in float32 as the authors run.
+* the weights of ``authors_state_dict`` in tests/test_authors_reference.py (imported from
+  there), loaded strictly into ``RaftSe3(hdim=128, cdim=128, fdim=128)`` with ``solver_method``
+  "BD-PnP" (RGB-D) or "Modified BD-PnP" (RGB), CorrBlock with 4 levels of radius 3 (their
+  configs/base.gin), ``num_inner_loops`` = ``inner`` and ``num_solver_steps`` = ``solver_steps``;
+* the stored inputs: ``images`` (uint8, divided by 255 in the run's dtype), ``depths``,
+  ``masks``, ``poses`` and ``K``;
+* for RGB, a renderer standing in for their Pytorch3DRenderer: the depth of the ellipsoid
+  ELLIPSOID at the pose and intrinsics asked for, K scaled by ``scale_res``, rays through
+  integer pixel coordinates, computed in float64 and returned in the pose's dtype (0 off it);
+* ``*_f64`` in float64 throughout: default dtype float64, the model and every input in float64,
+  and ``Tensor.float`` giving float64 during the run (their code calls ``.float()`` on the
+  feature maps); the others in float32, as the authors run.
 
-Every inner iteration is recorded by wrapping their solver functions (``BA``/``MoBA`` as
-raftse3 calls them: the targets, the masked weights, the RGB damping ``eta`` and the poses
-before and after), a forward hook on their update module (the weight logits) and the renderer
-(the re-rendered image depths). Written per problem, with ``np.savez_compressed``:
+Each inner iteration is recorded by wrapping their solvers as raftse3 calls them (``BA`` /
+``MoBA``: the targets, the masked weights, the RGB damping ``eta``, the poses before and
+after), a forward hook on their update module (the weight logits) and the renderer (the
+re-rendered image depths). Each problem is written with ``np.savez_compressed``:
 
-    meta                JSON: name, rgb, inner, solver_steps, renders, authors_commit (+ dtype for *_f64)
-    images, depths, masks, poses, K      the inputs, (1, N+1, ...)
+    meta                JSON: name, rgb, inner, solver_steps, renders, authors_commit (+ "dtype": "float64")
+    images, depths, masks, poses, K      the inputs, (1, N+1, ...): N renders, then the image crop
     out_poses           (inner+1, N+1, 4, 4) float64: the poses their forward holds (SE3.matrix()),
-                        first as it starts, then after each inner iteration
+                        as it starts, then after each inner iteration
     out_target          (inner, 2N, 24, 32, 3) float32: revised targets (render->image pairs, then image->render)
-    out_weight          (inner, 2N, 24, 32, 3) float32: the weights handed to the solver (sigmoid, masked)
+    out_weight          (inner, 2N, 24, 32, 3) float32: the weights the solver gets (sigmoid, masked)
     out_logits          (inner, 2N, 24, 32, 3) float32: the update module's weight logits
     out_eta             (inner, 1, 24, 32) float32, RGB: the learned damping of Modified BD-PnP
-    out_rendered_depth  (inner, 24, 32), RGB, the run's dtype: the image depth re-rendered after each iteration
+    out_rendered_depth  (inner, 24, 32), RGB, in the run's dtype: the image depth re-rendered after each iteration
 
-The inputs. The problems are synthetic ellipsoid crops: the renders are exact depths of the
-ellipsoid above (K = [[150, 0, 63.5], [0, 150, 47.5], [0, 0, 1]], integer pixel centres) with a
-smooth colour pattern and black background; the image crop shows the ellipsoid at a pose other
-than the initial one, with a textured background plane, sensor-like noise, holes and dropouts
-in its depth and an occluded patch in its mask. Those crops were drawn at random by a generator
-that was not kept, and they cannot be redrawn bit for bit, so the inputs are read from existing
-files (``--inputs-from``, this folder by default) and only the outputs are recomputed. The
-script checks that the stored renders are the ellipsoid at the stored poses.
+The inputs are synthetic ellipsoid crops, 96 x 128, K = [[150, 0, 63.5], [0, 150, 47.5], [0, 0, 1]].
+The renders are exact depths of the ellipsoid (semi-axes 75, 50, 40 mm along the object's x, y, z;
+rays through integer pixel coordinates) with a smooth colour pattern on a black background, masks
+where the depth is > 0, at the initial pose composed with the authors' perturbations
+(``get_perturbations``: identity, then -22.5 and +22.5 degrees about the object's x, then y).
+The image crop (last view) shows the ellipsoid at a pose other than the initial one in front of
+a textured background plane, with noise; its mask is the silhouette less an occluded disc; its
+depth (RGB-D problems; zeros for RGB) is noisy with holes and dropouts. The random draws behind
+the crops were not kept, and they cannot be redrawn, so the inputs are read from existing files
+(``--inputs-from``, this folder by default) and all the outputs are recomputed from them; the
+script checks that the stored renders are the ellipsoid at the stored poses. From the committed
+inputs it gives the committed float32 files bit for bit and the float64 ones to ~1e-14 (torch
+2.13, CPU).
 """
 from __future__ import annotations
 
@@ -84,14 +89,16 @@ INPUT_KEYS = ("images", "depths", "masks", "poses", "K")
 
 
 # ----------------------------------------------------------------------------------------------
-# lietorch stand-in: SE3 as lietorch stores and computes it (data [tx, ty, tz, qx, qy, qz, qw],
-# tangent [tau, phi], retr(a) = Exp(a) * X, quaternions normalised whenever they are read).
+# lietorch stand-in: SE3 with lietorch's layout and maths (data [tx, ty, tz, qx, qy, qz, qw],
+# tangent [tau, phi], retr(a) = Exp(a) * X, adjT(a) = Adj(X)^T a, matrix() = [[R, t], [0, 1]]).
+# The arithmetic is pinned down further than lietorch's maths: these are the formulas, in this
+# order, that give the committed float32 files bit for bit (float32 rounds differently for any
+# other). Quaternions are used as stored (lietorch's C++ renormalises them on every read), the
+# rotation matrix is Eigen's toRotationMatrix, points rotate by Eigen's formula
+# p + w uv + v x uv with uv = 2 v x p, adjT rotates by the conjugate quaternion, and Exp takes
+# its Taylor branch below 1e-3 rad (lietorch: 1e-6).
 
-_EPS = 1e-6  # lietorch's small-angle threshold
-
-
-def _qnormalize(q):
-    return q / q.norm(dim=-1, keepdim=True)
+_EPS = 1e-3  # small-angle threshold of Exp
 
 
 def _qmul(a, b):
@@ -108,7 +115,7 @@ def _qconj(q):
 
 
 def _qrotate(q, p):
-    """Rotate points p (..., 3) by unit quaternions q (..., 4), as lietorch (Eigen's formula)."""
+    """Rotate points p (..., 3) by quaternions q (..., 4), broadcasting."""
     v, w = q[..., :3], q[..., 3:]
     v, p = torch.broadcast_tensors(v, p)
     uv = 2 * torch.linalg.cross(v, p, dim=-1)
@@ -116,11 +123,12 @@ def _qrotate(q, p):
 
 
 def _qmatrix(q):
-    """3x3 rotation of unit quaternions (Eigen's toRotationMatrix), (..., 3, 3)."""
+    """(..., 3, 3) rotation matrices of quaternions q (..., 4)."""
     x, y, z, w = q.unbind(-1)
-    return torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-                        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-                        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1).view(*q.shape[:-1], 3, 3)
+    R = torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+                     2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+                     2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)
+    return R.view(*q.shape[:-1], 3, 3)
 
 
 def _hat(v):
@@ -136,7 +144,7 @@ def _so3_exp(phi):
     safe = torch.where(small, torch.ones_like(theta), theta)
     imag = torch.where(small, 0.5 - theta2 / 48.0 + theta2 * theta2 / 3840.0, torch.sin(0.5 * safe) / safe)
     real = torch.where(small, 1 - theta2 / 8.0 + theta2 * theta2 / 384.0, torch.cos(0.5 * safe))
-    return _qnormalize(torch.cat([imag * phi, real], -1))
+    return torch.cat([imag * phi, real], -1)
 
 
 def _so3_left_jacobian(phi):
@@ -176,23 +184,8 @@ class _LieGroup:
     def detach(self):
         return self.__class__(self.data.detach())
 
-    def view(self, dims):
-        return self.__class__(self.data.view(tuple(dims) + (self.embedded_dim,)))
-
     def to(self, *args, **kwargs):
         return self.__class__(self.data.to(*args, **kwargs))
-
-    def float(self):
-        return self.__class__(self.data.float())
-
-    def double(self):
-        return self.__class__(self.data.double())
-
-    def cpu(self):
-        return self.__class__(self.data.cpu())
-
-    def unbind(self, dim=0):
-        return [self.__class__(x) for x in self.data.unbind(dim=dim)]
 
     def __repr__(self):
         return f"{self.__class__.__name__}: size={tuple(self.shape)}, dtype={self.dtype} (stand-in)"
@@ -209,14 +202,13 @@ class SE3(_LieGroup):
         super().__init__(data)
 
     def _tq(self):
-        return self.data[..., :3], _qnormalize(self.data[..., 3:])
+        return self.data[..., :3], self.data[..., 3:]
 
     @classmethod
     def exp(cls, a):
         tau, phi = a[..., :3], a[..., 3:]
-        q = _so3_exp(phi)
         t = (_so3_left_jacobian(phi) @ tau[..., None])[..., 0]
-        return cls(torch.cat([t, q], -1))
+        return cls(torch.cat([t, _so3_exp(phi)], -1))
 
     def inv(self):
         t, q = self._tq()
@@ -226,8 +218,7 @@ class SE3(_LieGroup):
     def mul(self, other):
         t1, q1 = self._tq()
         t2, q2 = other._tq()
-        q = _qnormalize(_qmul(*torch.broadcast_tensors(q1, q2)))
-        return SE3(torch.cat([t1 + _qrotate(q1, t2), q], -1))
+        return SE3(torch.cat([t1 + _qrotate(q1, t2), _qmul(*torch.broadcast_tensors(q1, q2))], -1))
 
     def act(self, p):
         t, q = self._tq()
@@ -248,27 +239,22 @@ class SE3(_LieGroup):
     def retr(self, a):
         return SE3.exp(a).mul(self)
 
-    def adj_matrix(self):
-        t, q = self._tq()
-        R = _qmatrix(q)
-        Z = torch.zeros_like(R)
-        return torch.cat([torch.cat([R, _hat(t) @ R], -1), torch.cat([Z, R], -1)], -2)
-
-    def adj(self, a):
-        return (self.adj_matrix() @ a[..., None])[..., 0]
-
     def adjT(self, a):
-        return (self.adj_matrix().transpose(-1, -2) @ a[..., None])[..., 0]
+        """Adj(X)^T a = [R^T a1, R^T (a2 - t x a1)] for Adj(X) = [[R, [t]x R], [0, R]]."""
+        t, q = self._tq()
+        qi = _qconj(q)
+        a1, a2 = a[..., :3], a[..., 3:]
+        return torch.cat([_qrotate(qi, a1), _qrotate(qi, a2 - torch.linalg.cross(t.expand_as(a1), a1, dim=-1))], -1)
 
     def matrix(self):
-        eye = torch.eye(4, dtype=self.dtype, device=self.device).view([1] * (self.data.dim() - 1) + [4, 4])
-        return SE3(self.data[..., None, :]).act(eye).transpose(-1, -2)
+        t, q = self._tq()
+        top = torch.cat([_qmatrix(q), t[..., None]], -1)
+        bottom = torch.zeros_like(top[..., :1, :])
+        bottom[..., 0, 3] = 1
+        return torch.cat([top, bottom], -2)
 
-    def translation(self):
-        return torch.cat([self.data[..., :3], torch.ones_like(self.data[..., :1])], -1)
 
-
-class SO3(_LieGroup):
+class SO3(_LieGroup):  # imported by name; the forward pass does not use it
     group_name = "SO3"
     manifold_dim = 3
     embedded_dim = 4
@@ -283,12 +269,6 @@ class Sim3(_LieGroup):  # imported by name and used in isinstance checks only
     group_name = "Sim3"
     manifold_dim = 7
     embedded_dim = 8
-
-
-class RxSO3(_LieGroup):
-    group_name = "RxSO3"
-    manifold_dim = 4
-    embedded_dim = 5
 
 
 # ----------------------------------------------------------------------------------------------
@@ -308,9 +288,6 @@ def scatter_sum(src, index, dim=-1, out=None, dim_size=None):
         size[dim] = dim_size if dim_size is not None else (int(index.max()) + 1 if index.numel() else 0)
         out = torch.zeros(size, dtype=src.dtype, device=src.device)
     return out.scatter_add_(dim, idx, src)
-
-
-scatter_add = scatter_sum
 
 
 def scatter_mean(src, index, dim=-1, out=None, dim_size=None):
@@ -390,12 +367,9 @@ class _TorchForTheirCpu(types.ModuleType):
 
 
 def install_stand_ins():
-    lietorch = _module("lietorch", SE3=SE3, SO3=SO3, Sim3=Sim3, RxSO3=RxSO3,
-                       cat=lambda gs, dim: gs[0].__class__(torch.cat([g.data for g in gs], dim)),
-                       stack=lambda gs, dim: gs[0].__class__(torch.stack([g.data for g in gs], dim)))
-    scatter = _module("torch_scatter", scatter_sum=scatter_sum, scatter_add=scatter_add, scatter_mean=scatter_mean)
-    gin = _module("gin", configurable=_configurable, register=_configurable,
-                  parse_config_files_and_bindings=lambda *a, **k: None)
+    lietorch = _module("lietorch", SE3=SE3, SO3=SO3, Sim3=Sim3)
+    scatter = _module("torch_scatter", scatter_sum=scatter_sum, scatter_mean=scatter_mean)
+    gin = _module("gin", configurable=_configurable)
     fastcore_all = _module("fastcore.all", store_attr=_store_attr)
     fastcore = _module("fastcore", all=fastcore_all)
     resnet = _module("torchvision.models.resnet", BasicBlock=_Unavailable, Bottleneck=_Unavailable, ResNet=_Unavailable)
@@ -420,7 +394,7 @@ def _bare_package(name, path):
 
 
 def import_authors(root):
-    """Their raftse3 and ba modules, imported from the checkout at ``root``."""
+    """Their pose_models.raftse3, imported from the checkout at ``root`` with the stand-ins in place."""
     import importlib
 
     root = os.path.abspath(root)
@@ -492,15 +466,17 @@ def authors_weights(rgb_only):
 @contextlib.contextmanager
 def run_dtype(f64):
     """float64 throughout for the *_f64 problems: default dtype, and ``.float()`` kept in float64."""
-    before, float_before = torch.get_default_dtype(), torch.Tensor.float
+    before = torch.get_default_dtype()
     if f64:
+        assert "float" not in vars(torch.Tensor)
         torch.set_default_dtype(torch.float64)
-        torch.Tensor.float = lambda self, *a, **k: self.to(torch.float64)
+        torch.Tensor.float = lambda self, memory_format=torch.preserve_format: self.to(torch.float64)
     try:
         yield
     finally:
         torch.set_default_dtype(before)
-        torch.Tensor.float = float_before
+        if f64:
+            del torch.Tensor.float
 
 
 def check_renders(name, inputs, renders):
@@ -526,7 +502,8 @@ def make_problem(raftse3, name, inputs, authors_commit=AUTHORS_COMMIT):
 
     def record(solver):
         def wrapped(target, weight, *args):
-            Gs = args[1] if solver.__name__ == "BA" else args[0]  # BA(target, weight, eta, Gs, ...), MoBA(target, weight, Gs, ...)
+            # BA(target, weight, eta, Gs, ...), MoBA(target, weight, Gs, ...)
+            Gs = args[1] if solver.__name__ == "BA" else args[0]
             if not rec["poses"]:
                 rec["poses"].append(Gs.matrix()[0])
             if solver.__name__ == "BA":
@@ -570,15 +547,27 @@ def make_problem(raftse3, name, inputs, authors_commit=AUTHORS_COMMIT):
     res["out_weight"] = f32(rec["weight"])
     res["out_logits"] = f32(rec["logits"])
     if rgb:
+        assert len(renderer.depths) == inner
         res["out_eta"] = f32(rec["eta"])
         res["out_rendered_depth"] = torch.stack([d[0] for d in renderer.depths]).numpy()
-        assert len(renderer.depths) == inner
     return res
 
 
+def checkout_commit(root):
+    """HEAD of ``root`` when it is a git checkout (None for an exported tree)."""
+    import subprocess
+
+    if not os.path.exists(os.path.join(root, ".git")):
+        return None
+    try:
+        return subprocess.run(["git", "-C", root, "rev-parse", "HEAD"], capture_output=True, text=True,
+                              check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
 def load_inputs(directory, name):
-    path = os.path.join(directory, f"{name}.npz")
-    with np.load(path) as f:
+    with np.load(os.path.join(directory, f"{name}.npz")) as f:
         return {k: f[k] for k in INPUT_KEYS}
 
 
@@ -591,6 +580,9 @@ def main(argv=None):
     ap.add_argument("--authors-commit", default=AUTHORS_COMMIT, help="commit of the checkout, for meta")
     args = ap.parse_args(argv)
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
+    head = checkout_commit(args.authors)
+    if head is not None and head != args.authors_commit:
+        print(f"warning: {args.authors} is at {head}, not {args.authors_commit} (written into meta)", file=sys.stderr)
     raftse3 = import_authors(args.authors)
     os.makedirs(args.out, exist_ok=True)
     for name in args.only or PROBLEMS:
