@@ -16,6 +16,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("cir.data.synth", "write a synthetic BOP-format dataset (procedural or given objects)"),
     "refine": ("cir.refine.cli_refine", "refine the poses of a BOP results CSV (DIS flow or a learned model)"),
     "estimate": ("cir.estimate.cli_estimate", "6D poses from detections (BOP default-detections JSON), no initial pose"),
+    "track": ("cir.track.cli_track", "6D poses through each scene of a dataset as a video, from its first frame's poses"),
     "viz": ("cir.refine.viz", "overlay PNGs: model contours at the initial and refined poses"),
     "train": ("cir.train.cli", "train the CIR network on a BOP-format dataset (checkpoints, --resume, CSV log)"),
     "plot-train": ("cir.train.plot", "PNG of a training run's loss, pose errors and validation AR"),

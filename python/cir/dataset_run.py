@@ -96,14 +96,15 @@ def run_images(order: Iterable[ImageKey], process: Callable[[ImageKey, DatasetRu
 def run_command(prog: str, *, out: str, resume: bool,
                 prepare: Callable[[DistInfo, Callable[[str], None]], tuple[Sequence[ImageKey], Callable]],
                 describe: Callable[[DatasetRun], str], check: Callable[[], str | None] | None = None,
-                nothing_to_do_ok: bool = False) -> int:
+                nothing_to_do_ok: bool = False, by_scene: bool = False) -> int:
     """A dataset command from its parsed arguments to its exit code.
 
     ``check()``: what is wrong with the options, before any work (None: nothing). ``prepare(info,
     say)`` loads the dataset and the model and returns the images with work (dataset order) and
     ``work(done, sink, critical, say) -> DatasetRun``; its OSError, RuntimeError, ValueError and
     KeyError are usage errors. ``describe(run)`` is the last line. ``nothing_to_do_ok``: a run
-    whose input names no image exits 0 (otherwise 2, nothing done).
+    whose input names no image exits 0 (otherwise 2, nothing done). ``by_scene``: scenes are the
+    unit of work, of the shards and of ``--resume`` (tracking: a scene is one sequence).
     """
     def stderr(message: str) -> None:
         print(f"{prog}: {message}", file=sys.stderr)
@@ -129,7 +130,8 @@ def run_command(prog: str, *, out: str, resume: bool,
         say(f"error: {describe_error(err)}")
         return EXIT_FAILED
     sharded = run_sharded(results, images, lambda done, sink, critical: work(done, sink, critical, say), say,
-                          tally=lambda r: (r.summary.done + len(results.results.done), len(r.summary.skipped)))
+                          tally=lambda r: (r.summary.done + len(results.results.done), len(r.summary.skipped)),
+                          by_scene=by_scene)
     if sharded.failed is not None:
         return sharded.exit_code(results, EXIT_FAILED)
     run = sharded.result

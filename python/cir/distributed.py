@@ -142,11 +142,20 @@ class ShardedResults:
         ranked = glob.glob(glob.escape(self.path) + ".rank*.partial")
         return files + sorted(ranked, key=lambda p: int(p.rsplit(".rank", 1)[1].split(".")[0]))
 
-    def skip_others(self, images: Iterable[ImageKey]) -> set[ImageKey]:
-        """The images this process leaves alone: done already, or another rank's (``images`` in dataset order)."""
-        todo = [k for k in images if k not in self.done]
+    def skip_others(self, images: Iterable[ImageKey], by_scene: bool = False) -> set[ImageKey]:
+        """The images this process leaves alone: done already, or another rank's (``images`` in dataset order).
+
+        ``by_scene``: the unit is a scene (a tracked sequence): it is done when any of its images is,
+        and each rank takes whole scenes."""
+        images = list(images)
+        if not by_scene:
+            todo = [k for k in images if k not in self.done]
+            mine = set(shard(todo, self.info))
+            return self.done | (set(todo) - mine)
+        done_scenes = {k[0] for k in self.done}
+        todo = [s for s in dict.fromkeys(k[0] for k in images) if s not in done_scenes]
         mine = set(shard(todo, self.info))
-        return self.done | (set(todo) - mine)
+        return self.done | {k for k in images if k[0] not in mine}
 
     def append(self, estimates: list) -> None:
         self.results.append(estimates)
@@ -280,10 +289,11 @@ class ShardedRun:
 def run_sharded(out: ShardedResults, images: Sequence[ImageKey],
                 work: Callable[[set, Callable[[list], None], Callable[[], ContextManager]], Any],
                 say: Callable[[str], None],
-                tally: Callable[[Any], tuple[int, int]] = lambda result: (0, 0)) -> ShardedRun:
+                tally: Callable[[Any], tuple[int, int]] = lambda result: (0, 0), by_scene: bool = False) -> ShardedRun:
     """Run one command's work on this process's shard of ``images`` and write ``out``.
 
-    ``work(done, sink, critical)`` processes every image not in ``done``, hands each image's rows
+    ``work(done, sink, critical)`` processes every image not in ``done`` (``by_scene``: whole scenes,
+    see :meth:`ShardedResults.skip_others`), hands each image's rows
     to ``sink`` inside a ``critical()`` block (so Ctrl-C never cuts a row in half) and returns
     its result; ``tally(result)`` says how much it did and skipped (for rank 0's exit code).
     Ctrl-C keeps the finished images for ``--resume``; an error (OSError, RuntimeError,
@@ -293,7 +303,7 @@ def run_sharded(out: ShardedResults, images: Sequence[ImageKey],
         say(f"resuming {out.results.partial}: {len(out.results.done)} image(s) already done, {out.kept} pose(s)")
     try:
         with Interrupts() as interrupts:
-            result = work(out.skip_others(images), out.append, interrupts.critical)
+            result = work(out.skip_others(images, by_scene), out.append, interrupts.critical)
     except KeyboardInterrupt:
         out.close()
         say(f"interrupted: the finished images are in {out.results.partial} (a valid results CSV); "

@@ -1,0 +1,91 @@
+"""``cir track``: 6D poses through each scene of a BOP dataset, a scene being one sequence.
+
+The arguments only: the work is :func:`cir.track.dataset.track_dataset`, run by the shared dataset
+runner (:mod:`cir.dataset_run`) with whole scenes as its unit (shards, partial results, ``--resume``).
+"""
+from __future__ import annotations
+
+import argparse
+
+from ..dataset_run import dataset_order, run_command
+from ..refine.cli_options import add_precision_argument, add_schedule_argument
+from ..refine.presets import PRESET_NAMES
+from .tracker import MOTIONS
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--dataset", required=True, help="BOP dataset folder (camera.json, models/, split folders)")
+    parser.add_argument("--split", default="test", help="split folder (default: test)")
+    parser.add_argument("--init", default=None, metavar="INIT.csv",
+                        help="a BOP results CSV whose rows for each scene's first frame start its tracks "
+                             "(default: the estimator on the first frame's --detections)")
+    parser.add_argument("--detections", default=None, metavar="DETS.json",
+                        help="a BOP default-detections JSON: lost objects are re-acquired from them (and, without "
+                             "--init, the tracks start from them)")
+    parser.add_argument("--out", required=True, help="BOP results CSV: one row per tracked object per frame")
+    parser.add_argument("--mode", choices=("rgbd", "rgb"), default="rgbd", help="use the depth images (rgbd) or not (rgb)")
+    source = parser.add_mutually_exclusive_group()
+    source.add_argument("--weights", help="a learned model: a checkpoint file or a shipped model's name "
+                                          "(default: the shipped small-synth)")
+    source.add_argument("--flow", choices=("dis",), default=None, help="training-free DIS correspondences instead")
+    parser.add_argument("--preset", choices=PRESET_NAMES, default="default",
+                        help="the refiner's preset for re-acquiring (tracking refines one outer loop of it, 3 views)")
+    add_schedule_argument(parser)
+    parser.add_argument("--motion", choices=[m for m in MOTIONS if m], default=None,
+                        help="predict each object's pose from its last motion before refining")
+    parser.add_argument("--models", default="models", help="models folder inside the dataset (default: models)")
+    parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (default 0: torch's own)")
+    add_precision_argument(parser)
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue an interrupted run from OUT.partial, skipping the scenes it holds")
+
+
+def _check_options(args: argparse.Namespace) -> str | None:
+    if not args.init and not args.detections:
+        return "give --init (the first frames' poses) or --detections (to start from the estimator), or both"
+    return None
+
+
+def run(args: argparse.Namespace) -> int:
+    def prepare(info, say):
+        from ..data.bop import BopDataset
+        from ..data.objects import Objects
+        from ..data.results import read_results
+        from ..refine.dataset import make_refiner
+        from .dataset import track_dataset
+        from .tracker import Tracker
+
+        ds = BopDataset(args.dataset, args.split, models=args.models)
+        init = read_results(args.init) if args.init else None
+        detections = None
+        if args.detections:
+            from ..data.detections import by_image, read_detections
+
+            size = ds.image_size
+            detections = by_image(read_detections(args.detections, obj_ids=ds.obj_ids,
+                                                  image_size=None if size is None else (size[1], size[0])))
+        objects = Objects(ds.load_objects())
+        refiner = make_refiner(objects, weights=args.weights, flow=args.flow, preset=args.preset,
+                               threads=args.threads or None, precision=args.precision)
+        schedule = None
+        if args.schedule:
+            from ..refine.presets import parse_overrides
+            from .tracker import TRACK_SCHEDULE
+
+            schedule = TRACK_SCHEDULE | parse_overrides(args.schedule)
+
+        def make_tracker():
+            return Tracker(objects=objects, refiner=refiner, schedule=schedule, motion=args.motion)
+
+        def work(done, sink, critical, say):
+            return track_dataset(ds, make_tracker, init=init, detections=detections, mode=args.mode, report=say,
+                                 progress=not args.quiet and info.is_main, done=done, sink=sink, critical=critical)
+
+        return dataset_order(ds, ds.image_keys), work
+
+    def describe(run) -> str:
+        return f"tracked {run.objects} object-frame(s) in {run.images} scene(s), {run.skipped} frame(s) skipped"
+
+    return run_command("cir track", out=args.out, resume=args.resume, prepare=prepare, describe=describe,
+                       check=lambda: _check_options(args), by_scene=True)

@@ -1,0 +1,80 @@
+"""cir track on a synthetic video dataset: rows per frame, tracking metrics, resume by scene, bad input."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from cir.cli import main
+from cir.data.bop import BopDataset
+from cir.data.results import PoseEstimate, read_results, write_results
+from cir.data.synth import generate
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+@pytest.fixture(scope="module")
+def video(tmp_path_factory):
+    root = tmp_path_factory.mktemp("track_cli") / "ds"
+    generate(root, scenes=2, images=6, seed=6, width=320, height=240, num_procedural=5, objects_per_image=(3, 3),
+             video=True, progress=False)
+    ds = BopDataset(root)
+    init = root.parent / "init.csv"
+    rows = [PoseEstimate(s, 0, i.obj_id, i.pose, 1.0, 0.0) for s in (1, 2) for i in ds.image(s, 0).instances]
+    write_results(str(init), rows)
+    from cir.data.noisy_detections import write_noisy_detections
+
+    dets = root.parent / "dets.json"
+    write_noisy_detections(str(root), str(dets), split="test", seed=0, miss=0.0, false_positives=0.0)
+    return root, init, dets
+
+
+def test_track_writes_rows_per_frame_that_score_well(video, tmp_path, capsys):
+    root, init, dets = video
+    out = tmp_path / "tracks.csv"
+    rc = main(["track", "--dataset", str(root), "--init", str(init), "--detections", str(dets), "--out", str(out),
+               "--flow", "dis", "--quiet"])
+    assert rc == 0, capsys.readouterr().err
+    rows = read_results(str(out))
+    assert {(r.scene_id) for r in rows} == {1, 2} and {r.im_id for r in rows} == set(range(6))
+    assert all(r.time >= 0 for r in rows)
+    scores = tmp_path / "scores.json"
+    assert main(["eval", "--dataset", str(root), "--results", str(out), "--out", str(scores), "--tracking",
+                 "--no-progress"]) in (0, 1)
+    tracking = json.loads(scores.read_text())["tracking"]
+    printed = capsys.readouterr().out
+    assert tracking["auc_adds"] > 0.8, printed
+    assert tracking["returns"] >= 1 and tracking["recovered"] >= 1, printed
+
+
+def test_track_resumes_by_scene_and_names_bad_input(video, tmp_path, capsys, monkeypatch):
+    root, init, _ = video
+    out = tmp_path / "tracks.csv"
+    from cir.track import dataset as track_dataset_module
+
+    real = track_dataset_module.run_images
+
+    def one_scene_then_stop(keys, process, **kw):
+        def stop_after_first(rows):
+            kw_sink(rows)
+            raise KeyboardInterrupt
+        kw_sink = kw["sink"]
+        return real(keys, process, **{**kw, "sink": stop_after_first})
+
+    monkeypatch.setattr(track_dataset_module, "run_images", one_scene_then_stop)
+    args = ["track", "--dataset", str(root), "--init", str(init), "--out", str(out), "--flow", "dis", "--quiet"]
+    assert main(args) == 130 and not out.exists()
+    partial = read_results(str(out) + ".partial")
+    assert {r.scene_id for r in partial} == {1}
+    monkeypatch.setattr(track_dataset_module, "run_images", real)
+    assert main(args + ["--resume"]) == 0
+    assert {r.scene_id for r in read_results(str(out))} == {1, 2}
+    capsys.readouterr()
+    assert main(["track", "--dataset", str(root), "--out", str(tmp_path / "x.csv"), "--flow", "dis"]) == 2
+    assert "give --init" in capsys.readouterr().err
+    only_one = tmp_path / "one.csv"
+    write_results(str(only_one), [r for r in read_results(str(init)) if r.scene_id == 1])
+    assert main(["track", "--dataset", str(root), "--init", str(only_one), "--out", str(tmp_path / "y.csv"),
+                 "--flow", "dis", "--quiet"]) == 1
+    assert "scene 2: no row of the initial poses in its first frame" in capsys.readouterr().err
