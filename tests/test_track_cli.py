@@ -46,6 +46,14 @@ def test_track_writes_rows_per_frame_that_score_well(video, tmp_path, capsys):
     printed = capsys.readouterr().out
     assert tracking["auc_adds"] > 0.8, printed
     assert tracking["returns"] >= 1 and tracking["recovered"] >= 1, printed
+    # a picture of the tracks: one GIF per scene, every frame
+    from PIL import Image
+
+    viz = tmp_path / "viz"
+    assert main(["viz", "--dataset", str(root), "--results", str(out), "--out", str(viz), "--gif"]) == 0
+    for scene in (1, 2):
+        with Image.open(viz / f"scene_{scene:06d}.gif") as gif:
+            assert gif.n_frames == 6 and gif.size == (160, 120)
 
 
 def test_track_resumes_by_scene_and_names_bad_input(video, tmp_path, capsys, monkeypatch):

@@ -63,6 +63,20 @@ HEATMAP_KEYS = ("obj_ids", "poses", "i2r", "r2i", "boxes", "crop_size", "stride"
 COLOUR_BAR_WIDTH = 56  # pixels right of the heat map panel: the bar and its labels
 
 
+def write_gif(path: str, frames: Sequence[np.ndarray], fps: float = 10.0) -> None:
+    """An animated GIF of (H, W, 3) uint8 frames, looping, written atomically."""
+    from PIL import Image
+
+    from ..io import atomic_path
+
+    images = [Image.fromarray(np.ascontiguousarray(f)) for f in frames]
+    if not images:
+        raise ValueError("write_gif: no frames")
+    with atomic_path(path) as tmp:
+        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
+                       duration=max(1, int(round(1000 / fps))), loop=0)
+
+
 def heatmap_path(folder: str, scene_id: int, im_id: int) -> str:
     return os.path.join(folder, f"{scene_id:06d}_{im_id:06d}.npz")
 
@@ -164,6 +178,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="folder for the PNGs")
     parser.add_argument("--gt", action="store_true", help="also draw the ground truth (thin blue)")
     parser.add_argument("--max-images", type=int, default=None, help="stop after this many images")
+    parser.add_argument("--gif", action="store_true",
+                        help="also one animated GIF per scene (a tracked sequence: every frame in image-id order, "
+                             "those without a row too), OUT/scene_SSSSSS.gif")
+    parser.add_argument("--fps", type=float, default=10.0, help="frames per second of --gif (default 10)")
     parser.add_argument("--heatmaps", metavar="DIR", default=None,
                         help="confidence maps written by `cir refine --weights W --save-heatmaps DIR`: "
                              "adds a heat map panel (last iteration, image->render, mean over views)")
@@ -199,6 +217,13 @@ def run(args: argparse.Namespace) -> int:
             print(f"cir viz: {message}", file=sys.stderr)
             summary.skip(message)
     order = [k for k in ds.image_keys if k in by_image][:args.max_images]
+    if getattr(args, "gif", False):  # every frame of the scenes drawn, in image-id order
+        if not args.fps > 0:
+            print(f"cir viz: error: --fps must be > 0, got {args.fps}", file=sys.stderr)
+            return EXIT_FAILED
+        scenes = {k[0] for k in order}
+        order = sorted(k for k in ds.image_keys if k[0] in scenes)
+    frames: dict[int, list[np.ndarray]] = {}
     try:
         renderer = Renderer(ds.load_objects(_needed_objects(ds, order, by_image, initial, args.gt), n_points=10),
                             640, 480)
@@ -208,9 +233,11 @@ def run(args: argparse.Namespace) -> int:
     try:
         for scene_id, im_id in order:
             try:  # one bad image (a corrupt RGB, a bad pose) never costs the others
-                img = _overlay_image(ds.image(scene_id, im_id), renderer, by_image[(scene_id, im_id)], initial,
-                                     ds.models_info, args)
+                img = _overlay_image(ds.image(scene_id, im_id), renderer, by_image.get((scene_id, im_id), []),
+                                     initial, ds.models_info, args)
                 write_png(os.path.join(args.out, f"{scene_id:06d}_{im_id:06d}.png"), img)
+                if getattr(args, "gif", False):
+                    frames.setdefault(scene_id, []).append(img[::2, ::2])
             except Exception as err:
                 message = f"scene {scene_id} image {im_id}: {describe_error(err)}; no PNG written"
                 print(f"cir viz: {message}", file=sys.stderr)
@@ -220,6 +247,15 @@ def run(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         print(f"cir viz: interrupted after {summary.done} PNG(s) in {args.out}", file=sys.stderr)
         return EXIT_INTERRUPTED
+    for scene_id, images in frames.items():
+        path = os.path.join(args.out, f"scene_{scene_id:06d}.gif")
+        try:
+            write_gif(path, images, args.fps)
+            print(f"cir viz: wrote {path} ({len(images)} frames)")
+        except OSError as err:
+            message = f"scene {scene_id}: could not write {path} ({err.strerror or err})"
+            print(f"cir viz: {message}", file=sys.stderr)
+            summary.skip(message)
     heat = ", right: last-iteration confidence" if args.heatmaps is not None else ""
     summary.print("cir viz")
     print(f"cir viz: wrote {summary.done} PNG(s) to {args.out} (red: initial, green: refined"
@@ -253,8 +289,9 @@ def _overlay_image(image: Any, renderer: Any, es: list, initial: list, models_in
     if init:
         img = draw_contours(img, renderer, image.K, [e.obj_id for e in init], np.stack([e.pose for e in init]),
                             INIT_COLOUR, 2)
-    img = draw_contours(img, renderer, image.K, [e.obj_id for e in es], np.stack([e.pose for e in es]),
-                        REFINED_COLOUR, 2)
+    if es:  # a tracked sequence's frame may have no row (every object lost)
+        img = draw_contours(img, renderer, image.K, [e.obj_id for e in es], np.stack([e.pose for e in es]),
+                            REFINED_COLOUR, 2)
     if args.heatmaps is not None:
         img = np.concatenate([img, _heat_panel(args.heatmaps, image, es)], axis=1)
     return img
