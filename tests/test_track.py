@@ -37,7 +37,9 @@ def test_the_tracker_follows_loses_the_leaving_object_and_finds_it_with_detectio
     ds, frames, objects = video
     refiner = cir.Refiner(model="dis", objects=objects)
     before = refiner.setup(False).config
-    tracker = cir.Tracker(objects=objects, refiner=refiner)
+    # DIS tracks; the shipped model re-acquires (DIS alone misses the partly hidden object coming back)
+    estimator = cir.Estimator(objects=objects, refiner=cir.Refiner(objects=objects, preset="fast"))
+    tracker = cir.Tracker(objects=objects, refiner=refiner, estimator=estimator)
     assert refiner.setup(False).config == before and tracker.refiner.config.outer_loops == 1  # a copy refines
     first = frames[0]
     state = tracker.start(first.rgb(), first.depth(), first.K, [i.obj_id for i in first.instances],

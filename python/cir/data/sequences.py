@@ -2,11 +2,14 @@
 
 A scene is a sequence; its images, in image-id order, are its frames. The first frame is an
 image of :class:`cir.data.synth.SceneGenerator` (a cluster of objects before a textured plane,
-with distractors); its camera frame is the world frame. Then, frame by frame:
+with distractors), placed again until every object is at least half visible, since tracks start
+there; its camera frame is the world frame. Then, frame by frame:
 
 * the camera orbits the cluster's centre (up to about 25 degrees about the vertical and 10 about
   the horizontal over the sequence), moving nearer or farther by up to 15%, with a little shake;
 * one object is carried through the scene: it drifts and turns steadily;
+* a distractor stands near the line of sight, so that the orbit carries it in front of some
+  objects for part of the sequence;
 * one other object leaves the view and comes back: in the middle third of the sequence it is
   moved sideways, out of the image, and back to where it was;
 * the light stays, the sensor noise is drawn anew.
@@ -22,6 +25,8 @@ from typing import Iterator
 import numpy as np
 
 from .synth import BACKGROUND, SceneGenerator, random_lighting, random_rotation
+
+START_VISIB = 0.5  # every object at least this visible in a sequence's first frame (tracks start there)
 
 
 def _rot(axes: str, *angles: float) -> np.ndarray:
@@ -69,19 +74,26 @@ class SequenceGenerator(SceneGenerator):
             raise ValueError(f"frames must be at least 1, got {frames}")
         ids = sorted(self.objects)
         obj_ids = [int(i) for i in rng.choice(ids, size=n_objects, replace=n_objects > len(ids))]
-        world = place_objects(rng, [self.objects[i].diameter for i in obj_ids], self.K, (self.width, self.height))
-        extras = [(BACKGROUND, self.plane_pose)]
-        z_mean = float(np.mean([p[2, 3] for p in world]))
-        for k, key in enumerate(self._extras[1:]):
-            T = _rigid(random_rotation(rng), np.zeros(3))
-            if k < max(self._occluders, 1):  # one distractor between the camera and the cluster at least
-                target = world[int(rng.integers(len(world)))][:3, 3]
-                T[:3, 3] = target * rng.uniform(0.55, 0.85) + rng.normal(0, 0.03, size=3)
-                T[:3, 3] += [rng.choice([-1, 1]) * rng.uniform(0.03, 0.08) * T[2, 3], 0, 0]  # beside the line of sight
-            else:
-                z = max(0.35, z_mean + rng.uniform(-0.25, 0.3))
-                T[:3, 3] = [*rng.uniform(-0.4, 0.4, size=2) * z, z]
-            extras.append((key, T))
+        lighting = random_lighting(rng, self.variety)
+        for attempt in range(6):  # the first frame shows every object at least START_VISIB (or the last try)
+            world = place_objects(rng, [self.objects[i].diameter for i in obj_ids], self.K, (self.width, self.height))
+            extras = [(BACKGROUND, self.plane_pose)]
+            z_mean = float(np.mean([p[2, 3] for p in world]))
+            for k, key in enumerate(self._extras[1:]):
+                T = _rigid(random_rotation(rng), np.zeros(3))
+                if k < max(self._occluders, 1):  # one distractor at least near the line of sight
+                    target = world[int(rng.integers(len(world)))][:3, 3]
+                    T[:3, 3] = target * rng.uniform(0.55, 0.85) + rng.normal(0, 0.03, size=3)
+                    T[:3, 3] += [rng.choice([-1, 1]) * rng.uniform(0.12, 0.25) * T[2, 3], 0, 0]  # the camera's
+                    # orbit carries it in front of the objects for part of the sequence
+                else:
+                    z = max(0.35, z_mean + rng.uniform(-0.25, 0.3))
+                    T[:3, 3] = [*rng.uniform(-0.4, 0.4, size=2) * z, z]
+                extras.append((key, T))
+            first = self._render(rng, obj_ids, world, [k for k, _ in extras], [T for _, T in extras],
+                                 lighting=lighting)
+            if min(i["visib_fract"] for i in first["gt_info"]) >= START_VISIB:
+                break
         centre = np.mean([p[:3, 3] for p in world], axis=0)
         cameras = camera_path(rng, centre, frames)
         carried = int(rng.integers(n_objects))
@@ -92,8 +104,11 @@ class SequenceGenerator(SceneGenerator):
         spin_axis /= np.linalg.norm(spin_axis)
         spin = np.radians(rng.uniform(1.0, 4.0))  # per frame
         side = rng.choice([-1.0, 1.0])
-        lighting = random_lighting(rng, self.variety)
+        first["carried"], first["leaver"] = carried, leaver
+        yield first
         for f, C in enumerate(cameras):
+            if f == 0:
+                continue
             world_f = [p.copy() for p in world]
             if n_objects:
                 R_spin = Rotation.from_rotvec(spin_axis * spin * f).as_matrix()

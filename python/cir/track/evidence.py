@@ -5,7 +5,8 @@ render is held against the image:
 
 * **in view**: the share of the rendered silhouette that falls inside the image (an object that
   left the view has none);
-* with depth, each rendered pixel with a measured depth is **agreeing** (within ``tol``),
+* with depth, each rendered pixel with a measured depth, away from the silhouette's edge (where
+  a pose a few millimetres off already shows the background), is **agreeing** (within ``tol``),
   **occluded** (something measured in front of it: says nothing about the object) or
   **contradicting** (the measured surface lies behind it: the object is not there).
   ``depth_agreement`` = agreeing / (agreeing + contradicting).
@@ -18,6 +19,7 @@ from typing import Any
 import numpy as np
 
 MIN_PIXELS = 20  # fewer rendered pixels with depth than this: no verdict from depth
+EDGE = 3  # pixels of the silhouette's rim left out of the depth verdict
 
 
 @dataclass
@@ -68,9 +70,12 @@ def evidence(renderer: Any, obj_id: Any, obj: Any, pose: np.ndarray, K: np.ndarr
     pixels = int(seen.sum())
     agreement = None
     if depth is not None and pixels:
+        import cv2
+
         d_obs = np.zeros_like(rendered)
         d_obs[iy0 - y0:iy1 - y0, ix0 - x0:ix1 - x0] = depth[iy0:iy1, ix0:ix1]
-        valid = seen & (d_obs > 0)
+        core = cv2.erode(mask.astype(np.uint8), np.ones((2 * EDGE + 1, 2 * EDGE + 1), np.uint8)).astype(bool)
+        valid = seen & core & (d_obs > 0)
         gap = d_obs[valid] - rendered[valid]
         tolerance = np.maximum(tol, 0.02 * rendered[valid])
         agree = int((np.abs(gap) <= tolerance).sum())

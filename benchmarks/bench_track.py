@@ -1,0 +1,142 @@
+"""Tracking through synthetic videos: AUC of ADD / ADD-S, re-acquisition, and object-frames per second.
+
+    python benchmarks/bench_track.py [--scenes 2] [--frames 30] [--seed 21] [--methods small-synth,dis]
+                                     [--threads 1,2] [--variants tracker,naive] [--data DIR] [--name NAME]
+
+The data are ``cir synth --video`` sequences (objects the shipped model never trained on; each has a
+moving camera, an object carried through the scene and one that leaves the view and comes back),
+with noisy detections from the ground truth for re-acquisition. Every track starts from the ground
+truth of its scene's first frame. Per method, variant and thread count, side by side in one run:
+
+* ``tracker``: ``cir.Tracker`` (its per-frame schedule, the lost checks, re-acquisition from the
+  frame's detections), through :func:`cir.track.dataset.track_dataset`;
+* ``naive``: what a user's loop would do, ``Refiner.refine`` on every frame from the last poses at
+  the refiner's default schedule, every object reported every frame.
+
+Scored with :func:`cir.eval.tracking.tracking_scores` (AUC x 100 in the table). Object-frames per
+second = objects x frames / wall seconds of the loop (reading the frames included).
+Writes benchmarks/out/NAME.json and .md.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import tempfile
+import time
+
+import numpy as np
+import torch
+from _report import write_report
+
+import cir
+from cir.data.bop import BopDataset
+from cir.data.detections import by_image, read_detections
+from cir.data.noisy_detections import write_noisy_detections
+from cir.data.results import PoseEstimate
+from cir.data.synth import generate
+from cir.eval.tracking import tracking_scores
+from cir.refine.dataset import make_refiner
+from cir.track import Tracker
+from cir.track.dataset import track_dataset
+
+
+def naive(ds, refiner, objects, starts) -> tuple[list, int]:
+    """Refine every frame from the last poses, every object reported: (rows, object-frames)."""
+    rows, count = [], 0
+    for scene_id, init in starts.items():
+        frames = sorted(im for s, im in ds.image_keys if s == scene_id)
+        ids = [e.obj_id for e in init]
+        poses = np.stack([e.pose for e in init])
+        for im_id in frames:
+            image = ds.image(scene_id, im_id)
+            t0 = time.perf_counter()
+            if im_id != frames[0]:
+                out = refiner.refine(image.rgb(), image.depth(), image.K, ids, poses, objects=objects,
+                                     check_depth=False)
+                good = np.all(np.isfinite(out.poses), axis=(1, 2))
+                poses = np.where(good[:, None, None], out.poses, poses)
+            seconds = time.perf_counter() - t0
+            rows += [PoseEstimate(scene_id, im_id, o, p, 1.0, seconds) for o, p in zip(ids, poses)]
+            count += len(ids)
+    return rows, count
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenes", type=int, default=2)
+    ap.add_argument("--frames", type=int, default=30)
+    ap.add_argument("--seed", type=int, default=21)
+    ap.add_argument("--objects", type=int, default=4, help="objects per sequence")
+    ap.add_argument("--methods", default="small-synth,dis")
+    ap.add_argument("--threads", default="1")
+    ap.add_argument("--variants", default="tracker,naive")
+    ap.add_argument("--motion", default=None, choices=("constant_velocity",))
+    ap.add_argument("--data", default=None, help="reuse/keep the video dataset here")
+    ap.add_argument("--name", default="bench_track")
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "out"))
+    args = ap.parse_args()
+
+    root = args.data or os.path.join(tempfile.gettempdir(), f"cir_bench_track_{args.scenes}x{args.frames}_s{args.seed}")
+    if not os.path.isfile(os.path.join(root, "test_targets_bop19.json")):
+        generate(root, scenes=args.scenes, images=args.frames, seed=args.seed, video=True,
+                 objects_per_image=(args.objects, args.objects), progress=False)
+    dets_path = os.path.join(root, "detections.json")
+    if not os.path.isfile(dets_path):
+        write_noisy_detections(root, dets_path, seed=0)
+    ds = BopDataset(root)
+    size = ds.image_size
+    detections = by_image(read_detections(dets_path, obj_ids=ds.obj_ids, image_size=(size[1], size[0])))
+    objects = cir.Objects(ds.load_objects())
+    starts = {s: [PoseEstimate(s, 0, i.obj_id, i.pose, 1.0, 0.0) for i in ds.image(s, 0).instances]
+              for s in sorted({k[0] for k in ds.image_keys})}
+    init = [e for rows in starts.values() for e in rows]
+    rows = []
+    for threads in [int(t) for t in args.threads.split(",")]:
+        torch.set_num_threads(threads)
+        for method in args.methods.split(","):
+            refiner = make_refiner(objects, flow="dis" if method == "dis" else None,
+                                   weights=None if method == "dis" else method)
+            for variant in args.variants.split(","):
+                load0 = os.getloadavg()[0]
+                start = time.perf_counter()
+                if variant == "tracker":
+                    run = track_dataset(ds, lambda: Tracker(objects=objects, refiner=refiner, motion=args.motion),
+                                        init=init, detections=detections, progress=False, report=lambda m: None)
+                    ests, object_frames = run.estimates, sum(len(r) for r in starts.values()) * args.frames
+                elif variant == "naive":
+                    ests, object_frames = naive(ds, refiner, objects, starts)
+                else:
+                    raise SystemExit(f"--variants: unknown {variant!r} (tracker, naive)")
+                wall = time.perf_counter() - start
+                scores = tracking_scores(ds, ests).to_json()
+                row = {"method": method, "variant": variant, "threads": threads, "motion": args.motion,
+                       "auc_add": scores["auc_add"], "auc_adds": scores["auc_adds"],
+                       "object_frames": object_frames, "rows": len(ests), "seconds": wall,
+                       "object_frames_per_s": object_frames / wall, "returns": scores["returns"],
+                       "recovered": scores["recovered"], "frames_to_recover_max": scores["frames_to_recover_max"],
+                       "loadavg_start": load0, "loadavg_end": os.getloadavg()[0]}
+                rows.append(row)
+                print(f"{method:12s} {variant:8s} {threads} thr  ADD {100 * row['auc_add']:6.2f}  ADD-S "
+                      f"{100 * row['auc_adds']:6.2f}  {row['object_frames_per_s']:6.2f} obj-frames/s  "
+                      f"recovered {row['recovered']}/{row['returns']} (max {row['frames_to_recover_max']} frames)",
+                      flush=True)
+    lines = ["| method | variant | threads | AUC ADD | AUC ADD-S | object-frames/s | recovered (max frames) |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['method']} | {r['variant']} | {r['threads']} | **{100 * r['auc_add']:.1f}** | "
+                     f"**{100 * r['auc_adds']:.1f}** | {r['object_frames_per_s']:.2f} | {r['recovered']}/{r['returns']} "
+                     f"({r['frames_to_recover_max']}) |")
+    table = "\n".join(lines)
+    print(table)
+    command = "python benchmarks/bench_track.py " + " ".join(a for a in sys.argv[1:])
+    result = {"command": command.strip(), "dataset": {"root": root, "scenes": args.scenes, "frames": args.frames,
+                                                      "seed": args.seed, "objects": args.objects},
+              "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": torch.__version__,
+                          "cir": cir.__version__}, "rows": rows}
+    write_report(args.out, args.name, result, "Tracking through synthetic videos", table)
+
+
+if __name__ == "__main__":
+    main()
