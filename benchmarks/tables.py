@@ -44,7 +44,9 @@ ESTIMATE_ROW = {"method": str, "mode": str, "hypotheses": int, "refine_top": int
 DATA_ROW = {"variety": str, "version": str, "command": str, "images": int, "seconds": NUMBER, "images_per_s": NUMBER}
 KERNEL_ROW = {"name": str, "native_ms": NUMBER, "torch_ms": NUMBER, "speedup": NUMBER,
               "target": (NUMBER, type(None)), "machine_bound_ms": NUMBER}
-SCHEMA = {"refine_*.json": REFINE_ROW, "estimate_*.json": ESTIMATE_ROW, os.path.join("levers", "*.json"): REFINE_ROW,
+TRACK_ROW = {"method": str, "variant": str, "threads": int, "auc_add": NUMBER, "auc_adds": NUMBER,
+             "object_frames": int, "seconds": NUMBER, "object_frames_per_s": NUMBER, "returns": int, "recovered": int}
+SCHEMA = {"track_*.json": TRACK_ROW, "refine_*.json": REFINE_ROW, "estimate_*.json": ESTIMATE_ROW, os.path.join("levers", "*.json"): REFINE_ROW,
           "data_*.json": DATA_ROW, "kernels*.json": KERNEL_ROW}
 
 
@@ -187,7 +189,22 @@ def kernels_memory_table() -> str:
     return "\n".join(lines)
 
 
-TABLES = {"kernels": kernels_table, "kernels_memory": kernels_memory_table, "fast_path_refine": refine_table, "fast_path_estimate": estimate_table, "fast_path_levers": levers_table,
+def track_table() -> str:
+    """AUC of ADD / ADD-S, re-acquisition and object-frames per second of each tracker row."""
+    lines = ["| sequences | method | variant | threads | AUC ADD | AUC ADD-S | object-frames/s | re-acquired (most frames) "
+             "| command |", "|---|---|---|---|---|---|---|---|---|"]
+    for name, result in results("track_*.json"):
+        data = result["dataset"]
+        where = f"seed {data['seed']}, {data['scenes']} x {data['frames']} frames, {data['objects']} objects"
+        for r in result["rows"]:
+            most = "—" if r.get("frames_to_recover_max") is None else str(r["frames_to_recover_max"])
+            lines.append(f"| {where} | {r['method']} | {r['variant']} | {r['threads']} | **{100 * r['auc_add']:.1f}** | "
+                         f"**{100 * r['auc_adds']:.1f}** | {r['object_frames_per_s']:.2f} | {r['recovered']} of "
+                         f"{r['returns']} ({most}) | `{result['command']}` |")
+    return "\n".join(lines)
+
+
+TABLES = {"kernels": kernels_table, "track": track_table, "kernels_memory": kernels_memory_table, "fast_path_refine": refine_table, "fast_path_estimate": estimate_table, "fast_path_levers": levers_table,
           "data_synth": data_table}
 
 
