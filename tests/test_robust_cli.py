@@ -384,3 +384,13 @@ def test_set_changes_the_schedule_and_a_bad_item_is_named(made_refiners, capsys,
                           ("num_views=30", "num_views must be None, an int in 1..13")):
         rc = _refine(ds, tmp_path / "init.csv", tmp_path / "bad.csv", "--flow", "dis", "--set", item)
         assert rc == 2 and message in capsys.readouterr().err, item
+
+
+def test_refine_rgbd_without_a_depth_image_says_to_use_rgb(tmp_path, capsys):
+    import glob
+
+    ds = _one_object_set(tmp_path)
+    for path in glob.glob(str(tmp_path / "ds" / "test" / "*" / "depth" / "*.png")):
+        os.remove(path)
+    assert _refine(ds, tmp_path / "init.csv", tmp_path / "out.csv", "--flow", "dis") == 2
+    assert "no depth image (use --mode rgb)" in capsys.readouterr().err

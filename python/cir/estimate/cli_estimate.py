@@ -16,21 +16,13 @@ from .dataset import estimate_dataset, load_targets
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
-    from ..refine.cli_options import add_precision_argument, add_schedule_argument
-    from ..refine.presets import PRESET_NAMES
+    from ..refine.cli_options import add_dataset_arguments, add_model_arguments, add_run_arguments
     from .hypotheses import DEFAULT_HYPOTHESES
 
-    parser.add_argument("--dataset", required=True, help="BOP dataset folder (camera.json, models/, split folders)")
-    parser.add_argument("--split", default="test", help="split folder (default: test)")
+    add_dataset_arguments(parser)
     parser.add_argument("--detections", required=True, help="BOP default-detections JSON (COCO RLE masks)")
     parser.add_argument("--out", required=True, help="where to write the poses (BOP results CSV)")
-    parser.add_argument("--mode", choices=("rgbd", "rgb"), default="rgbd", help="use the depth images (rgbd) or not (rgb)")
-    source = parser.add_mutually_exclusive_group()
-    source.add_argument("--weights", help="a learned refiner: checkpoint file or shipped model name "
-                                          "(default: the shipped small-synth)")
-    source.add_argument("--flow", choices=("dis",), default=None, help="training-free DIS flow refiner instead")
-    parser.add_argument("--preset", choices=PRESET_NAMES, default="default", help="the refiner's speed / accuracy preset")
-    add_schedule_argument(parser)
+    add_model_arguments(parser, preset_help="the refiner's speed / accuracy preset")
     parser.add_argument("--hypotheses", type=int, default=DEFAULT_HYPOTHESES,
                         help=f"rotations in the SO(3) grid before symmetry reduction (default {DEFAULT_HYPOTHESES})")
     parser.add_argument("--refine-top", type=int, default=4, help="hypotheses refined per detection (default 4)")
@@ -44,12 +36,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                               "keep the inst_count best detections per image and object")
     targets.add_argument("--no-targets", action="store_true", help="ignore any targets file")
     parser.add_argument("--min-score", type=float, default=0.0, help="drop detections scoring below this (default 0)")
-    parser.add_argument("--models", default="models", help="models folder inside the dataset (default: models)")
-    parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (default 0: torch's own; 1 on a busy machine)")
-    add_precision_argument(parser)
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
-    parser.add_argument("--resume", action="store_true",
-                        help="continue an interrupted run from OUT.partial, skipping the images it holds")
+    add_run_arguments(parser)
 
 
 def _check_options(args: argparse.Namespace) -> str | None:

@@ -59,7 +59,7 @@ def estimate_dataset(dataset: Any, detections: list, estimator: Any, *, mode: st
     """
     from ..data.detections import by_image
     from ..data.results import PoseEstimate
-    from ..refine.validate import check_depth
+    from ..refine.dataset import image_arrays
 
     run = DatasetRun(report=report)
     all_images = set(dataset.image_keys)
@@ -72,12 +72,7 @@ def estimate_dataset(dataset: Any, detections: list, estimator: Any, *, mode: st
         start = time.perf_counter()
         dets = groups[key]
         image = _image(dataset, *key)
-        rgb = image.rgb()
-        depth = None
-        if mode == "rgbd":
-            if not image.has_depth():
-                raise ValueError("no depth image (use --mode rgb)")
-            depth = check_depth(image.depth(), rgb.shape[:2])
+        rgb, depth = image_arrays(image, mode)
         out = estimator.estimate(rgb, depth, image.K, dets)
         det_times = [d.time for d in dets if d.time is not None and d.time >= 0]
         total = time.perf_counter() - start + (max(det_times) if det_times else 0.0)

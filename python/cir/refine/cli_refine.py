@@ -10,39 +10,24 @@ import argparse
 import warnings
 
 from ..dataset_run import dataset_order, run_command
-from .cli_options import add_precision_argument, add_schedule_argument
+from .cli_options import add_dataset_arguments, add_model_arguments, add_run_arguments
 from .dataset import make_refiner, refine_estimates
-from .presets import PRESET_NAMES
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--dataset", required=True, help="BOP dataset folder (camera.json, models/, split folders)")
-    parser.add_argument("--split", default="test", help="split folder (default: test)")
+    add_dataset_arguments(parser)
     parser.add_argument("--init", required=True, help="initial poses, a BOP results CSV (any method's output)")
     parser.add_argument("--out", required=True, help="where to write the refined poses (BOP results CSV)")
-    parser.add_argument("--mode", choices=("rgbd", "rgb"), default="rgbd", help="use the depth images (rgbd) or not (rgb)")
-    source = parser.add_mutually_exclusive_group()
-    source.add_argument("--weights", help="a learned model: a checkpoint file or a shipped model's name "
-                                          "(default: the shipped small-synth)")
-    source.add_argument("--flow", choices=("dis",), default=None, help="training-free DIS correspondences instead")
-    parser.add_argument("--preset", choices=PRESET_NAMES, default="default", help="speed / accuracy trade-off")
-    add_schedule_argument(parser)
+    add_model_arguments(parser)
     parser.add_argument("--targets-only", action="store_true", help="only images listed in test_targets_bop19.json")
     parser.add_argument("--detections", metavar="DETS.json", default=None,
                         help="a detector's BOP default-detections JSON: each initial pose gets the visible mask of the "
                              "detection of its object whose box best overlaps its projected box (IoU >= 0.1), as the "
                              "crops' object mask (the authors' test does this); poses with none refine without one")
-    parser.add_argument("--models", default="models", help="models folder inside the dataset (default: models)")
-    parser.add_argument("--threads", type=int, default=0,
-                        help="torch CPU threads (default 0: torch's own setting, all cores; pass 1 on a machine "
-                             "busy with other work, where OpenMP threads spin-waiting for a core slow BD-PnP down)")
-    add_precision_argument(parser)
     parser.add_argument("--save-heatmaps", metavar="DIR", default=None,
                         help="with a learned model: write the last iteration's confidence maps per image as "
                              "DIR/SCENE_IMAGE.npz, for `cir viz --heatmaps DIR`")
-    parser.add_argument("--resume", action="store_true",
-                        help="continue an interrupted run from OUT.partial, skipping the images it holds")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_run_arguments(parser)
 
 
 def _check_options(args: argparse.Namespace) -> str | None:

@@ -25,6 +25,19 @@ def _stderr(msg: str) -> None:
     print(f"cir refine: {msg}", file=sys.stderr)
 
 
+def image_arrays(image: Any, mode: str) -> tuple[np.ndarray, np.ndarray | None]:
+    """(rgb, depth) of a ``BopImage`` for ``mode``: depth None for ``"rgb"``, checked metres for
+    ``"rgbd"`` (a ValueError without a depth image), shared by the dataset commands."""
+    from .validate import check_depth
+
+    rgb = image.rgb()
+    if mode != "rgbd":
+        return rgb, None
+    if not image.has_depth():
+        raise ValueError("no depth image (use --mode rgb)")
+    return rgb, check_depth(image.depth(), rgb.shape[:2])
+
+
 def refine_estimates(dataset: Any, estimates: list, refiner: Any, *, mode: str = "rgbd", targets_only: bool = False,
                      report: Callable[[str], None] = _stderr, progress: bool = True, source: str = "init",
                      heatmaps: str | None = None, done: set | None = None,
@@ -84,19 +97,14 @@ def _refine_image(dataset, scene_id, im_id, rows, refiner, mode, run, heatmaps, 
                   detections=None):
     """The refined ``PoseEstimate`` of one image's rows (problem rows reported and left out)."""
     from ..data.results import PoseEstimate
-    from .validate import check_depth, pose_problem
+    from .validate import pose_problem
 
     objects = refiner.objects
     skip, report = run.skip, run.report
     start = time.perf_counter()
     where_im = f"scene {scene_id} image {im_id}"
     image = dataset.image(scene_id, im_id)
-    rgb = image.rgb()
-    depth = None
-    if mode == "rgbd":
-        if not image.has_depth:
-            raise ValueError("no depth image (use --mode rgb)")
-        depth = check_depth(image.depth(), rgb.shape[:2])
+    rgb, depth = image_arrays(image, mode)
     K = np.asarray(image.K, dtype=np.float64)
     good = []
     for where, e in rows:

@@ -8,14 +8,12 @@ from __future__ import annotations
 import argparse
 
 from ..dataset_run import dataset_order, run_command
-from ..refine.cli_options import add_precision_argument, add_schedule_argument
-from ..refine.presets import PRESET_NAMES
+from ..refine.cli_options import add_dataset_arguments, add_model_arguments, add_run_arguments
 from .tracker import MOTIONS
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--dataset", required=True, help="BOP dataset folder (camera.json, models/, split folders)")
-    parser.add_argument("--split", default="test", help="split folder (default: test)")
+    add_dataset_arguments(parser)
     parser.add_argument("--init", default=None, metavar="INIT.csv",
                         help="a BOP results CSV whose rows for each scene's first frame start its tracks "
                              "(default: the estimator on the first frame's --detections)")
@@ -23,22 +21,11 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help="a BOP default-detections JSON: lost objects are re-acquired from them (and, without "
                              "--init, the tracks start from them)")
     parser.add_argument("--out", required=True, help="BOP results CSV: one row per tracked object per frame")
-    parser.add_argument("--mode", choices=("rgbd", "rgb"), default="rgbd", help="use the depth images (rgbd) or not (rgb)")
-    source = parser.add_mutually_exclusive_group()
-    source.add_argument("--weights", help="a learned model: a checkpoint file or a shipped model's name "
-                                          "(default: the shipped small-synth)")
-    source.add_argument("--flow", choices=("dis",), default=None, help="training-free DIS correspondences instead")
-    parser.add_argument("--preset", choices=PRESET_NAMES, default="default",
-                        help="the refiner's preset for re-acquiring (tracking refines one outer loop of it, 3 views)")
-    add_schedule_argument(parser)
+    add_model_arguments(parser, preset_help="the refiner's preset for re-acquiring (each frame refines one outer "
+                                            "loop of it, 3 views)")
     parser.add_argument("--motion", choices=[m for m in MOTIONS if m], default=None,
                         help="predict each object's pose from its last motion before refining")
-    parser.add_argument("--models", default="models", help="models folder inside the dataset (default: models)")
-    parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (default 0: torch's own)")
-    add_precision_argument(parser)
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
-    parser.add_argument("--resume", action="store_true",
-                        help="continue an interrupted run from OUT.partial, skipping the scenes it holds")
+    add_run_arguments(parser, unit="scenes")
 
 
 def _check_options(args: argparse.Namespace) -> str | None:

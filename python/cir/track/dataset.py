@@ -36,7 +36,7 @@ def track_dataset(dataset: Any, make_tracker: Callable[[], Any], *, init: list |
     to leave out (finished, or another rank's).
     """
     from ..data.results import PoseEstimate
-    from ..refine.validate import check_depth
+    from ..refine.dataset import image_arrays
 
     frames: dict[int, list[int]] = {}
     for scene_id, im_id in dataset.image_keys:
@@ -62,12 +62,7 @@ def track_dataset(dataset: Any, make_tracker: Callable[[], Any], *, init: list |
 
     def load(scene_id: int, im_id: int):
         image = dataset.image(scene_id, im_id)
-        rgb = image.rgb()
-        depth = None
-        if mode == "rgbd":
-            if not image.has_depth():
-                raise ValueError("no depth image (use --mode rgb)")
-            depth = check_depth(image.depth(), rgb.shape[:2])
+        rgb, depth = image_arrays(image, mode)
         return rgb, depth, np.asarray(image.K, np.float64)
 
     def process(key, run):
