@@ -43,5 +43,5 @@ def synth_dataset(tmp_path_factory, name: str, **kwargs):
     from cir.data.synth import generate
 
     root = tmp_path_factory.mktemp(name)
-    generate(root, scenes=1, progress=False, **kwargs)
+    generate(root, **{"scenes": 1, "progress": False, **kwargs})
     return BopDataset(root)

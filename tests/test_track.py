@@ -5,19 +5,16 @@ import numpy as np
 import pytest
 
 import cir
-from cir.data.bop import BopDataset
-from cir.data.synth import generate
 from cir.eval.tracking import add_error
+from conftest import synth_dataset
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
 def video(tmp_path_factory):
-    root = tmp_path_factory.mktemp("track") / "ds"
-    generate(root, scenes=1, images=9, seed=4, width=320, height=240, num_procedural=6, objects_per_image=(4, 4),
-             video=True, progress=False)
-    ds = BopDataset(root)
+    ds = synth_dataset(tmp_path_factory, "track", images=9, seed=4, width=320, height=240, num_procedural=6,
+                       objects_per_image=(4, 4), video=True)
     return ds, [ds.image(1, i) for i in range(9)], cir.Objects(ds.load_objects())
 
 

@@ -2,30 +2,28 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
-import numpy as np
 import pytest
 
 from cir.cli import main
-from cir.data.bop import BopDataset
 from cir.data.results import PoseEstimate, read_results, write_results
-from cir.data.synth import generate
+from conftest import synth_dataset
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
 def video(tmp_path_factory):
-    root = tmp_path_factory.mktemp("track_cli") / "ds"
-    generate(root, scenes=2, images=6, seed=6, width=320, height=240, num_procedural=5, objects_per_image=(3, 3),
-             video=True, progress=False)
-    ds = BopDataset(root)
-    init = root.parent / "init.csv"
+    ds = synth_dataset(tmp_path_factory, "track_cli", scenes=2, images=6, seed=6, width=320, height=240,
+                       num_procedural=5, objects_per_image=(3, 3), video=True)
+    root = Path(ds.root)
+    init = root / "init.csv"
     rows = [PoseEstimate(s, 0, i.obj_id, i.pose, 1.0, 0.0) for s in (1, 2) for i in ds.image(s, 0).instances]
     write_results(str(init), rows)
     from cir.data.noisy_detections import write_noisy_detections
 
-    dets = root.parent / "dets.json"
+    dets = root / "dets.json"
     write_noisy_detections(str(root), str(dets), split="test", seed=0, miss=0.0, false_positives=0.0)
     return root, init, dets
 
