@@ -5,6 +5,12 @@ import json
 import os
 
 
+def markdown_table(columns: list[str], rows: list[list[str]]) -> str:
+    """The lines of a markdown table."""
+    return "\n".join(["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+                     + ["| " + " | ".join(map(str, r)) + " |" for r in rows])
+
+
 def write_report(out_dir: str, name: str, result: dict, title: str, table: str) -> None:
     os.makedirs(out_dir, exist_ok=True)
     with open(os.path.join(out_dir, f"{name}.json"), "w") as f:

@@ -28,7 +28,7 @@ import time
 
 import numpy as np
 import torch
-from _report import write_report
+from _report import markdown_table, write_report
 
 import cir
 from cir.data.bop import BopDataset
@@ -122,13 +122,11 @@ def main() -> None:
                       f"{100 * row['auc_adds']:6.2f}  {row['object_frames_per_s']:6.2f} obj-frames/s  "
                       f"recovered {row['recovered']}/{row['returns']} (max {row['frames_to_recover_max']} frames)",
                       flush=True)
-    lines = ["| method | variant | threads | AUC ADD | AUC ADD-S | object-frames/s | recovered (max frames) |",
-             "|---|---|---|---|---|---|---|"]
-    for r in rows:
-        lines.append(f"| {r['method']} | {r['variant']} | {r['threads']} | **{100 * r['auc_add']:.1f}** | "
-                     f"**{100 * r['auc_adds']:.1f}** | {r['object_frames_per_s']:.2f} | {r['recovered']}/{r['returns']} "
-                     f"({r['frames_to_recover_max']}) |")
-    table = "\n".join(lines)
+    table = markdown_table(["method", "variant", "threads", "AUC ADD", "AUC ADD-S", "object-frames/s",
+                            "recovered (max frames)"],
+                           [[r["method"], r["variant"], r["threads"], f"**{100 * r['auc_add']:.1f}**",
+                             f"**{100 * r['auc_adds']:.1f}**", f"{r['object_frames_per_s']:.2f}",
+                             f"{r['recovered']}/{r['returns']} ({r['frames_to_recover_max']})"] for r in rows])
     print(table)
     command = "python benchmarks/bench_track.py " + " ".join(a for a in sys.argv[1:])
     result = {"command": command.strip(), "dataset": {"root": root, "scenes": args.scenes, "frames": args.frames,

@@ -24,7 +24,7 @@ import tempfile
 import time
 
 import torch
-from _report import write_report
+from _report import markdown_table, write_report
 
 import cir
 from cir.data.synth import generate
@@ -82,13 +82,11 @@ def main() -> None:
             print(f"{w}x{h}: native {row['native_median_s']:.2f} s, torch {row['torch_median_s']:.2f} s per step "
                   f"(median; torch/native {row['speedup_median']:.2f}x, minima {row['speedup_min']:.2f}x)", flush=True)
 
-    lines = ["| crop | native s/step (median, min) | torch s/step (median, min) | torch / native (median, min) |",
-             "|---|---|---|---|"]
-    for r in rows:
-        lines.append(f"| {r['crop'][0]}x{r['crop'][1]} | {r['native_median_s']:.2f}, {r['native_min_s']:.2f} | "
-                     f"{r['torch_median_s']:.2f}, {r['torch_min_s']:.2f} | "
-                     f"**{r['speedup_median']:.2f}x**, {r['speedup_min']:.2f}x |")
-    table = "\n".join(lines)
+    table = markdown_table(["crop", "native s/step (median, min)", "torch s/step (median, min)",
+                            "torch / native (median, min)"],
+                           [[f"{r['crop'][0]}x{r['crop'][1]}", f"{r['native_median_s']:.2f}, {r['native_min_s']:.2f}",
+                             f"{r['torch_median_s']:.2f}, {r['torch_min_s']:.2f}",
+                             f"**{r['speedup_median']:.2f}x**, {r['speedup_min']:.2f}x"] for r in rows])
     print(table)
     result = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch_threads": args.threads,
                           "torch": torch.__version__, "cir": cir.__version__, "loadavg": os.getloadavg()},

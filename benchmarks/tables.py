@@ -105,107 +105,106 @@ def _schedule(config: dict) -> str:
             + (f", skip {config['skip_mm']:g} mm" if config.get("skip_mm") else ""))
 
 
+def _table(columns: list[str], pattern: str, cells, rows=lambda result: result["rows"]) -> str:
+    """A markdown table: ``columns``, then for each row of every file matching ``pattern`` its
+    ``cells(result, row)`` and the command that made the file."""
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    for _, result in results(pattern):
+        for r in rows(result):
+            lines.append("| " + " | ".join([*cells(result, r), f"`{result['command']}`"]) + " |")
+    return "\n".join(lines)
+
+
+def _same_run(rows: list, r: dict, **match) -> dict | None:
+    """The row of the same run that ``r`` is measured against (the first whose keys equal ``match``
+    and ``r``'s own values of the keys given as None)."""
+    return next((q for q in rows if all(q[k] == (r[k] if v is None else v) for k, v in match.items())), None)
+
+
 def refine_table() -> str:
     """AR and time per object of every refinement row, with its time against DIS's in the same run."""
-    lines = ["| test set | mode | method | variant | schedule | objects | AR | s/object | x DIS (same run) | command |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
-    for name, result in results("refine_*.json"):
-        rows = result["rows"]
-        for r in rows:
-            dis = next((q for q in rows if q["method"] == "dis" and q["mode"] == r["mode"]
-                        and q["threads"] == r["threads"]), None)
-            ratio = f"{r['s_per_object'] / dis['s_per_object']:.1f}x" if dis else "—"
-            variant = r["preset"] if r["variant"] in ("base", "") else r["variant"]
-            lines.append(f"| {_set_name(result)} | {r['mode']} | {r['method']} | {variant} | {_schedule(r['config'])} | "
-                         f"{r['objects']} | "
-                         f"**{r['ar_after']:.3f}** | {r['s_per_object']:.2f} | {ratio} | `{result['command']}` |")
-    return "\n".join(lines)
+    def cells(result, r):
+        dis = _same_run(result["rows"], r, method="dis", mode=None, threads=None)
+        variant = r["preset"] if r["variant"] in ("base", "") else r["variant"]
+        return [_set_name(result), r["mode"], r["method"], variant, _schedule(r["config"]), str(r["objects"]),
+                f"**{r['ar_after']:.3f}**", f"{r['s_per_object']:.2f}",
+                f"{r['s_per_object'] / dis['s_per_object']:.1f}x" if dis else "—"]
+    return _table(["test set", "mode", "method", "variant", "schedule", "objects", "AR", "s/object",
+                   "x DIS (same run)", "command"], "refine_*.json", cells)
 
 
 def estimate_table() -> str:
     """AR, seconds per image and the shape-symmetric textured objects' rotations, per estimator row."""
-    lines = ["| test set | mode | method | refined | pick | AR | s/image | rotations within 15° (symmetric shape, "
-             "textured) | command |", "|---|---|---|---|---|---|---|---|---|"]
-    for name, result in results("estimate_*.json"):
-        for r in result["rows"]:
-            refined = f"top {r['refine_top']}" + (f" by DIS, best {r['fine_top']} by {r['method']}"
-                                                   if r.get("fine_top") else f" by {r['method']}")
-            sym = r["symmetric_textured_within_15deg"]
-            share = f"{sym['share']:.2f} of {sym['count']}" if sym["count"] else "—"
-            seconds = f"{r['s_per_image']:.1f}" if r.get("s_per_image") is not None else "(same run)"
-            app = "" if r.get("appearance_weight", 0) else ", no appearance"
-            lines.append(f"| {_set_name(result)} | {r['mode']} | {r['method']}{app} | {refined} | {r['pick']} | "
-                         f"**{r['ar']:.3f}** | {seconds} | {share} | `{result['command']}` |")
-    return "\n".join(lines)
+    def cells(result, r):
+        refined = f"top {r['refine_top']}" + (f" by DIS, best {r['fine_top']} by {r['method']}"
+                                               if r.get("fine_top") else f" by {r['method']}")
+        sym = r["symmetric_textured_within_15deg"]
+        app = "" if r.get("appearance_weight", 0) else ", no appearance"
+        return [_set_name(result), r["mode"], f"{r['method']}{app}", refined, r["pick"], f"**{r['ar']:.3f}**",
+                f"{r['s_per_image']:.1f}" if r.get("s_per_image") is not None else "(same run)",
+                f"{sym['share']:.2f} of {sym['count']}" if sym["count"] else "—"]
+    return _table(["test set", "mode", "method", "refined", "pick", "AR", "s/image",
+                   "rotations within 15° (symmetric shape, textured)", "command"], "estimate_*.json", cells)
 
 
 def levers_table() -> str:
     """The schedule variants tried on the way (levers/*.json), each row's loops as run."""
-    lines = ["| method | variant | schedule | AR | s/object (loaded) | inner iterations/object | command |",
-             "|---|---|---|---|---|---|---|"]
-    for name, result in results(os.path.join("levers", "*.json")):
-        for r in result["rows"]:
-            lines.append(f"| {r['method']} | {r['variant']} | {_schedule(r['config'])} | **{r['ar_after']:.3f}** | "
-                         f"{r['s_per_object']:.2f} | {r['iterations_per_object']:.1f} | `{result['command']}` |")
-    return "\n".join(lines)
+    return _table(["method", "variant", "schedule", "AR", "s/object (loaded)", "inner iterations/object", "command"],
+                  os.path.join("levers", "*.json"),
+                  lambda result, r: [r["method"], r["variant"], _schedule(r["config"]), f"**{r['ar_after']:.3f}**",
+                                     f"{r['s_per_object']:.2f}", f"{r['iterations_per_object']:.1f}"])
 
 
 def data_table() -> str:
     """``cir synth``'s images per second, start-up included, each version of a run side by side."""
-    lines = ["| command | version | images | s (start-up included) | images/s | x baseline (same run) | run by |",
-             "|---|---|---|---|---|---|---|"]
-    for name, result in results("data_*.json"):
-        rows = result["rows"]
-        for r in rows:
-            base = next((q for q in rows if q["version"] == "baseline" and q["command"] == r["command"]), None)
-            ratio = f"{r['images_per_s'] / base['images_per_s']:.2f}x" if base else "—"
-            lines.append(f"| `{r['command']}` | {r['version']} | {r['images']} | {r['seconds']:.1f} | "
-                         f"**{r['images_per_s']:.2f}** | {ratio} | `{result['command']}` |")
-    return "\n".join(lines)
+    def cells(result, r):
+        base = _same_run(result["rows"], r, version="baseline", command=None)
+        return [f"`{r['command']}`", r["version"], str(r["images"]), f"{r['seconds']:.1f}",
+                f"**{r['images_per_s']:.2f}**", f"{r['images_per_s'] / base['images_per_s']:.2f}x" if base else "—"]
+    return _table(["command", "version", "images", "s (start-up included)", "images/s", "x baseline (same run)",
+                   "run by"], "data_*.json", cells)
 
 
 def kernels_table() -> str:
-    """Each native kernel against its torch twin (same run), and the correlation's peak memory."""
-    lines = ["| kernel | native ms | torch twin ms | speed-up | target | machine bound ms | native / bound | command |",
-             "|---|---|---|---|---|---|---|---|"]
-    for name, result in results("kernels*.json"):
-        for r in result["rows"]:
-            target = f"{r['target']:g}x" if r["target"] else "—"
-            over = f"{r['native_ms'] / r['machine_bound_ms']:.1f}" if r["machine_bound_ms"] else "—"
-            lines.append(f"| {r['name']} | {r['native_ms']:.2f} | {r['torch_ms']:.2f} | **{r['speedup']:.1f}x** | "
-                         f"{target} | {r['machine_bound_ms']:.2f} | {over} | `{result['command']}` |")
-    return "\n".join(lines)
+    """Each native kernel against its torch twin (same run)."""
+    def cells(result, r):
+        return [r["name"], f"{r['native_ms']:.2f}", f"{r['torch_ms']:.2f}", f"**{r['speedup']:.1f}x**",
+                f"{r['target']:g}x" if r["target"] else "—", f"{r['machine_bound_ms']:.2f}",
+                f"{r['native_ms'] / r['machine_bound_ms']:.1f}" if r["machine_bound_ms"] else "—"]
+    return _table(["kernel", "native ms", "torch twin ms", "speed-up", "target", "machine bound ms", "native / bound",
+                   "command"], "kernels*.json", cells)
 
 
 def kernels_memory_table() -> str:
     """Peak memory the correlation adds: computed on the fly against the all-pairs volume."""
-    lines = ["| correlation | on the fly MiB | all pairs MiB | ratio | command |", "|---|---|---|---|---|"]
-    for name, result in results("kernels*.json"):
+    def phases(result):
         memory = result.get("peak_memory_bytes")
-        for phase in ("forward", "forward_backward") if memory else ():
-            lines.append(f"| {phase.replace('_', ' + ')} | {memory[phase + '_on_the_fly'] / 2**20:.0f} | "
-                         f"{memory[phase + '_all_pairs'] / 2**20:.0f} | **{memory[phase + '_ratio']:.3f}** | "
-                         f"`{result['command']}` |")
-    return "\n".join(lines)
+        return [(phase, memory) for phase in ("forward", "forward_backward")] if memory else []
+
+    def cells(result, item):
+        phase, memory = item
+        return [phase.replace("_", " + "), f"{memory[phase + '_on_the_fly'] / 2**20:.0f}",
+                f"{memory[phase + '_all_pairs'] / 2**20:.0f}", f"**{memory[phase + '_ratio']:.3f}**"]
+    return _table(["correlation", "on the fly MiB", "all pairs MiB", "ratio", "command"], "kernels*.json", cells,
+                  rows=phases)
 
 
 def track_table() -> str:
     """AUC of ADD / ADD-S, re-acquisition and object-frames per second of each tracker row."""
-    lines = ["| sequences | method | variant | threads | AUC ADD | AUC ADD-S | object-frames/s | re-acquired (most frames) "
-             "| command |", "|---|---|---|---|---|---|---|---|---|"]
-    for name, result in results("track_*.json"):
+    def cells(result, r):
         data = result["dataset"]
-        where = f"seed {data['seed']}, {data['scenes']} x {data['frames']} frames, {data['objects']} objects"
-        for r in result["rows"]:
-            most = "—" if r.get("frames_to_recover_max") is None else str(r["frames_to_recover_max"])
-            lines.append(f"| {where} | {r['method']} | {r['variant']} | {r['threads']} | **{100 * r['auc_add']:.1f}** | "
-                         f"**{100 * r['auc_adds']:.1f}** | {r['object_frames_per_s']:.2f} | {r['recovered']} of "
-                         f"{r['returns']} ({most}) | `{result['command']}` |")
-    return "\n".join(lines)
+        most = "—" if r.get("frames_to_recover_max") is None else str(r["frames_to_recover_max"])
+        return [f"seed {data['seed']}, {data['scenes']} x {data['frames']} frames, {data['objects']} objects",
+                r["method"], r["variant"], str(r["threads"]), f"**{100 * r['auc_add']:.1f}**",
+                f"**{100 * r['auc_adds']:.1f}**", f"{r['object_frames_per_s']:.2f}",
+                f"{r['recovered']} of {r['returns']} ({most})"]
+    return _table(["sequences", "method", "variant", "threads", "AUC ADD", "AUC ADD-S", "object-frames/s",
+                   "re-acquired (most frames)", "command"], "track_*.json", cells)
 
 
-TABLES = {"kernels": kernels_table, "track": track_table, "kernels_memory": kernels_memory_table, "fast_path_refine": refine_table, "fast_path_estimate": estimate_table, "fast_path_levers": levers_table,
-          "data_synth": data_table}
+TABLES = {"kernels": kernels_table, "kernels_memory": kernels_memory_table, "data_synth": data_table,
+          "track": track_table, "fast_path_refine": refine_table, "fast_path_estimate": estimate_table,
+          "fast_path_levers": levers_table}
 
 
 def render(text: str) -> str:
