@@ -1,7 +1,7 @@
 """Tracking through synthetic videos: AUC of ADD / ADD-S, re-acquisition, and object-frames per second.
 
     python benchmarks/bench_track.py [--scenes 2] [--frames 30] [--seed 21] [--methods small-synth,dis]
-                                     [--threads 1,2] [--variants tracker,naive] [--data DIR] [--name NAME]
+                                     [--threads 1,2] [--variants "tracker;naive"] [--data DIR] [--name NAME]
 
 The data are ``cir synth --video`` sequences (objects the shipped model never trained on; each has a
 moving camera, an object carried through the scene and one that leaves the view and comes back),
@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import shlex
 import sys
 import tempfile
 import time
@@ -38,7 +39,8 @@ from cir.data.results import PoseEstimate
 from cir.data.synth import generate
 from cir.eval.tracking import tracking_scores
 from cir.refine.dataset import make_refiner
-from cir.track import Tracker
+from cir.refine.presets import parse_overrides
+from cir.track import TRACK_SCHEDULE, Tracker
 from cir.track.dataset import track_dataset
 
 
@@ -71,7 +73,9 @@ def main() -> None:
     ap.add_argument("--objects", type=int, default=4, help="objects per sequence")
     ap.add_argument("--methods", default="small-synth,dis")
     ap.add_argument("--threads", default="1")
-    ap.add_argument("--variants", default="tracker,naive")
+    ap.add_argument("--variants", default="tracker;naive",
+                    help="';'-separated: naive, tracker, or NAME=FIELD=VALUE:FIELD=VALUE (a tracker whose "
+                         "per-frame schedule changes, e.g. 'tracker7=num_views=7')")
     ap.add_argument("--motion", default=None, choices=("constant_velocity",))
     ap.add_argument("--data", default=None, help="reuse/keep the video dataset here")
     ap.add_argument("--name", default="bench_track")
@@ -98,17 +102,21 @@ def main() -> None:
         for method in args.methods.split(","):
             refiner = make_refiner(objects, flow="dis" if method == "dis" else None,
                                    weights=None if method == "dis" else method)
-            for variant in args.variants.split(","):
+            for variant in args.variants.split(";"):
+                name, _, fields = variant.partition("=")
                 load0 = os.getloadavg()[0]
                 start = time.perf_counter()
-                if variant == "tracker":
-                    run = track_dataset(ds, lambda: Tracker(objects=objects, refiner=refiner, motion=args.motion),
-                                        init=init, detections=detections, progress=False, report=lambda m: None)
+                if name != "naive":  # a tracker, with its schedule changes
+                    schedule = TRACK_SCHEDULE | parse_overrides(filter(None, fields.split(":")), "--variants")
+
+                    def make(schedule=schedule):
+                        return Tracker(objects=objects, refiner=refiner, schedule=schedule, motion=args.motion)
+
+                    run = track_dataset(ds, make, init=init, detections=detections, progress=False,
+                                        report=lambda m: None)
                     ests, object_frames = run.estimates, sum(len(r) for r in starts.values()) * args.frames
-                elif variant == "naive":
-                    ests, object_frames = naive(ds, refiner, objects, starts)
                 else:
-                    raise SystemExit(f"--variants: unknown {variant!r} (tracker, naive)")
+                    ests, object_frames = naive(ds, refiner, objects, starts)
                 wall = time.perf_counter() - start
                 scores = tracking_scores(ds, ests).to_json()
                 row = {"method": method, "variant": variant, "threads": threads, "motion": args.motion,
@@ -128,7 +136,7 @@ def main() -> None:
                              f"**{100 * r['auc_adds']:.1f}**", f"{r['object_frames_per_s']:.2f}",
                              f"{r['recovered']}/{r['returns']} ({r['frames_to_recover_max']})"] for r in rows])
     print(table)
-    command = "python benchmarks/bench_track.py " + " ".join(a for a in sys.argv[1:])
+    command = "python benchmarks/bench_track.py " + shlex.join(sys.argv[1:])
     result = {"command": command.strip(), "dataset": {"root": root, "scenes": args.scenes, "frames": args.frames,
                                                       "seed": args.seed, "objects": args.objects},
               "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": torch.__version__,
