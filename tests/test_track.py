@@ -76,3 +76,22 @@ def test_bad_use_is_named(video):
         cir.Tracker(objects=objects, refiner=cir.Refiner(model="dis", objects=objects), motion="kalman")
     with pytest.raises(ValueError, match="min_in_view must be a number in"):
         cir.Tracker(objects=objects, refiner=cir.Refiner(model="dis", objects=objects), min_in_view=2)
+
+
+def test_constant_velocity_applies_the_last_motion_again(video):
+    from cir.track.tracker import TrackState
+
+    ds, frames, objects = video
+    tracker = cir.Tracker(objects=objects, refiner=cir.Refiner(model="dis", objects=objects), motion="constant_velocity")
+    step = np.eye(4)
+    step[:3, 3] = [0.01, 0.0, 0.0]
+    c, s = np.cos(0.05), np.sin(0.05)
+    step[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    before = np.eye(4)
+    before[:3, 3] = [0.0, 0.0, 0.6]
+    now = step @ before
+    tracker.state = TrackState(1, [1], now[None], np.ones(1), np.zeros(1, bool))
+    tracker._previous = before[None]
+    np.testing.assert_allclose(tracker._predict([0])[0], step @ now, atol=1e-12)
+    tracker.motion = None
+    np.testing.assert_allclose(tracker._predict([0])[0], now)
