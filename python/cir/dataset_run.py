@@ -19,11 +19,9 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, ContextManager, Iterable, Sequence
 
-from .distributed import (DistInfo, ShardedResults, from_environment, leftover_problem, rank_reporter,
+from .distributed import (DistInfo, ImageKey, ShardedResults, from_environment, leftover_problem, rank_reporter,
                           run_sharded)
 from .io import EXIT_FAILED, EXIT_OK, OutputPathError, RunSummary, check_output_file, describe_error
-
-ImageKey = tuple  # (scene_id, im_id)
 
 
 @dataclass

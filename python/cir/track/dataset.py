@@ -94,7 +94,7 @@ def track_dataset(dataset: Any, make_tracker: Callable[[], Any], *, init: list |
             seconds = time.perf_counter() - t0
             rows += [PoseEstimate(scene_id, im_id, state.obj_ids[i], state.poses[i], float(state.scores[i]), seconds)
                      for i in state.tracked]
-            run.add_timings({k: v for k, v in state.timings.items()})
+            run.add_timings(state.timings)
         return rows
 
     keys = [(s, frames[s][0]) for s in scenes]
