@@ -84,3 +84,17 @@ def test_track_resumes_by_scene_and_names_bad_input(video, tmp_path, capsys, mon
     assert main(["track", "--dataset", str(root), "--init", str(only_one), "--out", str(tmp_path / "y.csv"),
                  "--flow", "dis", "--quiet"]) == 1
     assert "scene 2: no row of the initial poses in its first frame" in capsys.readouterr().err
+
+
+def test_a_bad_tracker_setting_fails_the_run_instead_of_skipping_every_scene(video):
+    import cir
+    from cir.data.bop import BopDataset
+    from cir.track.dataset import track_dataset
+
+    root, init, _ = video
+    ds = BopDataset(str(root))
+    objects = cir.Objects(ds.load_objects())
+    refiner = cir.Refiner(model="dis", objects=objects)
+    with pytest.raises(ValueError, match="crop_size"):
+        track_dataset(ds, lambda: cir.Tracker(objects=objects, refiner=refiner, schedule={"crop_size": "160,120"}),
+                      init=read_results(str(init)), progress=False, report=lambda m: None)

@@ -65,9 +65,11 @@ def track_dataset(dataset: Any, make_tracker: Callable[[], Any], *, init: list |
         rgb, depth = image_arrays(image, mode)
         return rgb, depth, np.asarray(image.K, np.float64)
 
+    first = [make_tracker()] if scenes else []  # made here so a bad tracker setting fails the run, not each scene
+
     def process(key, run):
         scene_id = key[0]
-        tracker = make_tracker()
+        tracker = first.pop() if first else make_tracker()
         rows: list = []
         started = False
         for im_id in frames[scene_id]:
