@@ -85,3 +85,22 @@ def test_bad_input_is_named():
         symmetries({"symmetries_continuous": [{"axis": [0, 0, 0], "offset": [0, 0, 0]}]})
     with pytest.raises(ValueError, match="max_sym_disc_step"):
         symmetries({}, 0.0)
+
+
+def test_nearest_symmetric_keeps_a_sequence_of_poses_continuous():
+    from cir.geometry.symmetry import nearest_symmetric
+
+    syms = np.stack([np.eye(4)] + [np.eye(4) for _ in range(3)])
+    for k, angle in enumerate((np.pi / 2, np.pi, 3 * np.pi / 2), start=1):
+        syms[k, :3, :3] = axis_angle_matrix(angle, [0, 0, 1])  # a square prism about z
+    reference = np.eye(4)
+    reference[:3, :3] = axis_angle_matrix(0.3, [1, 2, 3])
+    reference[:3, 3] = [0.1, 0.0, 0.7]
+    small = np.eye(4)
+    small[:3, :3] = axis_angle_matrix(0.02, [0, 1, 0])
+    flipped = small @ reference @ np.linalg.inv(syms[2])  # the refiner jumped to the twin a half turn away
+    points = np.random.default_rng(0).normal(size=(50, 3)) * 0.05
+    for pts in (None, points):
+        out = nearest_symmetric(flipped, reference, syms, pts)
+        np.testing.assert_allclose(out, small @ reference, atol=1e-12)  # the twin of the jump, near the last pose
+    np.testing.assert_allclose(nearest_symmetric(flipped, reference, syms[:1]), flipped)  # no symmetry: as it is

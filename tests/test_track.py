@@ -95,3 +95,44 @@ def test_constant_velocity_applies_the_last_motion_again(video):
     np.testing.assert_allclose(tracker._predict([0])[0], step @ now, atol=1e-12)
     tracker.motion = None
     np.testing.assert_allclose(tracker._predict([0])[0], now)
+
+
+def test_a_pose_behind_the_scene_is_lost_though_nothing_contradicts_it(video):
+    """Pushed behind the surfaces the sensor sees, the render is occluded everywhere: no pixel
+    contradicts it, and only the share the sensor confirms (its support) shows it is not there."""
+    ds, frames, objects = video
+    f = frames[0]
+    tracker = cir.Tracker(objects=objects, refiner=cir.Refiner(model="dis", objects=objects))
+    poses = np.stack([i.pose for i in f.instances])
+    behind = poses.copy()
+    behind[:, :3, 3] *= 1.0 + 1.0 / np.linalg.norm(behind[:, :3, 3], axis=1, keepdims=True)  # 1 m farther along the ray
+    state = tracker.start(f.rgb(), f.depth(), f.K, [i.obj_id for i in f.instances], behind)
+    for ev in state.evidence:
+        assert ev.judged >= 20 and ev.contradicting == 0 and ev.depth_support < 0.05, ev
+    assert state.lost.all()
+    state = tracker.start(f.rgb(), f.depth(), f.K, [i.obj_id for i in f.instances], poses)
+    assert not state.lost.any(), state.evidence
+
+
+def test_a_refinement_that_jumps_farther_than_a_crop_sees_is_lost(video, monkeypatch):
+    from types import SimpleNamespace
+
+    ds, frames, objects = video
+    # the depth checks off: this object may well land on a surface that agrees with it
+    tracker = cir.Tracker(objects=objects, refiner=cir.Refiner(model="dis", objects=objects),
+                          min_depth_agreement=0.0, min_depth_support=0.0)
+    f0, f1 = frames[0], frames[1]
+    ids = [i.obj_id for i in f0.instances]
+    tracker.start(f0.rgb(), f0.depth(), f0.K, ids, np.stack([i.pose for i in f0.instances]))
+    truth = np.stack([i.pose for i in f1.instances])
+    jumped = truth.copy()
+    jumped[0, 0, 3] += 1.5 * objects[ids[0]].diameter  # object 0 slid 1.5 diameters sideways in one frame
+
+    def refine_checked(image, obj_ids, poses, **kw):
+        return SimpleNamespace(poses=jumped[: len(obj_ids)], scores=np.ones(len(obj_ids)))
+
+    monkeypatch.setattr(tracker.refiner, "refine_checked", refine_checked)
+    state = tracker.update(f1.rgb(), f1.depth(), f1.K)
+    assert state.lost[0] and state.evidence[0].moved > 1.0
+    assert not state.lost[1:].any(), state.evidence
+    np.testing.assert_allclose(state.poses[0], f0.instances[0].pose)  # the last good pose is kept

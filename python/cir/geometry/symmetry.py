@@ -18,7 +18,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-__all__ = ["symmetries", "axis_angle_matrix"]
+__all__ = ["symmetries", "axis_angle_matrix", "nearest_symmetric"]
 
 
 def axis_angle_matrix(angle: float, axis: Any) -> np.ndarray:
@@ -78,3 +78,28 @@ def symmetries(model_info: Mapping[str, Any], max_sym_disc_step: float = 0.01) -
         for c in continuous:
             out.append({"R": c["R"] @ d["R"], "t": c["R"] @ d["t"] + c["t"]})
     return out
+
+
+def nearest_symmetric(pose: np.ndarray, reference: np.ndarray, symmetries: np.ndarray,
+                      points: np.ndarray | None = None) -> np.ndarray:
+    """The pose among ``pose @ S`` (S in ``symmetries``, (S, 4, 4), identity first) nearest ``reference``.
+
+    All of them put the object's surface in the same place; the nearest keeps a sequence of poses
+    continuous (a tracker's), so that ADD, which does not forgive symmetry, does not jump. Nearest
+    is by the mean distance of ``points`` (N, 3) between the two poses, or by the rotation angle
+    without points.
+    """
+    pose = np.asarray(pose, np.float64)
+    syms = np.asarray(symmetries, np.float64).reshape(-1, 4, 4)
+    if len(syms) <= 1:
+        return pose
+    candidates = pose @ syms  # (S, 4, 4)
+    reference = np.asarray(reference, np.float64)
+    if points is None:  # trace of R_ref^T R_c: larger is nearer
+        cost = -np.einsum("ij,sij->s", reference[:3, :3], candidates[:, :3, :3])
+    else:
+        p = np.asarray(points, np.float64)
+        moved = p @ candidates[:, :3, :3].transpose(0, 2, 1) + candidates[:, None, :3, 3]
+        ref = p @ reference[:3, :3].T + reference[:3, 3]
+        cost = np.linalg.norm(moved - ref, axis=-1).mean(-1)
+    return candidates[int(np.argmin(cost))]

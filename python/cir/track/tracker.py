@@ -6,13 +6,20 @@ refiner: by default one outer loop with 3 views (:data:`TRACK_SCHEDULE`; a sched
 loop). Then each object is judged on evidence a user can check (:mod:`cir.track.evidence`):
 
 * it is **lost** when less than ``min_in_view`` of its rendered silhouette falls inside the
-  image, when (with depth) less than ``min_depth_agreement`` of its rendered pixels with a
-  measured depth agree with it rather than lie in front of a surface seen behind them, or when
-  the refiner's confidence drops below ``min_score``;
+  image; when (with depth) less than ``min_depth_agreement`` of its rendered pixels with a
+  measured depth agree with it rather than lie in front of a surface seen behind them, or less
+  than ``min_depth_support`` of them are confirmed by the sensor at all (a pose pushed behind the
+  scene contradicts nothing); when the frame's refinement moved it more than ``max_step`` of its
+  diameters (farther than a refiner sees from its crop: it slid onto something else, typically
+  after the object itself jumped out of the crop); or when the refiner's confidence drops below
+  ``min_score``;
 * a lost object is not reported (``TrackState.lost``) and not refined until it is found again:
   :meth:`Tracker.reacquire` (or the ``detections`` of :meth:`Tracker.update`) runs the estimator
   on the frame's detections of the lost objects alone, and an object whose estimate passes the
   same checks is tracked again.
+
+A symmetric object (its models' listed symmetries) is reported in whichever of its equivalent
+poses is nearest the last one, so its track does not jump between them.
 
 Example::
 
@@ -30,6 +37,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from ..geometry.symmetry import nearest_symmetric
 from ..refine.validate import check_image, pose_problem
 from .evidence import Evidence, evidence
 
@@ -69,20 +77,24 @@ class Tracker:
             ``refiner`` as it is.
         motion: None or ``"constant_velocity"`` (each object's last frame-to-frame motion applied
             again before refining).
-        min_in_view, min_depth_agreement, min_score: the lost criteria (module docstring).
+        min_in_view, min_depth_agreement, min_depth_support, max_step, min_score: the lost
+            criteria (module docstring).
     """
 
     def __init__(self, objects: Any = None, refiner: Any = None, *, schedule: dict | None = None,
                  estimator: Any = None, motion: str | None = None, min_in_view: float = 0.2,
-                 min_depth_agreement: float = 0.5, min_score: float = 0.0):
+                 min_depth_agreement: float = 0.5, min_depth_support: float = 0.05, max_step: float = 1.0,
+                 min_score: float = 0.0):
         from ..refine.refiner import Refiner
 
         if motion not in MOTIONS:
             raise ValueError(f"Tracker: motion must be one of {MOTIONS}, got {motion!r}")
         for name, value in (("min_in_view", min_in_view), ("min_depth_agreement", min_depth_agreement),
-                            ("min_score", min_score)):
+                            ("min_depth_support", min_depth_support), ("min_score", min_score)):
             if not (isinstance(value, (int, float)) and not isinstance(value, bool) and 0 <= value <= 1):
                 raise ValueError(f"Tracker: {name} must be a number in [0, 1], got {value!r}")
+        if not (isinstance(max_step, (int, float)) and not isinstance(max_step, bool) and max_step > 0):
+            raise ValueError(f"Tracker: max_step must be a positive number of diameters, got {max_step!r}")
         self.base = refiner if refiner is not None else Refiner(objects=objects)
         self.objects = objects if objects is not None else self.base.objects
         if self.objects is None:
@@ -91,6 +103,7 @@ class Tracker:
         self._estimator = estimator
         self.motion = motion
         self.min_in_view, self.min_depth_agreement, self.min_score = min_in_view, min_depth_agreement, min_score
+        self.min_depth_support, self.max_step = min_depth_support, float(max_step)
         self.state: TrackState | None = None
         self._previous: np.ndarray | None = None  # (M, 4, 4) poses one frame before, for the motion prior
         self._image = None  # the last frame, for reacquire
@@ -141,7 +154,7 @@ class Tracker:
                                               objects=self.objects, check_depth=False, poses_checked=True)
             for i, pose, score in zip(ok, out.poses, out.scores):
                 if np.all(np.isfinite(pose)):
-                    poses[i], scores[i] = pose, float(score)
+                    poses[i], scores[i] = self._continued(s.obj_ids[i], pose, s.poses[i]), float(score)
                 else:
                     lost[i] = True
         t1 = time.perf_counter()
@@ -149,7 +162,7 @@ class Tracker:
         for i in ok:
             if lost[i]:
                 continue
-            evidence_now[i] = self._judge(image, s.obj_ids[i], poses[i])
+            evidence_now[i] = self._judge(image, s.obj_ids[i], poses[i], moved_from=start[i])
             if not self._good(evidence_now[i], scores[i]):
                 lost[i] = True
                 poses[i] = s.poses[i]  # keep the last good pose
@@ -183,6 +196,7 @@ class Tracker:
                 i = next((j for j in np.flatnonzero(s.lost) if s.obj_ids[j] == det.obj_id and j not in taken), None)
                 if i is None:
                     continue
+                pose = self._continued(det.obj_id, pose, s.poses[i])
                 ev = self._judge(image, det.obj_id, pose)
                 if self._good(ev, float(score)):
                     taken.add(i)
@@ -214,13 +228,23 @@ class Tracker:
                 start[i] = step @ s.poses[i]
         return start
 
-    def _judge(self, image: Any, obj_id: int, pose: np.ndarray) -> Evidence:
+    def _continued(self, obj_id: int, pose: np.ndarray, last: np.ndarray) -> np.ndarray:
+        """Of the poses a symmetric object looks the same in, the one nearest its last pose."""
+        return nearest_symmetric(pose, last, self.objects[obj_id].symmetries)
+
+    def _judge(self, image: Any, obj_id: int, pose: np.ndarray, moved_from: np.ndarray | None = None) -> Evidence:
         renderer = self.refiner.renderer_for(self.objects)
-        return evidence(renderer, obj_id, self.objects[obj_id], pose, image.K, image.size, image.depth)
+        obj = self.objects[obj_id]
+        ev = evidence(renderer, obj_id, obj, pose, image.K, image.size, image.depth)
+        if moved_from is not None:
+            ev.moved = float(np.linalg.norm(pose[:3, 3] - moved_from[:3, 3]) / obj.diameter)
+        return ev
 
     def _good(self, ev: Evidence, score: float) -> bool:
-        if ev.in_view < self.min_in_view:
+        if ev.in_view < self.min_in_view or ev.moved > self.max_step:
             return False
         if ev.depth_agreement is not None and ev.depth_agreement < self.min_depth_agreement:
+            return False
+        if ev.depth_support is not None and ev.depth_support < self.min_depth_support:
             return False
         return score >= self.min_score
