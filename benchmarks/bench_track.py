@@ -1,7 +1,8 @@
 """Tracking through synthetic videos: AUC of ADD / ADD-S, re-acquisition, and object-frames per second.
 
     python benchmarks/bench_track.py [--scenes 2] [--frames 30] [--seed 21] [--methods small-synth,dis]
-                                     [--threads 1,2] [--variants "tracker;naive"] [--data DIR] [--name NAME]
+                                     [--threads 1,2] [--variants "tracker;naive"] [--mode rgbd|rgb]
+                                     [--data DIR] [--name NAME]
 
 The data are ``cir synth --video`` sequences (objects the shipped model never trained on; each has a
 moving camera, an object carried through the scene and one that leaves the view and comes back),
@@ -44,7 +45,7 @@ from cir.track import TRACK_SCHEDULE, Tracker
 from cir.track.dataset import track_dataset
 
 
-def naive(ds, refiner, objects, starts) -> tuple[list, int]:
+def naive(ds, refiner, objects, starts, mode: str = "rgbd") -> tuple[list, int]:
     """Refine every frame from the last poses, every object reported: (rows, object-frames)."""
     rows, count = [], 0
     for scene_id, init in starts.items():
@@ -55,7 +56,8 @@ def naive(ds, refiner, objects, starts) -> tuple[list, int]:
             image = ds.image(scene_id, im_id)
             t0 = time.perf_counter()
             if im_id != frames[0]:
-                out = refiner.refine(image.rgb(), image.depth(), image.K, ids, poses, objects=objects,
+                out = refiner.refine(image.rgb(), image.depth() if mode == "rgbd" else None, image.K, ids, poses,
+                                     objects=objects,
                                      check_depth=False)
                 good = np.all(np.isfinite(out.poses), axis=(1, 2))
                 poses = np.where(good[:, None, None], out.poses, poses)
@@ -77,6 +79,7 @@ def main() -> None:
                     help="';'-separated: naive, tracker, or NAME=FIELD=VALUE:FIELD=VALUE (a tracker whose "
                          "per-frame schedule changes, e.g. 'tracker7=num_views=7')")
     ap.add_argument("--motion", default=None, choices=("constant_velocity",))
+    ap.add_argument("--mode", default="rgbd", choices=("rgbd", "rgb"), help="rgb: the frames' depth is not used")
     ap.add_argument("--data", default=None, help="reuse/keep the video dataset here")
     ap.add_argument("--name", default="bench_track")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "out"))
@@ -112,14 +115,14 @@ def main() -> None:
                     def make(schedule=schedule):
                         return Tracker(objects=objects, refiner=refiner, schedule=schedule, motion=args.motion)
 
-                    run = track_dataset(ds, make, init=init, detections=detections, progress=False,
+                    run = track_dataset(ds, make, init=init, detections=detections, mode=args.mode, progress=False,
                                         report=lambda m: None)
                     ests, object_frames = run.estimates, sum(len(r) for r in starts.values()) * args.frames
                 else:
-                    ests, object_frames = naive(ds, refiner, objects, starts)
+                    ests, object_frames = naive(ds, refiner, objects, starts, args.mode)
                 wall = time.perf_counter() - start
                 scores = tracking_scores(ds, ests).to_json()
-                row = {"method": method, "variant": variant, "threads": threads, "motion": args.motion,
+                row = {"method": method, "variant": variant, "mode": args.mode, "threads": threads, "motion": args.motion,
                        "auc_add": scores["auc_add"], "auc_adds": scores["auc_adds"],
                        "object_frames": object_frames, "rows": len(ests), "seconds": wall,
                        "object_frames_per_s": object_frames / wall, "returns": scores["returns"],
