@@ -76,6 +76,10 @@ def test_bad_use_is_named(video):
         cir.Tracker(objects=objects, refiner=cir.Refiner(model="dis", objects=objects), motion="kalman")
     with pytest.raises(ValueError, match="min_in_view must be a number in"):
         cir.Tracker(objects=objects, refiner=cir.Refiner(model="dis", objects=objects), min_in_view=2)
+    with pytest.raises(ValueError, match="min_depth_support must be a number in"):
+        cir.Tracker(objects=objects, refiner=cir.Refiner(model="dis", objects=objects), min_depth_support=-0.1)
+    with pytest.raises(ValueError, match="max_step must be a positive number of diameters"):
+        cir.Tracker(objects=objects, refiner=cir.Refiner(model="dis", objects=objects), max_step=0)
 
 
 def test_constant_velocity_applies_the_last_motion_again(video):
