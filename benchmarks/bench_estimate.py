@@ -15,7 +15,8 @@ is used before scoring.
 Every run refines the top k hypotheses of each detection; from the same run come the "top-1"
 pick (the refinement of the best-scored hypothesis alone; all objects refine independently in
 the batch, so it is what ``--refine-top 1`` gives, without its time) and the "unrefined" pick
-(the best hypothesis before refinement). Rows marked "run" are measured runs.
+(the best hypothesis before refinement). Rows marked "run" are measured runs. ``--accept-sweep``
+adds, from the same funnel run, the picks each ``accept_score`` would give.
 
     python benchmarks/bench_estimate.py --configs dis:rgbd:600:4,dis:rgbd:150:4 [--name NAME]
 
@@ -70,6 +71,25 @@ def _picks(run, k):
     return final, top1, unrefined
 
 
+def _accepted(run, threshold: float):
+    """Estimates as ``accept_score=threshold`` would give them, from a funnel run without it: a
+    detection whose best coarse result agrees at least this well keeps that result (the estimator's
+    pick then, tests/test_estimate_funnel.py); the others keep the run's refined pick. Also the share
+    of detections that would skip the refiner."""
+    out_estimates, kept, total = [], 0, 0
+    for (scene_id, im_id), out in run.outputs.items():
+        for i, obj_id in enumerate(out.obj_ids):
+            total += 1
+            s = out.coarse_scores[i] if out.coarse_scores is not None else np.full(1, np.nan)
+            if np.isfinite(s).any() and np.nanmax(s) >= threshold:
+                j = int(np.nanargmax(s))
+                kept += 1
+                out_estimates.append(PoseEstimate(scene_id, im_id, obj_id, out.coarse_poses[i, j], float(s[j])))
+            else:
+                out_estimates.append(PoseEstimate(scene_id, im_id, obj_id, out.poses[i], float(out.scores[i])))
+    return out_estimates, kept / max(total, 1)
+
+
 def shape_symmetric_textured(root: str, seed: int) -> set[int]:
     """obj_ids whose shape is symmetric and texture is not: a heldout_meshes.py set's list, or the
     textured superquadrics and solids of revolution of a ``cir synth`` procedural set of ``seed``."""
@@ -115,12 +135,17 @@ def main() -> None:
                     help="change the refiner's schedule (as cir estimate --set); repeatable")
     ap.add_argument("--coarse-set", dest="coarse_schedule", action="append", default=[], metavar="FIELD=VALUE",
                     help="change the funnel's DIS refiner's schedule; repeatable")
+    ap.add_argument("--accept-sweep", default="", metavar="T1,T2,...",
+                    help="a funnel run without ACCEPT also reports, from its own outputs, the picks that accept_score "
+                         "T would give, with the share of detections that skip the refiner and the time per image "
+                         "less that share of the refine stage (an estimate, marked so)")
     ap.add_argument("--data", default=None, help="reuse/keep the synthetic dataset here")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--name", default="bench_estimate")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "out"))
     args = ap.parse_args()
     args.flags = _flags(ap, args)
+    thresholds = parse_thresholds(args.accept_sweep) if args.accept_sweep else []  # checked before any run
     torch.set_num_threads(args.threads)
 
     root = args.data or os.path.join(tempfile.gettempdir(), f"cir_bench_refine_{args.scenes}x{args.images}_s{args.seed}")
@@ -163,7 +188,12 @@ def main() -> None:
         per_stage = {s: run.timings.get(s, 0.0) / n_img for s in STAGES}
         n_det = len(final)
         hyps = [len(est.grid_for(o)) for o in sorted({d.obj_id for d in dets})]
-        for pick, ests in ((f"top-{k}", final), ("top-1 (same run)", top1), ("unrefined best", unrefined)):
+        picks = [(f"top-{k}", final, None), ("top-1 (same run)", top1, None), ("unrefined best", unrefined, None)]
+        if est.coarse is not None and est.accept_score is None:
+            for t in thresholds:
+                ests, share = _accepted(run, t)
+                picks.append((f"accept >= {t:g} (same run)", ests, share))
+        for pick, ests, skipped in picks:
             if pick == "top-1 (same run)" and k == 1:
                 continue
             if not ests:
@@ -184,8 +214,13 @@ def main() -> None:
                 **({f"s_{s}_per_image": v for s, v in per_stage.items()} if measured else {}),
                 "loadavg_start": load0, "loadavg_end": load1,
             }
+            if skipped is not None:
+                row["skipped_refiner_share"] = skipped
+                row["estimated_s_per_image"] = (run.timings.get("total", 0.0) - skipped * run.timings.get("refine", 0.0)) / n_img
             rows.append(row)
             t = f"{row['s_per_image']:.2f} s/image" if measured else "(from the same run)"
+            if skipped is not None:
+                t = f"skips the refiner for {skipped:.2f}, about {row['estimated_s_per_image']:.2f} s/image (estimated)"
             sym = row["symmetric_textured_within_15deg"]
             print(f"{method:12s} {mode:5s} {n_hyp:4d} hyp top-{k} fine {row['fine_top']} app {est.appearance_weight:g} "
                   f"{pick:18s} AR {row['ar']:.3f}  sym<15 {sym['share']:.2f} ({sym['count']})  {t}  "
@@ -222,6 +257,18 @@ def report(args, root: str, dets: list, keys: list, rows: list[dict], final: boo
         "rows": rows,
     }
     write_report(args.out, args.name, result, "Pose estimation from noisy detections (held-out objects)", table)
+
+
+def parse_thresholds(spec: str) -> list[float]:
+    """``'0.5,0.7'`` -> [0.5, 0.7]; each in [0, 1] (accept_score's range)."""
+    try:
+        values = [float(v) for v in spec.split(",") if v.strip()]
+    except ValueError:
+        raise SystemExit(f"--accept-sweep: {spec!r} is not a comma-separated list of numbers") from None
+    bad = [v for v in values if not 0.0 <= v <= 1.0]
+    if bad or not values:
+        raise SystemExit(f"--accept-sweep: thresholds must be numbers in [0, 1], got {spec!r}")
+    return values
 
 
 def _flags(parser, args) -> list[str]:

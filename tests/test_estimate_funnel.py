@@ -138,7 +138,9 @@ def test_the_funnel_refines_the_best_coarse_results_with_the_refiner():
     assert [len(ids) for ids, _ in coarse.calls] == [6] and [len(ids) for ids, _ in fine.calls] == [2]
     # the refiner starts from coarse results, the best re-scored of each detection
     started = fine.calls[0][1]
-    assert all(any(np.allclose(p, c) for c in out.coarse_poses[i]) for i, p in enumerate(started))
+    best = np.nanargmax(out.coarse_scores, axis=1)
+    assert np.isfinite(out.coarse_scores).all() and out.coarse_scores.shape == (2, 3)
+    assert all(np.allclose(p, out.coarse_poses[i, best[i]]) for i, p in enumerate(started))
     assert np.isfinite(out.refined_scores).sum() == 2 and set(out.ranks) <= {0, 1, 2}
     assert {"coarse", "rescore", "refine", "final"} <= set(out.timings) and out.timings["coarse"] > 0
     for pose in out.poses:  # the textured cube's face turned to the camera
@@ -148,6 +150,8 @@ def test_the_funnel_refines_the_best_coarse_results_with_the_refiner():
     kept = cir.Estimator(objects=objects, refiner=fine, coarse=coarse, refine_top=3, accept_score=0.0).estimate(
         rgb, depth, K, [det])
     assert fine.calls == [] and np.allclose(kept.poses[0], kept.coarse_poses[0, kept.ranks[0]])
+    # what bench_estimate's accept sweep assumes: the kept pose is the best-agreeing coarse result
+    assert kept.ranks[0] == np.nanargmax(kept.coarse_scores[0])
 
 
 def test_the_image_is_checked_once_for_every_stage(monkeypatch):

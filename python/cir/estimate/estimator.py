@@ -62,6 +62,8 @@ class EstimateOutput:
     hypothesis_scores: np.ndarray | None = None  # (M, K) their scores before refinement
     translation_source: list[str] = field(default_factory=list)  # "depth" or "box", per detection
     coarse_poses: np.ndarray | None = None  # (M, K, 4, 4) the hypotheses after the coarse refiner (a funnel)
+    coarse_scores: np.ndarray | None = None  # (M, K) their render agreement, which picks the finalists and
+    # ``accept_score`` compares (nan where not refined)
 
 
 def coarse_refiner(objects: Any = None) -> Any:
@@ -233,7 +235,7 @@ class Estimator:
 
         refined = init.copy()
         conf = np.full((M, k), np.nan)
-        coarse_poses = None
+        coarse_poses = coarse_scores = None
         candidates = [(i, j) for i in range(M) for j in range(k) if hyp_index[i, j] >= 0]
         if self.refine_top > 0:
             def fine(i: int, j: int, pose: np.ndarray) -> bool:  # a pose the refiner can start from
@@ -250,6 +252,7 @@ class Estimator:
                 timings["coarse"] += time.perf_counter() - t0
                 t0 = time.perf_counter()
                 agreement = self._agreement(img, Kn, dets, observations, refined, jobs)
+                coarse_scores = agreement.copy()
                 jobs = [(i, j) for i in range(M) for j in self._best(agreement[i], self.fine_top)]
                 # the final pick is among the finalists (a detection without any keeps its candidates)
                 candidates = jobs + [(i, j) for i, j in candidates if i not in {i2 for i2, _ in jobs}]
@@ -286,7 +289,7 @@ class Estimator:
             ranks[i] = j
         timings["total"] = time.perf_counter() - t_start
         return EstimateOutput(poses, scores, chosen, ranks, timings, [d_.obj_id for d_ in dets], init, refined,
-                              final, hyp_scores, sources, coarse_poses)
+                              final, hyp_scores, sources, coarse_poses, coarse_scores)
 
     @staticmethod
     def _best(scores: np.ndarray, n: int) -> list[int]:

@@ -1,0 +1,50 @@
+"""bench_estimate's accept sweep: the picks an ``accept_score`` would give, from one funnel run."""
+import importlib.util
+import os
+import sys
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(scope="module")
+def bench():
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))  # its own helpers (_report)
+    try:
+        spec = importlib.util.spec_from_file_location("bench_estimate", os.path.join(ROOT, "benchmarks", "bench_estimate.py"))
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(os.path.join(ROOT, "benchmarks"))
+    return module
+
+
+def _pose(x: float) -> np.ndarray:
+    T = np.eye(4)
+    T[0, 3] = x
+    return T
+
+
+def test_a_detection_over_the_threshold_keeps_its_best_coarse_result(bench):
+    coarse = np.stack([np.stack([_pose(1.0), _pose(2.0)]), np.stack([_pose(3.0), _pose(4.0)])])
+    out = SimpleNamespace(obj_ids=[5, 6], poses=np.stack([_pose(10.0), _pose(20.0)]), scores=np.array([0.9, 0.8]),
+                          coarse_poses=coarse, coarse_scores=np.array([[0.4, 0.7], [0.2, np.nan]]))
+    run = SimpleNamespace(outputs={(1, 0): out})
+    ests, share = bench._accepted(run, 0.5)
+    assert share == 0.5
+    assert ests[0].pose[0, 3] == 2.0 and ests[0].score == pytest.approx(0.7)  # kept: its best coarse result
+    assert ests[1].pose[0, 3] == 20.0 and ests[1].score == pytest.approx(0.8)  # refined as in the run
+    ests, share = bench._accepted(run, 0.0)
+    assert share == 1.0 and [e.pose[0, 3] for e in ests] == [2.0, 3.0]
+    ests, share = bench._accepted(run, 1.0)
+    assert share == 0.0 and [e.pose[0, 3] for e in ests] == [10.0, 20.0]
+
+
+@pytest.mark.parametrize("spec", ["0.5,x", "1.5", "-0.1,0.5", ","])
+def test_bad_thresholds_are_named(bench, spec):
+    with pytest.raises(SystemExit, match="--accept-sweep"):
+        bench.parse_thresholds(spec)
+    assert bench.parse_thresholds("0.6, 0.8") == [0.6, 0.8]
