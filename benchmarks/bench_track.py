@@ -77,7 +77,8 @@ def main() -> None:
     ap.add_argument("--threads", default="1")
     ap.add_argument("--variants", default="tracker;naive",
                     help="';'-separated: naive, tracker, or NAME=FIELD=VALUE:FIELD=VALUE (a tracker whose "
-                         "per-frame schedule changes, e.g. 'tracker7=num_views=7')")
+                         "per-frame schedule changes, e.g. 'tracker7=num_views=7'; 'reacquire=full' sets the "
+                         "Tracker's reacquire_schedule)")
     ap.add_argument("--motion", default=None, choices=("constant_velocity",))
     ap.add_argument("--mode", default="rgbd", choices=("rgbd", "rgb"), help="rgb: the frames' depth is not used")
     ap.add_argument("--data", default=None, help="reuse/keep the video dataset here")
@@ -110,16 +111,22 @@ def main() -> None:
                 load0 = os.getloadavg()[0]
                 start = time.perf_counter()
                 if name != "naive":  # a tracker, with its schedule changes
-                    schedule = TRACK_SCHEDULE | parse_overrides(filter(None, fields.split(":")), "--variants")
+                    items = [f for f in fields.split(":") if f and not f.startswith("reacquire=")]
+                    reacquire = next((f.partition("=")[2] for f in fields.split(":") if f.startswith("reacquire=")),
+                                     "track")
+                    schedule = TRACK_SCHEDULE | parse_overrides(items, "--variants")
 
-                    def make(schedule=schedule):
-                        return Tracker(objects=objects, refiner=refiner, schedule=schedule, motion=args.motion)
+                    def make(schedule=schedule, reacquire=reacquire):
+                        return Tracker(objects=objects, refiner=refiner, schedule=schedule, motion=args.motion,
+                                       reacquire_schedule=reacquire)
 
                     run = track_dataset(ds, make, init=init, detections=detections, mode=args.mode, progress=False,
                                         report=lambda m: None)
                     ests, object_frames = run.estimates, sum(len(r) for r in starts.values()) * args.frames
+                    stages = {f"s_{k}": run.timings.get(k, 0.0) for k in ("refine", "judge", "reacquire")}
                 else:
                     ests, object_frames = naive(ds, refiner, objects, starts, args.mode)
+                    stages = {}
                 wall = time.perf_counter() - start
                 scores = tracking_scores(ds, ests).to_json()
                 row = {"method": method, "variant": variant, "mode": args.mode, "threads": threads, "motion": args.motion,
@@ -127,12 +134,12 @@ def main() -> None:
                        "object_frames": object_frames, "rows": len(ests), "seconds": wall,
                        "object_frames_per_s": object_frames / wall, "returns": scores["returns"],
                        "recovered": scores["recovered"], "frames_to_recover_max": scores["frames_to_recover_max"],
-                       "loadavg_start": load0, "loadavg_end": os.getloadavg()[0]}
+                       "loadavg_start": load0, "loadavg_end": os.getloadavg()[0], **stages}
                 rows.append(row)
                 print(f"{method:12s} {variant:8s} {threads} thr  ADD {100 * row['auc_add']:6.2f}  ADD-S "
                       f"{100 * row['auc_adds']:6.2f}  {row['object_frames_per_s']:6.2f} obj-frames/s  "
-                      f"recovered {row['recovered']}/{row['returns']} (max {row['frames_to_recover_max']} frames)",
-                      flush=True)
+                      f"recovered {row['recovered']}/{row['returns']} (max {row['frames_to_recover_max']} frames)"
+                      + "".join(f"  {k[2:]} {v:.1f} s" for k, v in stages.items()), flush=True)
     table = markdown_table(["method", "variant", "threads", "AUC ADD", "AUC ADD-S", "object-frames/s",
                             "recovered (max frames)"],
                            [[r["method"], r["variant"], r["threads"], f"**{100 * r['auc_add']:.1f}**",

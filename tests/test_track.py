@@ -80,6 +80,17 @@ def test_bad_use_is_named(video):
         cir.Tracker(objects=objects, refiner=cir.Refiner(model="dis", objects=objects), min_depth_support=-0.1)
     with pytest.raises(ValueError, match="max_step must be a positive number of diameters"):
         cir.Tracker(objects=objects, refiner=cir.Refiner(model="dis", objects=objects), max_step=0)
+    with pytest.raises(ValueError, match="reacquire_schedule must be one of"):
+        cir.Tracker(objects=objects, refiner=cir.Refiner(model="dis", objects=objects), reacquire_schedule="fast")
+
+
+def test_re_acquisition_refines_with_the_per_frame_schedule_unless_told_otherwise(video):
+    _, _, objects = video
+    base = cir.Refiner(model="dis", objects=objects)
+    tracker = cir.Tracker(objects=objects, refiner=base)
+    assert tracker.estimator.refiner is tracker.refiner and tracker.estimator.refiner.config.outer_loops == 1
+    full = cir.Tracker(objects=objects, refiner=base, reacquire_schedule="full")
+    assert full.estimator.refiner is base
 
 
 def test_constant_velocity_applies_the_last_motion_again(video):

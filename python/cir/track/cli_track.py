@@ -9,7 +9,7 @@ import argparse
 
 from ..dataset_run import dataset_order, run_command
 from ..refine.cli_options import add_dataset_arguments, add_model_arguments, add_run_arguments
-from .tracker import MOTIONS
+from .tracker import MOTIONS, REACQUIRE_SCHEDULES
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
@@ -21,10 +21,13 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help="a BOP default-detections JSON: lost objects are re-acquired from them (and, without "
                              "--init, the tracks start from them)")
     parser.add_argument("--out", required=True, help="BOP results CSV: one row per tracked object per frame")
-    add_model_arguments(parser, preset_help="the refiner's preset for re-acquiring (each frame refines one outer "
-                                            "loop of it, 3 views)")
+    add_model_arguments(parser, preset_help="the refiner's preset (each frame refines one outer loop of it, "
+                                            "3 views)")
     parser.add_argument("--motion", choices=[m for m in MOTIONS if m], default=None,
                         help="predict each object's pose from its last motion before refining")
+    parser.add_argument("--reacquire", choices=REACQUIRE_SCHEDULES, default="track",
+                        help="the estimator's refinement, for re-acquiring and for starting from --detections: "
+                             "track (default) the per-frame schedule, full the preset's whole schedule (slower)")
     add_run_arguments(parser, unit="scenes")
 
 
@@ -63,7 +66,8 @@ def run(args: argparse.Namespace) -> int:
             schedule = TRACK_SCHEDULE | parse_overrides(args.schedule)
 
         def make_tracker():
-            return Tracker(objects=objects, refiner=refiner, schedule=schedule, motion=args.motion)
+            return Tracker(objects=objects, refiner=refiner, schedule=schedule, motion=args.motion,
+                           reacquire_schedule=args.reacquire)
 
         def work(done, sink, critical, say):
             return track_dataset(ds, make_tracker, init=init, detections=detections, mode=args.mode, report=say,

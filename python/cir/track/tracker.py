@@ -42,6 +42,7 @@ from ..refine.validate import check_image, pose_problem
 from .evidence import Evidence, evidence
 
 MOTIONS = (None, "constant_velocity")
+REACQUIRE_SCHEDULES = ("track", "full")
 TRACK_SCHEDULE = {"outer_loops": 1, "num_views": 3}  # RefineConfig fields of the per-frame refinement
 
 
@@ -73,8 +74,11 @@ class Tracker:
             refines with a copy (:meth:`cir.Refiner.copy`) whose schedule ``schedule`` changes.
         schedule: ``RefineConfig`` fields changed for the per-frame refinement (default
             :data:`TRACK_SCHEDULE`: one outer loop, 3 views).
-        estimator: a ``cir.Estimator`` for :meth:`reacquire`; default one made on first use with
-            ``refiner`` as it is.
+        estimator: a ``cir.Estimator`` for :meth:`reacquire`; default one made on first use, whose
+            refiner is chosen by ``reacquire_schedule``.
+        reacquire_schedule: ``"track"`` (default): the default estimator refines with the per-frame
+            schedule (a rough pose suffices: the next frames refine it on); ``"full"``: with
+            ``refiner`` as it is (its own schedule; slower, measured in benchmarks/README.md).
         motion: None or ``"constant_velocity"`` (each object's last frame-to-frame motion applied
             again before refining).
         min_in_view, min_depth_agreement, min_depth_support, max_step, min_score: the lost
@@ -82,13 +86,17 @@ class Tracker:
     """
 
     def __init__(self, objects: Any = None, refiner: Any = None, *, schedule: dict | None = None,
-                 estimator: Any = None, motion: str | None = None, min_in_view: float = 0.2,
+                 estimator: Any = None, reacquire_schedule: str = "track", motion: str | None = None,
+                 min_in_view: float = 0.2,
                  min_depth_agreement: float = 0.5, min_depth_support: float = 0.05, max_step: float = 1.0,
                  min_score: float = 0.0):
         from ..refine.refiner import Refiner
 
         if motion not in MOTIONS:
             raise ValueError(f"Tracker: motion must be one of {MOTIONS}, got {motion!r}")
+        if reacquire_schedule not in REACQUIRE_SCHEDULES:
+            raise ValueError(f"Tracker: reacquire_schedule must be one of {REACQUIRE_SCHEDULES}, "
+                             f"got {reacquire_schedule!r}")
         for name, value in (("min_in_view", min_in_view), ("min_depth_agreement", min_depth_agreement),
                             ("min_depth_support", min_depth_support), ("min_score", min_score)):
             if not (isinstance(value, (int, float)) and not isinstance(value, bool) and 0 <= value <= 1):
@@ -101,6 +109,7 @@ class Tracker:
             raise ValueError("Tracker: no objects; pass objects=cir.Objects.from_bop_models(...)")
         self.refiner = self.base.copy().configure(**(TRACK_SCHEDULE if schedule is None else dict(schedule)))
         self._estimator = estimator
+        self.reacquire_schedule = reacquire_schedule
         self.motion = motion
         self.min_in_view, self.min_depth_agreement, self.min_score = min_in_view, min_depth_agreement, min_score
         self.min_depth_support, self.max_step = min_depth_support, float(max_step)
@@ -215,7 +224,8 @@ class Tracker:
         if self._estimator is None:
             from ..estimate.estimator import Estimator
 
-            self._estimator = Estimator(objects=self.objects, refiner=self.base)
+            refiner = self.refiner if self.reacquire_schedule == "track" else self.base
+            self._estimator = Estimator(objects=self.objects, refiner=refiner)
         return self._estimator
 
     def _predict(self, live: list[int]) -> np.ndarray:
