@@ -77,7 +77,7 @@ def main() -> None:
     ap.add_argument("--threads", default="1")
     ap.add_argument("--variants", default="tracker;naive",
                     help="';'-separated: naive, tracker, or NAME=FIELD=VALUE:FIELD=VALUE (a tracker whose "
-                         "per-frame schedule changes, e.g. 'tracker7=num_views=7'; 'reacquire=full' sets the "
+                         "per-frame schedule changes, e.g. 'tracker7=num_views=7'; 'reacquire=track|full' sets the "
                          "Tracker's reacquire_schedule)")
     ap.add_argument("--motion", default=None, choices=("constant_velocity",))
     ap.add_argument("--mode", default="rgbd", choices=("rgbd", "rgb"), help="rgb: the frames' depth is not used")
@@ -113,7 +113,7 @@ def main() -> None:
                 if name != "naive":  # a tracker, with its schedule changes
                     items = [f for f in fields.split(":") if f and not f.startswith("reacquire=")]
                     reacquire = next((f.partition("=")[2] for f in fields.split(":") if f.startswith("reacquire=")),
-                                     "track")
+                                     "auto")
                     schedule = TRACK_SCHEDULE | parse_overrides(items, "--variants")
 
                     def make(schedule=schedule, reacquire=reacquire):

@@ -84,13 +84,17 @@ def test_bad_use_is_named(video):
         cir.Tracker(objects=objects, refiner=cir.Refiner(model="dis", objects=objects), reacquire_schedule="fast")
 
 
-def test_re_acquisition_refines_with_the_per_frame_schedule_unless_told_otherwise(video):
+def test_re_acquisition_refines_on_the_schedule_it_is_told(video):
     _, _, objects = video
     base = cir.Refiner(model="dis", objects=objects)
-    tracker = cir.Tracker(objects=objects, refiner=base)
+    tracker = cir.Tracker(objects=objects, refiner=base)  # "auto": DIS re-acquires on the per-frame schedule
     assert tracker.estimator.refiner is tracker.refiner and tracker.estimator.refiner.config.outer_loops == 1
     full = cir.Tracker(objects=objects, refiner=base, reacquire_schedule="full")
     assert full.estimator.refiner is base
+    learned = cir.Refiner(objects=objects)  # "auto": the learned model re-acquires on its own schedule
+    assert cir.Tracker(objects=objects, refiner=learned).estimator.refiner is learned
+    track = cir.Tracker(objects=objects, refiner=learned, reacquire_schedule="track")
+    assert track.estimator.refiner is track.refiner
 
 
 def test_constant_velocity_applies_the_last_motion_again(video):

@@ -25,9 +25,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                                             "3 views)")
     parser.add_argument("--motion", choices=[m for m in MOTIONS if m], default=None,
                         help="predict each object's pose from its last motion before refining")
-    parser.add_argument("--reacquire", choices=REACQUIRE_SCHEDULES, default="track",
+    parser.add_argument("--reacquire", choices=REACQUIRE_SCHEDULES, default="auto",
                         help="the estimator's refinement, for re-acquiring and for starting from --detections: "
-                             "track (default) the per-frame schedule, full the preset's whole schedule (slower)")
+                             "track the per-frame schedule, full the preset's whole schedule (slower), auto "
+                             "(default) track for --flow dis, full for a learned model")
     add_run_arguments(parser, unit="scenes")
 
 

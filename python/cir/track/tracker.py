@@ -42,7 +42,7 @@ from ..refine.validate import check_image, pose_problem
 from .evidence import Evidence, evidence
 
 MOTIONS = (None, "constant_velocity")
-REACQUIRE_SCHEDULES = ("track", "full")
+REACQUIRE_SCHEDULES = ("auto", "track", "full")
 TRACK_SCHEDULE = {"outer_loops": 1, "num_views": 3}  # RefineConfig fields of the per-frame refinement
 
 
@@ -76,9 +76,11 @@ class Tracker:
             :data:`TRACK_SCHEDULE`: one outer loop, 3 views).
         estimator: a ``cir.Estimator`` for :meth:`reacquire`; default one made on first use, whose
             refiner is chosen by ``reacquire_schedule``.
-        reacquire_schedule: ``"track"`` (default): the default estimator refines with the per-frame
-            schedule (a rough pose suffices: the next frames refine it on); ``"full"``: with
-            ``refiner`` as it is (its own schedule; slower, measured in benchmarks/README.md).
+        reacquire_schedule: the default estimator's refinement: ``"track"``, the per-frame schedule (a
+            rough pose suffices: the next frames refine it on); ``"full"``, ``refiner`` as it is (its own
+            schedule); ``"auto"`` (default): ``"track"`` for DIS flow, ``"full"`` for a learned model
+            (on the bench sequences DIS lost nothing at half the time; the learned model lost 10
+            points of AUC ADD, benchmarks/README.md).
         motion: None or ``"constant_velocity"`` (each object's last frame-to-frame motion applied
             again before refining).
         min_in_view, min_depth_agreement, min_depth_support, max_step, min_score: the lost
@@ -86,7 +88,7 @@ class Tracker:
     """
 
     def __init__(self, objects: Any = None, refiner: Any = None, *, schedule: dict | None = None,
-                 estimator: Any = None, reacquire_schedule: str = "track", motion: str | None = None,
+                 estimator: Any = None, reacquire_schedule: str = "auto", motion: str | None = None,
                  min_in_view: float = 0.2,
                  min_depth_agreement: float = 0.5, min_depth_support: float = 0.05, max_step: float = 1.0,
                  min_score: float = 0.0):
@@ -223,8 +225,12 @@ class Tracker:
     def estimator(self) -> Any:
         if self._estimator is None:
             from ..estimate.estimator import Estimator
+            from ..refine.dis import DisEstimator
 
-            refiner = self.refiner if self.reacquire_schedule == "track" else self.base
+            how = self.reacquire_schedule
+            if how == "auto":
+                how = "track" if isinstance(getattr(self.base, "estimator", None), DisEstimator) else "full"
+            refiner = self.refiner if how == "track" else self.base
             self._estimator = Estimator(objects=self.objects, refiner=refiner)
         return self._estimator
 
