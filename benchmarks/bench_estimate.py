@@ -20,12 +20,14 @@ adds, from the same funnel run, the picks each ``accept_score`` would give.
 
     python benchmarks/bench_estimate.py --configs dis:rgbd:600:4,dis:rgbd:150:4 [--name NAME]
 
-A config is METHOD:MODE:HYPOTHESES:TOP_K[:FINE_TOP[:APPEARANCE[:START[:ACCEPT]]]], METHOD ``dis``, a shipped
+A config is METHOD:MODE:HYPOTHESES:TOP_K[:FINE_TOP[:APPEARANCE[:START[:ACCEPT[:FINE]]]]], METHOD ``dis``, a shipped
 model's name or a checkpoint. With FINE_TOP the estimate is a funnel: DIS (``--coarse-preset``)
 refines the TOP_K hypotheses, the render agreement re-scores them and METHOD refines the best
 FINE_TOP, from DIS's pose or (START ``hypothesis``) from the hypothesis it was picked by.
 APPEARANCE is the estimator's ``appearance_weight`` (default its own; 0: masks and depth only);
-ACCEPT its ``accept_score`` (a detection whose DIS result agrees at least this well skips METHOD).
+ACCEPT its ``accept_score`` (a detection whose DIS result agrees at least this well skips METHOD;
+``none``: never; default the estimator's, none under ``--accept-sweep``); FINE ``funnel`` (default)
+runs METHOD on the estimator's funnel schedule, ``refiner`` on ``--preset`` as it is.
 
 Besides AR, each row reports, on the objects whose shape is symmetric but whose texture is not
 (procedural textured superquadrics and solids of revolution; a ``heldout_meshes.py`` set's list),
@@ -52,10 +54,11 @@ from cir.data.results import PoseEstimate
 from cir.data.synth import generate
 from cir.estimate.dataset import estimate_dataset
 from cir.data.detections import filter_detections
-from cir.estimate.estimator import STAGES, Estimator
+from cir.estimate.estimator import STAGES, Estimator, funnel_schedule
 from cir.data.noisy_detections import noisy_detections
 from cir.eval import score_estimates
 from cir.refine.dataset import make_refiner
+from cir.refine.presets import parse_overrides
 
 
 def _picks(run, k):
@@ -146,6 +149,7 @@ def main() -> None:
     args = ap.parse_args()
     args.flags = _flags(ap, args)
     thresholds = parse_thresholds(args.accept_sweep) if args.accept_sweep else []  # checked before any run
+    check_configs(args.configs)
     torch.set_num_threads(args.threads)
 
     root = args.data or os.path.join(tempfile.gettempdir(), f"cir_bench_refine_{args.scenes}x{args.images}_s{args.seed}")
@@ -171,12 +175,17 @@ def main() -> None:
         if funnel and funnel[0]:
             coarse = make_refiner(objects, flow="dis", preset=args.coarse_preset, schedule=args.coarse_schedule)
             options = dict(coarse=coarse, fine_top=int(funnel[0]))
+            if thresholds:  # the sweep needs every detection refined
+                options["accept_score"] = None
         if len(funnel) > 1 and funnel[1]:
             options["appearance_weight"] = float(funnel[1])
         if len(funnel) > 2 and funnel[2]:
             options["fine_start"] = funnel[2]
         if len(funnel) > 3 and funnel[3]:
-            options["accept_score"] = float(funnel[3])
+            options["accept_score"] = None if funnel[3] == "none" else float(funnel[3])
+        if funnel and funnel[0]:  # as cir estimate: the fields given with --set stay the user's
+            fine = funnel[4] if len(funnel) > 4 and funnel[4] else "funnel"
+            options["fine_schedule"] = funnel_schedule(parse_overrides(args.schedule)) if fine == "funnel" else None
         est = Estimator(objects=objects, refiner=refiner, hypotheses=n_hyp, refine_top=k, **options)
         load0 = os.getloadavg()[0]
         start = time.perf_counter()
@@ -205,7 +214,7 @@ def main() -> None:
                 "hypotheses_after_symmetry": [min(hyps), max(hyps)], "refine_top": k, "pick": pick,
                 "fine_top": est.fine_top if est.coarse is not None else None,
                 "appearance_weight": est.appearance_weight, "fine_start": est.fine_start,
-                "accept_score": est.accept_score,
+                "accept_score": est.accept_score, "fine_schedule": est.fine_schedule,
                 "symmetric_textured_within_15deg": rotations_within(ds, ests, symmetric, 15.0),
                 "measured_time": measured, "images": run.images, "detections": n_det, "targets": sc.targets_count,
                 "ar": sc.average_recall, **{f"ar_{m}": sc.average_recall_of(m) for m in sc.tables},
@@ -257,6 +266,26 @@ def report(args, root: str, dets: list, keys: list, rows: list[dict], final: boo
         "rows": rows,
     }
     write_report(args.out, args.name, result, "Pose estimation from noisy detections (held-out objects)", table)
+
+
+FINE_SCHEDULES = ("funnel", "refiner")
+
+
+def check_configs(spec: str) -> None:
+    """SystemExit naming a config whose ACCEPT or FINE field is not valid (before any run)."""
+    for config in spec.split(","):
+        fields = config.split(":")
+        if len(fields) < 4:
+            raise SystemExit(f"--configs: {config!r} is not METHOD:MODE:HYPOTHESES:TOP_K[:...]")
+        if len(fields) > 7 and fields[7] and fields[7] != "none":
+            try:
+                ok = 0.0 <= float(fields[7]) <= 1.0
+            except ValueError:
+                ok = False
+            if not ok:
+                raise SystemExit(f"--configs: {config!r}: ACCEPT must be a number in [0, 1] or 'none'")
+        if len(fields) > 8 and fields[8] and fields[8] not in FINE_SCHEDULES:
+            raise SystemExit(f"--configs: {config!r}: FINE must be one of {', '.join(FINE_SCHEDULES)}")
 
 
 def parse_thresholds(spec: str) -> list[float]:

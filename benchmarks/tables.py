@@ -138,6 +138,10 @@ def estimate_table() -> str:
     def cells(result, r):
         refined = f"top {r['refine_top']}" + (f" by DIS, best {r['fine_top']} by {r['method']}"
                                                if r.get("fine_top") else f" by {r['method']}")
+        if r.get("fine_top") and r.get("fine_schedule"):
+            refined += " (" + ", ".join(f"{k}={v}" for k, v in r["fine_schedule"].items()) + ")"
+        if r.get("fine_top") and r.get("accept_score") is not None:
+            refined += f" where DIS agrees < {r['accept_score']:g}"
         sym = r["symmetric_textured_within_15deg"]
         app = "" if r.get("appearance_weight", 0) else ", no appearance"
         return [_set_name(result), r["mode"], f"{r['method']}{app}", refined, r["pick"], f"**{r['ar']:.3f}**",

@@ -48,3 +48,13 @@ def test_bad_thresholds_are_named(bench, spec):
     with pytest.raises(SystemExit, match="--accept-sweep"):
         bench.parse_thresholds(spec)
     assert bench.parse_thresholds("0.6, 0.8") == [0.6, 0.8]
+
+
+@pytest.mark.parametrize("spec, match", [("small-synth:rgbd:600", "METHOD:MODE"),
+                                         ("small-synth:rgbd:600:3:1::::fast", "FINE must be"),
+                                         ("small-synth:rgbd:600:3:1:::1.5", "ACCEPT must be"),
+                                         ("dis:rgbd:600:4,small-synth:rgbd:600:3:1:::high", "ACCEPT must be")])
+def test_bad_configs_are_named_before_any_run(bench, spec, match):
+    with pytest.raises(SystemExit, match=match):
+        bench.check_configs(spec)
+    bench.check_configs("small-synth:rgbd:600:3:1:::none:refiner,dis:rgbd:600:4")

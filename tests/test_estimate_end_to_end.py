@@ -188,6 +188,9 @@ def test_estimate_cli_argument_errors(hidden_split, tmp_path, capsys):
     assert main(base + ["--refine-top", "-2"]) == 2
     assert main(base + ["--fine-top", "-1"]) == 2
     assert "--fine-top must be 0 or more" in capsys.readouterr().err
+    for bad in ("1.5", "high", "nan"):
+        assert main(base + ["--accept-score", bad]) == 2
+        assert "--accept-score must be a number in [0, 1] or 'none'" in capsys.readouterr().err
     assert main(["estimate", "--dataset", str(tmp_path / "nothing"), "--detections", dets, "--out", "x.csv"]) == 2
     assert "not found" in capsys.readouterr().err
     assert main(base[:4] + [str(tmp_path / "missing.json")] + base[5:]) == 2
@@ -284,3 +287,17 @@ def test_estimate_cli_keeps_finished_images_and_resumes(hidden_split, tmp_path, 
     rows = read_results(str(out_csv))
     assert len({r.im_id for r in rows}) >= 2 and set(seen) <= {r.im_id for r in rows}
     assert not os.path.exists(str(out_csv) + ".partial")
+
+
+def test_estimate_cli_funnel_options():
+    """--fine-schedule and --set: the fields a user set stay theirs; --accept-score 'none' is None."""
+    import argparse
+
+    from cir.estimate.cli_estimate import _accept_score, _fine_schedule
+    from cir.estimate.estimator import FUNNEL_SCHEDULE
+
+    args = argparse.Namespace(fine_schedule="funnel", schedule=["outer_loops=3"])
+    assert _fine_schedule(args) == {k: v for k, v in FUNNEL_SCHEDULE.items() if k != "outer_loops"}
+    assert _fine_schedule(argparse.Namespace(fine_schedule="funnel", schedule=[])) == FUNNEL_SCHEDULE
+    assert _fine_schedule(argparse.Namespace(fine_schedule="refiner", schedule=[])) is None
+    assert _accept_score("none") is None and _accept_score("0.25") == 0.25

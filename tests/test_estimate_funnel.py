@@ -133,7 +133,7 @@ def test_the_funnel_refines_the_best_coarse_results_with_the_refiner():
     det = _detection(depth)
     coarse = _Recording(cir.Refiner(model="dis", preset="fast", objects=objects))
     fine = _Recording(cir.Refiner(model="dis", preset="fast", objects=objects))
-    est = cir.Estimator(objects=objects, refiner=fine, coarse=coarse, refine_top=3, fine_top=1)
+    est = cir.Estimator(objects=objects, refiner=fine, coarse=coarse, refine_top=3, fine_top=1, accept_score=None)
     out = est.estimate(rgb, depth, K, [det, det])
     assert [len(ids) for ids, _ in coarse.calls] == [6] and [len(ids) for ids, _ in fine.calls] == [2]
     # the refiner starts from coarse results, the best re-scored of each detection
@@ -183,7 +183,7 @@ def test_the_image_is_checked_once_for_every_stage(monkeypatch):
         monkeypatch.setattr(owner, name, counted)
     coarse = cir.Refiner(model="dis", preset="fast", objects=objects)
     fine = cir.Refiner(model="dis", preset="fast", objects=objects)
-    est = cir.Estimator(objects=objects, refiner=fine, coarse=coarse, refine_top=3, fine_top=1)
+    est = cir.Estimator(objects=objects, refiner=fine, coarse=coarse, refine_top=3, fine_top=1, accept_score=None)
     rle = det_module.encode_rle(det.get_mask())
     dets = [cir.Detection(obj_id=1, box=det.box, rle=rle), cir.Detection(obj_id=1, box=det.box, rle=rle)]
     est.estimate(rgb, depth, K, dets)
@@ -197,8 +197,35 @@ def test_the_image_is_checked_once_for_every_stage(monkeypatch):
                                            (dict(appearance_weight=None), "appearance_weight"),
                                            (dict(coarse="dis"), "coarse must be a cir.Refiner"),
                                            (dict(coarse=3), "coarse must be"), (dict(fine_start="dis"), "fine_start"),
-                                           (dict(accept_score=2.0), "accept_score")])
+                                           (dict(accept_score=2.0), "accept_score"),
+                                           (dict(refine_top=2.0), "refine_top"),
+                                           (dict(fine_schedule=[("outer_loops", 1)]), "fine_schedule")])
 def test_funnel_settings_are_checked(kwargs, match):
     objects = _cube(textured=False)
     with pytest.raises((ValueError, TypeError), match=match):
         cir.Estimator(objects=objects, refiner=None, refine_top=0, **kwargs)
+
+
+def test_funnel_defaults_and_the_fine_schedule():
+    from cir.estimate.estimator import FUNNEL_ACCEPT, FUNNEL_SCHEDULE, FUNNEL_TOP, REFINE_TOP
+
+    objects = _cube(textured=True)
+    _, rgb, depth, _ = _scene(objects)
+    det = _detection(depth)
+    coarse = _Recording(cir.Refiner(model="dis", preset="fast", objects=objects))
+    fine = cir.Refiner(model="dis", preset="default", objects=objects)
+    est = cir.Estimator(objects=objects, refiner=fine, coarse=coarse)
+    assert est.refine_top == FUNNEL_TOP and est.accept_score == FUNNEL_ACCEPT
+    est.estimate(rgb, depth, K, [det])
+    assert [len(ids) for ids, _ in coarse.calls] == [FUNNEL_TOP]
+    # the network runs the funnel's RGB-D schedule on a copy; RGB and the user's refiner keep theirs
+    assert est.refiner is not fine
+    rgbd, rgb_cfg = est.refiner.setup(False).config, est.refiner.setup(True).config
+    assert all(getattr(rgbd, f) == v for f, v in FUNNEL_SCHEDULE.items())
+    assert fine.setup(False).config.outer_loops == 3 and rgb_cfg == fine.setup(True).config
+    assert cir.Estimator(objects=objects, refiner=fine, coarse=coarse, fine_schedule=None).refiner is fine
+    # without a funnel: every hypothesis by the refiner as it is
+    plain = cir.Estimator(objects=objects, refiner=fine, coarse=None)
+    assert plain.refine_top == REFINE_TOP and plain.refiner is fine
+    with pytest.raises(ValueError, match="num_view"):
+        cir.Estimator(objects=objects, refiner=fine, coarse=coarse, fine_schedule={"num_view": 3})

@@ -91,10 +91,24 @@ def test_re_acquisition_refines_on_the_schedule_it_is_told(video):
     assert tracker.estimator.refiner is tracker.refiner and tracker.estimator.refiner.config.outer_loops == 1
     full = cir.Tracker(objects=objects, refiner=base, reacquire_schedule="full")
     assert full.estimator.refiner is base
-    learned = cir.Refiner(objects=objects)  # "auto": the learned model re-acquires on its own schedule
-    assert cir.Tracker(objects=objects, refiner=learned).estimator.refiner is learned
+    learned = cir.Refiner(objects=objects)  # "auto": the learned model re-acquires as an Estimator of it would
     track = cir.Tracker(objects=objects, refiner=learned, reacquire_schedule="track")
     assert track.estimator.refiner is track.refiner
+    auto = cir.Tracker(objects=objects, refiner=learned).estimator
+    assert auto.refiner.config == cir.Estimator(objects=objects, refiner=learned).refiner.config
+    assert auto.refiner.config != track.refiner.config and auto.coarse is not None
+
+
+def test_the_per_frame_schedule_follows_the_refiner(video):
+    from cir.track import DIS_TRACK_SCHEDULE, TRACK_SCHEDULE, default_schedule
+
+    _, _, objects = video
+    dis, learned = cir.Refiner(model="dis", objects=objects), cir.Refiner(objects=objects)
+    assert default_schedule(dis) == DIS_TRACK_SCHEDULE and default_schedule(learned) == TRACK_SCHEDULE
+    for refiner, fields in ((dis, DIS_TRACK_SCHEDULE), (learned, TRACK_SCHEDULE)):
+        config = cir.Tracker(objects=objects, refiner=refiner).refiner.config
+        assert all(getattr(config, k) == v for k, v in fields.items())
+    assert cir.Tracker(objects=objects, refiner=dis, schedule={"num_views": 7}).refiner.config.num_views == 7
 
 
 def test_constant_velocity_applies_the_last_motion_again(video):

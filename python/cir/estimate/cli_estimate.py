@@ -17,6 +17,7 @@ from .dataset import estimate_dataset, load_targets
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     from ..refine.cli_options import add_dataset_arguments, add_model_arguments, add_run_arguments
+    from .estimator import FUNNEL_ACCEPT
     from .hypotheses import DEFAULT_HYPOTHESES
 
     add_dataset_arguments(parser)
@@ -25,11 +26,20 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     add_model_arguments(parser, preset_help="the refiner's speed / accuracy preset")
     parser.add_argument("--hypotheses", type=int, default=DEFAULT_HYPOTHESES,
                         help=f"rotations in the SO(3) grid before symmetry reduction (default {DEFAULT_HYPOTHESES})")
-    parser.add_argument("--refine-top", type=int, default=4, help="hypotheses refined per detection (default 4)")
+    parser.add_argument("--refine-top", type=int, default=None,
+                        help="hypotheses refined per detection (default 3 with a learned refiner, whose funnel "
+                             "DIS refines them, 4 with DIS)")
     parser.add_argument("--fine-top", type=int, default=1,
                         help="with a learned refiner: DIS refines the --refine-top hypotheses first, their render "
                              "agreement re-scores them and the learned model refines the best N (default 1); "
                              "0: the learned model refines them all")
+    parser.add_argument("--accept-score", default=str(FUNNEL_ACCEPT), metavar="S",
+                        help="in the funnel, a detection whose DIS result agrees with the image at least this well "
+                             f"(0-1) keeps it and skips the learned model (default {FUNNEL_ACCEPT}); 'none': never")
+    parser.add_argument("--fine-schedule", choices=("funnel", "refiner"), default="funnel",
+                        help="in the funnel, the learned model's RGB-D schedule after DIS: 'funnel' (default: "
+                             "cir.estimate.estimator.FUNNEL_SCHEDULE, fields given with --set excepted) or "
+                             "'refiner' (its --preset / --set schedule as it is)")
     targets = parser.add_mutually_exclusive_group()
     targets.add_argument("--targets", default=None,
                          help="targets JSON (default: the dataset's test_targets_bop19.json when there is one): "
@@ -42,11 +52,36 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 def _check_options(args: argparse.Namespace) -> str | None:
     for name, value, low in (("--hypotheses", args.hypotheses, 1), ("--refine-top", args.refine_top, 0),
                              ("--fine-top", args.fine_top, 0)):
-        if value < low:
+        if value is not None and value < low:
             return f"{name} must be {'at least 1' if low else '0 or more'}, got {value}"
+    try:
+        _accept_score(args.accept_score)
+    except ValueError as err:
+        return str(err)
     if not np.isfinite(args.min_score):
         return f"--min-score must be a finite number, got {args.min_score}"
     return None
+
+
+def _accept_score(text: str) -> float | None:
+    """``--accept-score``: a number in [0, 1] or 'none'."""
+    if text.strip().lower() == "none":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"--accept-score must be a number in [0, 1] or 'none', got {text!r}")
+    return value
+
+
+def _fine_schedule(args: argparse.Namespace) -> dict | None:
+    """The funnel's schedule for the learned model; the fields the user set with --set stay theirs."""
+    from ..refine.presets import parse_overrides
+    from .estimator import funnel_schedule
+
+    return None if args.fine_schedule == "refiner" else funnel_schedule(parse_overrides(args.schedule or ()))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -69,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
         kept = filter_detections(dets, targets=targets, min_score=args.min_score)
         objects = Objects(ds.load_objects(sorted({d.obj_id for d in kept})))
         refiner = None
-        if args.refine_top > 0:
+        if args.refine_top != 0:
             refiner = make_refiner(objects, weights=args.weights, flow=args.flow, preset=args.preset,
                                    threads=args.threads or None, precision=args.precision, schedule=args.schedule)
         elif args.threads:
@@ -78,7 +113,8 @@ def run(args: argparse.Namespace) -> int:
             torch.set_num_threads(args.threads)
         funnel = {"fine_top": args.fine_top} if args.fine_top else {"coarse": None}
         estimator = Estimator(objects=objects, refiner=refiner, hypotheses=args.hypotheses,
-                              refine_top=args.refine_top, **funnel)
+                              refine_top=args.refine_top, accept_score=_accept_score(args.accept_score),
+                              fine_schedule=_fine_schedule(args), **funnel)
         say(f"{len(kept)} of {len(dets)} detection(s) kept" + (" (targets)" if targets is not None else "")
             + f", {len(estimator.grid)} rotation hypotheses")
 

@@ -18,7 +18,8 @@ comes from the box only and scoring uses the masks only.
 With a ``coarse`` refiner the estimate is a funnel: the best ``refine_top`` hypotheses of each
 detection are refined by it (DIS flow: a fraction of a network's cost), re-scored by their render
 agreement, texture included (:mod:`cir.estimate.appearance`), and only the best ``fine_top`` go on
-to ``refiner``. Every pick (after the coarse refiner and the final one) weighs the texture
+to ``refiner``, on a short schedule (``fine_schedule``), and only for detections whose coarse result
+agrees less than ``accept_score``. Every pick (after the coarse refiner and the final one) weighs the texture
 agreement in, so that poses with the same silhouette and depth but another face turned to the
 camera lose.
 """
@@ -43,6 +44,20 @@ STAGES = ("hypotheses", "scoring", "coarse", "rescore", "refine", "final")
 # with a symmetry: 0.75 keeps about N / |S| (600 -> 146 for 4-fold, 285 for 2-fold, 45 for a
 # continuous axis) and still covers SO(3) modulo the symmetries within the spacing (measured)
 SYMMETRY_TOLERANCE = 0.75
+
+# The funnel's defaults (measured on seed 7 and the pybullet meshes, benchmarks/README.md "The fast
+# path"): DIS refines the best FUNNEL_TOP hypotheses (REFINE_TOP without a funnel); the network then
+# runs FUNNEL_SCHEDULE from DIS's pose (RGB-D; RGB keeps the refiner's own schedule, whose 7 views it
+# needs), and only for detections whose DIS result agrees less than FUNNEL_ACCEPT.
+REFINE_TOP = 4
+FUNNEL_TOP = 3
+FUNNEL_SCHEDULE = {"outer_loops": 2, "num_views": 3, "skip_mm": None}
+FUNNEL_ACCEPT = 0.5
+
+
+def funnel_schedule(keep: Any = ()) -> dict:
+    """:data:`FUNNEL_SCHEDULE` less the fields in ``keep`` (those a user set on the refiner stay theirs)."""
+    return {k: v for k, v in FUNNEL_SCHEDULE.items() if k not in set(keep)}
 
 
 @dataclass
@@ -81,7 +96,8 @@ class Estimator:
         refiner: a :class:`cir.Refiner` (default ``cir.Refiner(model="dis")``), used through
             its public ``refine``; None with ``refine_top=0`` scores hypotheses only.
         hypotheses: rotations in the SO(3) grid before symmetry reduction (default 600).
-        refine_top: hypotheses refined per detection (default 4); 0: keep the best unrefined.
+        refine_top: hypotheses refined per detection; None (default): :data:`FUNNEL_TOP` in a funnel,
+            :data:`REFINE_TOP` otherwise; 0: keep the best unrefined.
         resolution: side of the scoring crop in cells (default 40).
         final_weight: weight of the refiner's confidence in the final score (the rest is the
             render-and-compare score of the refined pose).
@@ -95,13 +111,18 @@ class Estimator:
         fine_start: where ``refiner`` starts in a funnel: ``"coarse"`` (the coarse refiner's pose) or
             ``"hypothesis"`` (the hypothesis the coarse refiner picked it by).
         accept_score: in a funnel, a detection whose best coarse result agrees with the observation at
-            least this well keeps it and skips ``refiner`` (None, default: every detection goes on).
+            least this well keeps it and skips ``refiner`` (default :data:`FUNNEL_ACCEPT`; None: every
+            detection goes on).
+        fine_schedule: in a funnel, ``RefineConfig`` fields of the RGB-D schedule ``refiner`` runs after
+            the coarse refiner, on a copy (:meth:`cir.Refiner.copy`; default :data:`FUNNEL_SCHEDULE`); None:
+            ``refiner`` as given.
     """
 
     def __init__(self, objects: Any = None, refiner: Any = None, *, hypotheses: int = DEFAULT_HYPOTHESES,
-                 refine_top: int = 4, resolution: int = 40, n_points: int = 3000, final_weight: float = 0.25,
-                 coarse: Any = "auto", fine_top: int = 1, appearance_weight: float = 0.3,
-                 fine_start: str = "coarse", accept_score: float | None = None):
+                 refine_top: int | None = None, resolution: int = 40, n_points: int = 3000,
+                 final_weight: float = 0.25, coarse: Any = "auto", fine_top: int = 1, appearance_weight: float = 0.3,
+                 fine_start: str = "coarse", accept_score: float | None = FUNNEL_ACCEPT,
+                 fine_schedule: dict | None = FUNNEL_SCHEDULE):
         if refiner is None and refine_top:
             from ..refine.refiner import Refiner
 
@@ -109,8 +130,9 @@ class Estimator:
         objects = objects if objects is not None else getattr(refiner, "objects", None)
         if objects is None:
             raise ValueError("Estimator: no objects; pass objects=cir.Objects.from_bop_models(...)")
-        if isinstance(refine_top, bool) or not isinstance(refine_top, int) or refine_top < 0:
-            raise ValueError(f"Estimator: refine_top must be an int >= 0, got {refine_top!r}")
+        if refine_top is not None and (isinstance(refine_top, bool) or not isinstance(refine_top, int)
+                                       or refine_top < 0):
+            raise ValueError(f"Estimator: refine_top must be None or an int >= 0, got {refine_top!r}")
         for name, value in (("final_weight", final_weight), ("appearance_weight", appearance_weight)):
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
                 raise ValueError(f"Estimator: {name} must be a number in [0, 1], got {value!r}")
@@ -125,9 +147,16 @@ class Estimator:
             from ..refine.dis import DisEstimator
 
             learned = refiner is not None and not isinstance(getattr(refiner, "estimator", None), (DisEstimator, type(None)))
-            coarse = coarse_refiner(objects) if learned and refine_top else None
+            coarse = coarse_refiner(objects) if learned and refine_top != 0 else None
         if coarse is not None and not callable(getattr(coarse, "refine", None)):
             raise TypeError(f"Estimator: coarse must be a cir.Refiner, 'auto' or None, got {coarse!r}")
+        if fine_schedule is not None and not isinstance(fine_schedule, dict):
+            raise TypeError(f"Estimator: fine_schedule must be a dict of RefineConfig fields or None, "
+                            f"got {fine_schedule!r}")
+        if refine_top is None:
+            refine_top = FUNNEL_TOP if coarse is not None else REFINE_TOP
+        if coarse is not None and refine_top and fine_schedule and callable(getattr(refiner, "copy", None)):
+            refiner = refiner.copy().configure("rgbd", **fine_schedule)  # names a bad field
         self.objects = objects
         self.refiner = refiner
         self.coarse = coarse if refine_top else None
@@ -137,6 +166,7 @@ class Estimator:
         self.appearance_weight = float(appearance_weight)
         self.fine_start = fine_start
         self.accept_score = accept_score
+        self.fine_schedule = dict(fine_schedule) if fine_schedule is not None else None
         self.grid = rotation_grid(hypotheses)  # validates the count
         self.spacing = grid_spacing(hypotheses)
         self.scorer = HypothesisScorer(objects, resolution=resolution, n_points=n_points,

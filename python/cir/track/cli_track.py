@@ -62,9 +62,9 @@ def run(args: argparse.Namespace) -> int:
         schedule = None
         if args.schedule:
             from ..refine.presets import parse_overrides
-            from .tracker import TRACK_SCHEDULE
+            from .tracker import default_schedule
 
-            schedule = TRACK_SCHEDULE | parse_overrides(args.schedule)
+            schedule = default_schedule(refiner) | parse_overrides(args.schedule)
 
         def make_tracker():
             return Tracker(objects=objects, refiner=refiner, schedule=schedule, motion=args.motion,

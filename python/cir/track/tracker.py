@@ -2,8 +2,9 @@
 
 Each frame, every tracked object is refined from its previous pose (optionally moved on by its
 last frame-to-frame motion, ``motion="constant_velocity"``) with a cheap schedule of the same
-refiner: by default one outer loop with 3 views (:data:`TRACK_SCHEDULE`; a schedule, not another
-loop). Then each object is judged on evidence a user can check (:mod:`cir.track.evidence`):
+refiner: by default one outer loop with 3 views for a learned model (:data:`TRACK_SCHEDULE`) and
+with one view for DIS flow (:data:`DIS_TRACK_SCHEDULE`); a schedule, not another loop. Then each
+object is judged on evidence a user can check (:mod:`cir.track.evidence`):
 
 * it is **lost** when less than ``min_in_view`` of its rendered silhouette falls inside the
   image; when (with depth) less than ``min_depth_agreement`` of its rendered pixels with a
@@ -43,7 +44,22 @@ from .evidence import Evidence, evidence
 
 MOTIONS = (None, "constant_velocity")
 REACQUIRE_SCHEDULES = ("auto", "track", "full")
-TRACK_SCHEDULE = {"outer_loops": 1, "num_views": 3}  # RefineConfig fields of the per-frame refinement
+# RefineConfig fields of the per-frame refinement. DIS with one view: 2.8x the object-frames per second
+# of three on the bench sequences, for 1.5 points of AUC ADD (benchmarks/README.md "Tracking")
+TRACK_SCHEDULE = {"outer_loops": 1, "num_views": 3}
+DIS_TRACK_SCHEDULE = {"outer_loops": 1, "num_views": 1}
+
+
+def _is_dis(refiner: Any) -> bool:
+    """Whether a refiner runs DIS flow (the defaults differ from a learned model's)."""
+    from ..refine.dis import DisEstimator
+
+    return isinstance(getattr(refiner, "estimator", None), DisEstimator)
+
+
+def default_schedule(refiner: Any) -> dict:
+    """The per-frame schedule fields a tracker uses for this refiner by default."""
+    return dict(DIS_TRACK_SCHEDULE if _is_dis(refiner) else TRACK_SCHEDULE)
 
 
 @dataclass
@@ -73,7 +89,8 @@ class Tracker:
         refiner: a ``cir.Refiner``; default: the shipped model. It is left as it is: the tracker
             refines with a copy (:meth:`cir.Refiner.copy`) whose schedule ``schedule`` changes.
         schedule: ``RefineConfig`` fields changed for the per-frame refinement (default
-            :data:`TRACK_SCHEDULE`: one outer loop, 3 views).
+            :data:`TRACK_SCHEDULE`, one outer loop with 3 views, for a learned model;
+            :data:`DIS_TRACK_SCHEDULE`, one outer loop with one view, for DIS flow).
         estimator: a ``cir.Estimator`` for :meth:`reacquire`; default one made on first use, whose
             refiner is chosen by ``reacquire_schedule``.
         reacquire_schedule: the default estimator's refinement: ``"track"``, the per-frame schedule (a
@@ -109,7 +126,7 @@ class Tracker:
         self.objects = objects if objects is not None else self.base.objects
         if self.objects is None:
             raise ValueError("Tracker: no objects; pass objects=cir.Objects.from_bop_models(...)")
-        self.refiner = self.base.copy().configure(**(TRACK_SCHEDULE if schedule is None else dict(schedule)))
+        self.refiner = self.base.copy().configure(**(default_schedule(self.base) if schedule is None else dict(schedule)))
         self._estimator = estimator
         self.reacquire_schedule = reacquire_schedule
         self.motion = motion
@@ -225,13 +242,14 @@ class Tracker:
     def estimator(self) -> Any:
         if self._estimator is None:
             from ..estimate.estimator import Estimator
-            from ..refine.dis import DisEstimator
 
             how = self.reacquire_schedule
             if how == "auto":
-                how = "track" if isinstance(getattr(self.base, "estimator", None), DisEstimator) else "full"
-            refiner = self.refiner if how == "track" else self.base
-            self._estimator = Estimator(objects=self.objects, refiner=refiner)
+                how = "track" if _is_dis(self.base) else "full"
+            if how == "track":  # the per-frame schedule as it is, also after a funnel's DIS
+                self._estimator = Estimator(objects=self.objects, refiner=self.refiner, fine_schedule=None)
+            else:
+                self._estimator = Estimator(objects=self.objects, refiner=self.base)
         return self._estimator
 
     def _predict(self, live: list[int]) -> np.ndarray:
