@@ -41,7 +41,7 @@ from cir.data.synth import generate
 from cir.eval.tracking import tracking_scores
 from cir.refine.dataset import make_refiner
 from cir.refine.presets import parse_overrides
-from cir.track import TRACK_SCHEDULE, Tracker
+from cir.track import Tracker, default_schedule
 from cir.track.dataset import track_dataset
 
 
@@ -114,7 +114,7 @@ def main() -> None:
                     items = [f for f in fields.split(":") if f and not f.startswith("reacquire=")]
                     reacquire = next((f.partition("=")[2] for f in fields.split(":") if f.startswith("reacquire=")),
                                      "auto")
-                    schedule = TRACK_SCHEDULE | parse_overrides(items, "--variants")
+                    schedule = default_schedule(refiner) | parse_overrides(items, "--variants")
 
                     def make(schedule=schedule, reacquire=reacquire):
                         return Tracker(objects=objects, refiner=refiner, schedule=schedule, motion=args.motion,
