@@ -152,6 +152,10 @@ def test_the_funnel_refines_the_best_coarse_results_with_the_refiner():
     assert fine.calls == [] and np.allclose(kept.poses[0], kept.coarse_poses[0, kept.ranks[0]])
     # what bench_estimate's accept sweep assumes: the kept pose is the best-agreeing coarse result
     assert kept.ranks[0] == np.nanargmax(kept.coarse_scores[0])
+    # without depth the masks' agreement is no evidence: every detection goes on to the refiner
+    cir.Estimator(objects=objects, refiner=fine, coarse=coarse, refine_top=3, accept_score=0.0).estimate(
+        rgb, None, K, [det])
+    assert [len(ids) for ids, _ in fine.calls] == [1]
 
 
 def test_the_image_is_checked_once_for_every_stage(monkeypatch):

@@ -91,12 +91,12 @@ def test_re_acquisition_refines_on_the_schedule_it_is_told(video):
     assert tracker.estimator.refiner is tracker.refiner and tracker.estimator.refiner.config.outer_loops == 1
     full = cir.Tracker(objects=objects, refiner=base, reacquire_schedule="full")
     assert full.estimator.refiner is base
-    learned = cir.Refiner(objects=objects)  # "auto": the learned model re-acquires as an Estimator of it would
-    track = cir.Tracker(objects=objects, refiner=learned, reacquire_schedule="track")
-    assert track.estimator.refiner is track.refiner
+    learned = cir.Refiner(objects=objects)  # "auto": the learned model re-acquires with the whole funnel
     auto = cir.Tracker(objects=objects, refiner=learned).estimator
-    assert auto.refiner.config == cir.Estimator(objects=objects, refiner=learned).refiner.config
-    assert auto.refiner.config != track.refiner.config and auto.coarse is not None
+    assert auto.refiner is learned and auto.coarse is not None
+    assert auto.refine_top == 4 and auto.accept_score is None and auto.fine_schedule is None
+    track = cir.Tracker(objects=objects, refiner=learned, reacquire_schedule="track")
+    assert track.estimator.refiner is track.refiner  # not the funnel's schedule either
 
 
 def test_the_per_frame_schedule_follows_the_refiner(video):

@@ -47,8 +47,9 @@ SYMMETRY_TOLERANCE = 0.75
 
 # The funnel's defaults (measured on seed 7 and the pybullet meshes, benchmarks/README.md "The fast
 # path"): DIS refines the best FUNNEL_TOP hypotheses (REFINE_TOP without a funnel); the network then
-# runs FUNNEL_SCHEDULE from DIS's pose (RGB-D; RGB keeps the refiner's own schedule, whose 7 views it
-# needs), and only for detections whose DIS result agrees less than FUNNEL_ACCEPT.
+# runs FUNNEL_SCHEDULE from DIS's pose, and only for detections whose DIS result agrees less than
+# FUNNEL_ACCEPT. Both are RGB-D only: RGB keeps the refiner's schedule, whose 7 views it needs, and
+# refines every detection, its agreement being the masks' alone.
 REFINE_TOP = 4
 FUNNEL_TOP = 3
 FUNNEL_SCHEDULE = {"outer_loops": 2, "num_views": 3, "skip_mm": None}
@@ -110,9 +111,9 @@ class Estimator:
             (the rest: mask and depth); 0 leaves texture out.
         fine_start: where ``refiner`` starts in a funnel: ``"coarse"`` (the coarse refiner's pose) or
             ``"hypothesis"`` (the hypothesis the coarse refiner picked it by).
-        accept_score: in a funnel, a detection whose best coarse result agrees with the observation at
-            least this well keeps it and skips ``refiner`` (default :data:`FUNNEL_ACCEPT`; None: every
-            detection goes on).
+        accept_score: in an RGB-D funnel, a detection whose best coarse result agrees with the observation
+            at least this well keeps it and skips ``refiner`` (default :data:`FUNNEL_ACCEPT`; None: every
+            detection goes on). Without depth every detection goes on.
         fine_schedule: in a funnel, ``RefineConfig`` fields of the RGB-D schedule ``refiner`` runs after
             the coarse refiner, on a copy (:meth:`cir.Refiner.copy`; default :data:`FUNNEL_SCHEDULE`); None:
             ``refiner`` as given.
@@ -286,7 +287,8 @@ class Estimator:
                 jobs = [(i, j) for i in range(M) for j in self._best(agreement[i], self.fine_top)]
                 # the final pick is among the finalists (a detection without any keeps its candidates)
                 candidates = jobs + [(i, j) for i, j in candidates if i not in {i2 for i2, _ in jobs}]
-                if self.accept_score is not None:  # good enough already: no fine refinement
+                if self.accept_score is not None and d is not None:  # good enough already: no fine refinement
+                    # (RGB's mask-only agreement is no such evidence: 0.635 -> 0.535 at 0.5 on seed 7)
                     jobs = [(i, j) for i, j in jobs if not np.nanmax(agreement[i]) >= self.accept_score]
                 if self.fine_start == "hypothesis":
                     for i, j in jobs:

@@ -95,9 +95,10 @@ class Tracker:
             refiner is chosen by ``reacquire_schedule``.
         reacquire_schedule: the default estimator's refinement: ``"track"``, the per-frame schedule (a
             rough pose suffices: the next frames refine it on); ``"full"``, ``refiner`` as it is (its own
-            schedule); ``"auto"`` (default): ``"track"`` for DIS flow, ``"full"`` for a learned model
-            (on the bench sequences DIS lost nothing at half the time; the learned model lost 10
-            points of AUC ADD, benchmarks/README.md).
+            schedule) through the estimator's whole funnel (4 hypotheses, none accepted from DIS
+            alone); ``"auto"`` (default): ``"track"`` for DIS flow, ``"full"`` for a learned model (on
+            the bench sequences DIS lost nothing at half the time; the learned model lost 10 points
+            of AUC ADD, benchmarks/README.md).
         motion: None or ``"constant_velocity"`` (each object's last frame-to-frame motion applied
             again before refining).
         min_in_view, min_depth_agreement, min_depth_support, max_step, min_score: the lost
@@ -241,15 +242,17 @@ class Tracker:
     @property
     def estimator(self) -> Any:
         if self._estimator is None:
-            from ..estimate.estimator import Estimator
+            from ..estimate.estimator import REFINE_TOP, Estimator
 
             how = self.reacquire_schedule
             if how == "auto":
                 how = "track" if _is_dis(self.base) else "full"
             if how == "track":  # the per-frame schedule as it is, also after a funnel's DIS
                 self._estimator = Estimator(objects=self.objects, refiner=self.refiner, fine_schedule=None)
-            else:
-                self._estimator = Estimator(objects=self.objects, refiner=self.base)
+            else:  # the whole funnel: a re-acquired pose is what the next frames start from (the
+                # estimator's cheaper default cost the learned tracker 10 points of AUC ADD)
+                self._estimator = Estimator(objects=self.objects, refiner=self.base, refine_top=REFINE_TOP,
+                                            accept_score=None, fine_schedule=None)
         return self._estimator
 
     def _predict(self, live: list[int]) -> np.ndarray:
