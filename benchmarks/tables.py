@@ -138,7 +138,7 @@ def estimate_table() -> str:
     def cells(result, r):
         refined = f"top {r['refine_top']}" + (f" by DIS, best {r['fine_top']} by {r['method']}"
                                                if r.get("fine_top") else f" by {r['method']}")
-        if r.get("fine_top") and r.get("fine_schedule"):
+        if r.get("fine_top") and r.get("fine_schedule") and r["mode"] == "rgbd":  # RGB keeps its schedule
             refined += " (" + ", ".join(f"{k}={v}" for k, v in r["fine_schedule"].items()) + ")"
         if r.get("fine_top") and r.get("accept_score") is not None:
             refined += f" where DIS agrees < {r['accept_score']:g}"
