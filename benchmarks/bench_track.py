@@ -15,7 +15,8 @@ truth of its scene's first frame. Per method, variant and thread count, side by 
   the refiner's default schedule, every object reported every frame.
 
 Scored with :func:`cir.eval.tracking.tracking_scores` (AUC x 100 in the table). Object-frames per
-second = objects x frames / wall seconds of the loop (reading the frames included).
+second = objects x frames / wall seconds of the loop (reading the frames included), after an
+untimed warm-up of each refiner (two frames), so that no variant pays for the first use.
 Writes benchmarks/out/NAME.json and .md.
 """
 from __future__ import annotations
@@ -67,6 +68,21 @@ def naive(ds, refiner, objects, starts, mode: str = "rgbd") -> tuple[list, int]:
     return rows, count
 
 
+def warm_up(ds, refiner, objects, starts, mode: str = "rgbd") -> None:
+    """An untimed start and update on the first scene's first two frames: the renderers and caches
+    the refiner builds on first use would otherwise count against the first variant only."""
+    scene_id, init = next(iter(starts.items()))
+    frames = sorted(im for s, im in ds.image_keys if s == scene_id)[:2]
+    tracker = Tracker(objects=objects, refiner=refiner)
+    for k, im_id in enumerate(frames):
+        image = ds.image(scene_id, im_id)
+        depth = image.depth() if mode == "rgbd" else None
+        if k == 0:
+            tracker.start(image.rgb(), depth, image.K, [e.obj_id for e in init], np.stack([e.pose for e in init]))
+        else:
+            tracker.update(image.rgb(), depth, image.K)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenes", type=int, default=2)
@@ -106,6 +122,7 @@ def main() -> None:
         for method in args.methods.split(","):
             refiner = make_refiner(objects, flow="dis" if method == "dis" else None,
                                    weights=None if method == "dis" else method)
+            warm_up(ds, refiner, objects, starts, args.mode)
             for variant in args.variants.split(";"):
                 name, _, fields = variant.partition("=")
                 load0 = os.getloadavg()[0]
