@@ -44,8 +44,8 @@ from .evidence import Evidence, evidence
 
 MOTIONS = (None, "constant_velocity")
 REACQUIRE_SCHEDULES = ("auto", "track", "full")
-# RefineConfig fields of the per-frame refinement. DIS with one view: 2.8x the object-frames per second
-# of three on the bench sequences, for 1.5 points of AUC ADD (benchmarks/README.md "Tracking")
+# RefineConfig fields of the per-frame refinement. DIS with one view: about twice the object-frames
+# per second of three on the bench sequences, for 1.5 points of AUC ADD (benchmarks/README.md)
 TRACK_SCHEDULE = {"outer_loops": 1, "num_views": 3}
 DIS_TRACK_SCHEDULE = {"outer_loops": 1, "num_views": 1}
 
