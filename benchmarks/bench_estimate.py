@@ -52,6 +52,7 @@ import cir
 from cir.data.bop import BopDataset
 from cir.data.results import PoseEstimate
 from cir.data.synth import generate
+from cir.estimate.cli_estimate import parse_accept_score
 from cir.estimate.dataset import estimate_dataset
 from cir.data.detections import filter_detections
 from cir.estimate.estimator import STAGES, Estimator, funnel_schedule
@@ -277,13 +278,11 @@ def check_configs(spec: str) -> None:
         fields = config.split(":")
         if len(fields) < 4:
             raise SystemExit(f"--configs: {config!r} is not METHOD:MODE:HYPOTHESES:TOP_K[:...]")
-        if len(fields) > 7 and fields[7] and fields[7] != "none":
+        if len(fields) > 7 and fields[7]:
             try:
-                ok = 0.0 <= float(fields[7]) <= 1.0
+                parse_accept_score(fields[7])
             except ValueError:
-                ok = False
-            if not ok:
-                raise SystemExit(f"--configs: {config!r}: ACCEPT must be a number in [0, 1] or 'none'")
+                raise SystemExit(f"--configs: {config!r}: ACCEPT must be a number in [0, 1] or 'none'") from None
         if len(fields) > 8 and fields[8] and fields[8] not in FINE_SCHEDULES:
             raise SystemExit(f"--configs: {config!r}: FINE must be one of {', '.join(FINE_SCHEDULES)}")
 
@@ -291,12 +290,11 @@ def check_configs(spec: str) -> None:
 def parse_thresholds(spec: str) -> list[float]:
     """``'0.5,0.7'`` -> [0.5, 0.7]; each in [0, 1] (accept_score's range)."""
     try:
-        values = [float(v) for v in spec.split(",") if v.strip()]
-    except ValueError:
-        raise SystemExit(f"--accept-sweep: {spec!r} is not a comma-separated list of numbers") from None
-    bad = [v for v in values if not 0.0 <= v <= 1.0]
-    if bad or not values:
-        raise SystemExit(f"--accept-sweep: thresholds must be numbers in [0, 1], got {spec!r}")
+        values = [parse_accept_score(v, "--accept-sweep", allow_none=False) for v in spec.split(",") if v.strip()]
+    except ValueError as err:
+        raise SystemExit(f"{err} (a comma-separated list of thresholds)") from None
+    if not values:
+        raise SystemExit(f"--accept-sweep: no thresholds in {spec!r}")
     return values
 
 

@@ -293,11 +293,16 @@ def test_estimate_cli_funnel_options():
     """--fine-schedule and --set: the fields a user set stay theirs; --accept-score 'none' is None."""
     import argparse
 
-    from cir.estimate.cli_estimate import _accept_score, _fine_schedule
+    from cir.estimate.cli_estimate import _fine_schedule, parse_accept_score
     from cir.estimate.estimator import FUNNEL_SCHEDULE
 
     args = argparse.Namespace(fine_schedule="funnel", schedule=["outer_loops=3"])
     assert _fine_schedule(args) == {k: v for k, v in FUNNEL_SCHEDULE.items() if k != "outer_loops"}
     assert _fine_schedule(argparse.Namespace(fine_schedule="funnel", schedule=[])) == FUNNEL_SCHEDULE
     assert _fine_schedule(argparse.Namespace(fine_schedule="refiner", schedule=[])) is None
-    assert _accept_score("none") is None and _accept_score("0.25") == 0.25
+    assert parse_accept_score("none") is None and parse_accept_score("0.25") == 0.25
+    for text in ("1.5", "-0.1", "nan", "high"):
+        with pytest.raises(ValueError, match="--accept-score must be a number in"):
+            parse_accept_score(text)
+    with pytest.raises(ValueError, match="--sweep must be a number in \\[0, 1\\], got 'none'"):
+        parse_accept_score("none", "--sweep", allow_none=False)

@@ -231,5 +231,7 @@ def test_funnel_defaults_and_the_fine_schedule():
     # without a funnel: every hypothesis by the refiner as it is
     plain = cir.Estimator(objects=objects, refiner=fine, coarse=None)
     assert plain.refine_top == REFINE_TOP and plain.refiner is fine
+    # the schedule recorded is the one applied: none without a funnel
+    assert est.fine_schedule == FUNNEL_SCHEDULE and plain.fine_schedule is None
     with pytest.raises(ValueError, match="num_view"):
         cir.Estimator(objects=objects, refiner=fine, coarse=coarse, fine_schedule={"num_view": 3})

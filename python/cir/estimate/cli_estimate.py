@@ -55,7 +55,7 @@ def _check_options(args: argparse.Namespace) -> str | None:
         if value is not None and value < low:
             return f"{name} must be {'at least 1' if low else '0 or more'}, got {value}"
     try:
-        _accept_score(args.accept_score)
+        parse_accept_score(args.accept_score)
     except ValueError as err:
         return str(err)
     if not np.isfinite(args.min_score):
@@ -63,16 +63,20 @@ def _check_options(args: argparse.Namespace) -> str | None:
     return None
 
 
-def _accept_score(text: str) -> float | None:
-    """``--accept-score``: a number in [0, 1] or 'none'."""
-    if text.strip().lower() == "none":
+def parse_accept_score(text: str, name: str = "--accept-score", allow_none: bool = True) -> float | None:
+    """An acceptance threshold given as text: a number in [0, 1], or 'none' (None) where allowed.
+
+    ValueError naming ``name`` and the text otherwise.
+    """
+    if allow_none and text.strip().lower() == "none":
         return None
     try:
         value = float(text)
     except ValueError:
         value = float("nan")
     if not 0.0 <= value <= 1.0:
-        raise ValueError(f"--accept-score must be a number in [0, 1] or 'none', got {text!r}")
+        allowed = "a number in [0, 1] or 'none'" if allow_none else "a number in [0, 1]"
+        raise ValueError(f"{name} must be {allowed}, got {text!r}")
     return value
 
 
@@ -113,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
             torch.set_num_threads(args.threads)
         funnel = {"fine_top": args.fine_top} if args.fine_top else {"coarse": None}
         estimator = Estimator(objects=objects, refiner=refiner, hypotheses=args.hypotheses,
-                              refine_top=args.refine_top, accept_score=_accept_score(args.accept_score),
+                              refine_top=args.refine_top, accept_score=parse_accept_score(args.accept_score),
                               fine_schedule=_fine_schedule(args), **funnel)
         say(f"{len(kept)} of {len(dets)} detection(s) kept" + (" (targets)" if targets is not None else "")
             + f", {len(estimator.grid)} rotation hypotheses")

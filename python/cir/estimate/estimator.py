@@ -116,7 +116,8 @@ class Estimator:
             detection goes on). Without depth every detection goes on.
         fine_schedule: in a funnel, ``RefineConfig`` fields of the RGB-D schedule ``refiner`` runs after
             the coarse refiner, on a copy (:meth:`cir.Refiner.copy`; default :data:`FUNNEL_SCHEDULE`); None:
-            ``refiner`` as given.
+            ``refiner`` as given. The attribute holds the fields applied: None where there is no funnel or
+            ``refiner`` has no ``copy``.
     """
 
     def __init__(self, objects: Any = None, refiner: Any = None, *, hypotheses: int = DEFAULT_HYPOTHESES,
@@ -156,7 +157,8 @@ class Estimator:
                             f"got {fine_schedule!r}")
         if refine_top is None:
             refine_top = FUNNEL_TOP if coarse is not None else REFINE_TOP
-        if coarse is not None and refine_top and fine_schedule and callable(getattr(refiner, "copy", None)):
+        applies = coarse is not None and refine_top and fine_schedule and callable(getattr(refiner, "copy", None))
+        if applies:
             refiner = refiner.copy().configure("rgbd", **fine_schedule)  # names a bad field
         self.objects = objects
         self.refiner = refiner
@@ -167,7 +169,7 @@ class Estimator:
         self.appearance_weight = float(appearance_weight)
         self.fine_start = fine_start
         self.accept_score = accept_score
-        self.fine_schedule = dict(fine_schedule) if fine_schedule is not None else None
+        self.fine_schedule = dict(fine_schedule) if applies else None  # what the refiner runs, not what was asked
         self.grid = rotation_grid(hypotheses)  # validates the count
         self.spacing = grid_spacing(hypotheses)
         self.scorer = HypothesisScorer(objects, resolution=resolution, n_points=n_points,
