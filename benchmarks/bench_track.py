@@ -147,20 +147,23 @@ def main() -> None:
                 wall = time.perf_counter() - start
                 scores = tracking_scores(ds, ests).to_json()
                 row = {"method": method, "variant": variant, "mode": args.mode, "threads": threads, "motion": args.motion,
-                       "auc_add": scores["auc_add"], "auc_adds": scores["auc_adds"],
+                       "auc_add": scores["auc_add"], "auc_adds": scores["auc_adds"], "auc_add_s": scores["auc_add_s"],
+                       "symmetric": scores["symmetric"], "per_object": scores["per_object"],
                        "object_frames": object_frames, "rows": len(ests), "seconds": wall,
                        "object_frames_per_s": object_frames / wall, "returns": scores["returns"],
                        "recovered": scores["recovered"], "frames_to_recover_max": scores["frames_to_recover_max"],
                        "loadavg_start": load0, "loadavg_end": os.getloadavg()[0], **stages}
                 rows.append(row)
                 print(f"{method:12s} {variant:8s} {threads} thr  ADD {100 * row['auc_add']:6.2f}  ADD-S "
-                      f"{100 * row['auc_adds']:6.2f}  {row['object_frames_per_s']:6.2f} obj-frames/s  "
+                      f"{100 * row['auc_adds']:6.2f}  ADD(-S) {100 * row['auc_add_s']:6.2f}  "
+                      f"{row['object_frames_per_s']:6.2f} obj-frames/s  "
                       f"recovered {row['recovered']}/{row['returns']} (max {row['frames_to_recover_max']} frames)"
                       + "".join(f"  {k[2:]} {v:.1f} s" for k, v in stages.items()), flush=True)
-    table = markdown_table(["method", "variant", "threads", "AUC ADD", "AUC ADD-S", "object-frames/s",
+    table = markdown_table(["method", "variant", "threads", "AUC ADD", "AUC ADD-S", "AUC ADD(-S)", "object-frames/s",
                             "recovered (max frames)"],
                            [[r["method"], r["variant"], r["threads"], f"**{100 * r['auc_add']:.1f}**",
-                             f"**{100 * r['auc_adds']:.1f}**", f"{r['object_frames_per_s']:.2f}",
+                             f"**{100 * r['auc_adds']:.1f}**", f"**{100 * r['auc_add_s']:.1f}**",
+                             f"{r['object_frames_per_s']:.2f}",
                              f"{r['recovered']}/{r['returns']} ({r['frames_to_recover_max']})"] for r in rows])
     print(table)
     command = "python benchmarks/bench_track.py " + shlex.join(sys.argv[1:])

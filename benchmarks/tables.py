@@ -200,9 +200,11 @@ def track_table() -> str:
         most = "—" if r.get("frames_to_recover_max") is None else str(r["frames_to_recover_max"])
         return [f"seed {data['seed']}, {data['scenes']} x {data['frames']} frames, {data['objects']} objects",
                 r["method"], r.get("mode", "rgbd"), r["variant"], str(r["threads"]), f"**{100 * r['auc_add']:.1f}**",
-                f"**{100 * r['auc_adds']:.1f}**", f"{r['object_frames_per_s']:.2f}",
+                f"**{100 * r['auc_adds']:.1f}**",
+                "—" if r.get("auc_add_s") is None else f"**{100 * r['auc_add_s']:.1f}**", f"{r['object_frames_per_s']:.2f}",
                 f"{r['recovered']} of {r['returns']} ({most})"]
-    return _table(["sequences", "method", "mode", "variant", "threads", "AUC ADD", "AUC ADD-S", "object-frames/s",
+    return _table(["sequences", "method", "mode", "variant", "threads", "AUC ADD", "AUC ADD-S", "AUC ADD(-S)",
+                   "object-frames/s",
                    "re-acquired (most frames)", "command"], "track_*.json", cells)
 
 

@@ -222,9 +222,9 @@ def test_cli_tracking_metrics_in_the_table_and_the_json(dataset, tmp_path, capsy
                "--out", str(out), "--no-progress", "--tracking"])
     assert rc == 0
     printed = capsys.readouterr().out
-    assert "ADD-S" in printed and "100.00" in printed
+    assert "ADD-S" in printed and "100.00" in printed and "ADD(-S) (ADD-S for the symmetric objects): 100.00" in printed
     tracking = json.loads(out.read_text())["tracking"]
-    assert tracking["auc_add"] == tracking["auc_adds"] == 1.0 and tracking["missing"] == 0
+    assert tracking["auc_add"] == tracking["auc_adds"] == tracking["auc_add_s"] == 1.0 and tracking["missing"] == 0
     assert tracking["object_frames"] >= 1
 
 

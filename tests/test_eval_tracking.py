@@ -59,6 +59,7 @@ class _Image:
 class _Obj:
     points: np.ndarray
     diameter: float
+    is_symmetric: bool = False
 
 
 @dataclass
@@ -114,3 +115,21 @@ def test_tracking_scores_count_lost_frames_and_the_frames_to_recover():
     scores = tracking_scores(ds, [e for e in ests if not (e.im_id == 4 and e.obj_id == 1)])
     assert scores.missing == 1 and scores.recoveries[0]["frames"] is None
     assert scores.to_json()["recovered"] == 0 and scores.to_json()["returns"] == 1
+
+
+def test_add_s_scores_symmetric_objects_by_adds_and_the_others_by_add():
+    """A symmetric object turned by its symmetry: right by ADD-S, wrong by ADD; ADD(-S) counts it right,
+    and the same turn of an object without symmetries stays wrong."""
+    ring = np.array([[np.cos(a), np.sin(a), 0.0] for a in np.linspace(0, 2 * np.pi, 64, endpoint=False)]) * 0.08
+    turn = np.eye(4)
+    turn[:3, :3] = [[-1, 0, 0], [0, -1, 0], [0, 0, 1]]  # half a turn about z: a symmetry of the ring
+    for symmetric in (True, False):
+        ds = _Sequence()
+        ds.load_objects = lambda n_points=1000, s=symmetric: {1: _Obj(ring, 0.1, is_symmetric=s)}
+        for i in range(3):
+            ds.frames[i] = _Image([_Inst(1, _pose(0.0), 1.0)])
+        scores = tracking_scores(ds, [_Est(1, i, 1, _pose(0.0) @ turn) for i in range(3)])
+        assert scores.auc_adds == pytest.approx(1.0, abs=1e-6) and scores.auc_add == 0.0
+        assert scores.auc_add_s == (pytest.approx(1.0, abs=1e-6) if symmetric else 0.0)
+        assert scores.symmetric == ([1] if symmetric else [])
+        assert scores.to_json()["auc_add_s"] == scores.auc_add_s

@@ -142,8 +142,10 @@ def format_tracking(tracking) -> str:
     lines = [f"tracking: {tracking.frames} object-frames, {tracking.missing} without an estimate",
              f"{'object':>8} {'ADD':>7} {'ADD-S':>7} {'frames':>7}", "-" * 32]
     for obj_id, row in tracking.per_object.items():
-        lines.append(f"{obj_id:>8} {100 * row['auc_add']:7.2f} {100 * row['auc_adds']:7.2f} {row['frames']:7d}")
-    lines += ["-" * 32, f"{'all':>8} {100 * tracking.auc_add:7.2f} {100 * tracking.auc_adds:7.2f} {tracking.frames:7d}"]
+        mark = "  (symmetric)" if obj_id in tracking.symmetric else ""
+        lines.append(f"{obj_id:>8} {100 * row['auc_add']:7.2f} {100 * row['auc_adds']:7.2f} {row['frames']:7d}{mark}")
+    lines += ["-" * 32, f"{'all':>8} {100 * tracking.auc_add:7.2f} {100 * tracking.auc_adds:7.2f} {tracking.frames:7d}",
+              f"ADD(-S) (ADD-S for the symmetric objects): {100 * tracking.auc_add_s:.2f}"]
     summary = tracking.to_json()
     if summary["returns"]:
         lines.append(f"returns into view: {summary['returns']}, recovered {summary['recovered']}, frames to recover: "

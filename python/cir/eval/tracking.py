@@ -5,6 +5,9 @@ The conventions of YCB-Video and YCBInEOAT, which pose trackers report:
 * **ADD**: the mean distance between the model's points in the estimated and the true pose;
 * **ADD-S**: the mean, over the points in the estimated pose, of the distance to the nearest point
   in the true pose (for symmetric objects, where the corresponding point is ill-defined);
+* **ADD(-S)**: ADD for an object without symmetries, ADD-S for one with (the LineMOD / DenseFusion
+  convention): where an object looks the same in several poses, ADD charges a tracker for
+  picking a different one of them, which no image can tell apart;
 * **AUC**: the area under the curve of the share of frames whose error is below a threshold, for
   thresholds from 0 to 10 cm, divided by 10 cm (in [0, 1]; papers print it x 100); that is the
   mean over frames of max(0, 10 cm - error) / 10 cm. The datasets' toolkits integrate the curve
@@ -72,10 +75,13 @@ class TrackingScores:
     recoveries: list[dict] = field(default_factory=list)  # one per return into view: scene, obj_id, im_id, frames
     frames: int = 0  # object-frames scored (ground-truth instances at least VISIBLE in view)
     missing: int = 0  # of them without an estimate
+    auc_add_s: float = 0.0  # ADD(-S): ADD-S for the symmetric objects, ADD for the others
+    symmetric: list[int] = field(default_factory=list)  # the obj_ids scored by ADD-S in ADD(-S)
 
     def to_json(self) -> dict[str, Any]:
         recovered = [r["frames"] for r in self.recoveries if r["frames"] is not None]
-        return {"auc_add": self.auc_add, "auc_adds": self.auc_adds, "object_frames": self.frames,
+        return {"auc_add": self.auc_add, "auc_adds": self.auc_adds, "auc_add_s": self.auc_add_s,
+                "symmetric": self.symmetric, "object_frames": self.frames,
                 "missing": self.missing, "per_object": {str(k): v for k, v in self.per_object.items()},
                 "returns": len(self.recoveries), "recovered": len(recovered),
                 "frames_to_recover_max": max(recovered) if recovered else None,
@@ -150,5 +156,8 @@ def tracking_scores(dataset: Any, estimates: Sequence[Any], *, max_error: float 
             rec.pop("_count", None)
     per_object = {o: {"auc_add": auc(a, max_error), "auc_adds": auc(s, max_error), "frames": len(a)}
                   for o, (a, s) in sorted(per_obj.items())}
+    symmetric = sorted(o for o in per_obj if getattr(objects[o], "is_symmetric", False))
+    add_s = [e for o, (a, s) in per_obj.items() for e in (s if o in symmetric else a)]
     return TrackingScores(auc(add_all, max_error), auc(adds_all, max_error), per_object, recoveries,
-                          frames=len(add_all), missing=missing)
+                          frames=len(add_all), missing=missing, auc_add_s=auc(add_s, max_error), symmetric=symmetric)
+
