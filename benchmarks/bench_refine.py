@@ -75,7 +75,8 @@ def main() -> None:
                          "(values: numbers, AxB, none, true/false) "
                          "(RefineConfig fields, and the learned estimators' precision:float32|bfloat16|mixed|auto; 'base=' is the "
                          "preset as it is), e.g. "
-                         "'base=;fast=stop_mm:1,object_batch:1,crop_size:160x120'")
+                         "'base=;fast=stop_mm:1,object_batch:1,crop_size:160x120'; NAME@METHOD=... runs for that "
+                         "method only (METHOD as given in --methods, or its file name)")
     ap.add_argument("--data", default=None, help="reuse/keep the synthetic dataset here")
     ap.add_argument("--winograd", choices=("auto", "on", "off"), default="auto",
                     help="the learned estimators' NNPACK 3x3 convolutions (NetworkEstimator.winograd; "
@@ -99,8 +100,10 @@ def main() -> None:
     score_s = time.perf_counter() - t0
     rows = []
     variants = parse_variants(args.variants)
-    for method, preset, (variant, changes) in ((m, p, v) for m in args.methods.split(",")
-                                               for p in args.presets.split(",") for v in variants.items()):
+    methods = args.methods.split(",")
+    runs = variant_runs(methods, variants)
+    for method, preset, (variant, changes) in ((m, p, v) for m in methods
+                                               for p in args.presets.split(",") for v in runs[m]):
         for mode, nthreads in ((m, t) for m in args.modes.split(",") for t in threads):
             torch.set_num_threads(nthreads)
             refiner = (make_refiner(objects, flow="dis", preset=preset) if method == "dis"
@@ -214,6 +217,23 @@ def set_estimator_fields(refiner, fields: dict) -> None:
         for key, value in fields.items():
             if hasattr(estimator, key):
                 setattr(estimator, key, value)
+
+
+def variant_runs(methods: list[str], variants: dict[str, dict]) -> dict[str, list[tuple[str, dict]]]:
+    """Per method, its (variant name, changes): every unscoped variant, and those named ``NAME@METHOD``
+    for it. SystemExit, before any run, naming a scope that matches no method or a method left without one."""
+    runs: dict[str, list[tuple[str, dict]]] = {m: [] for m in methods}
+    for key, changes in variants.items():
+        name, _, scope = key.partition("@")
+        matched = [m for m in methods if not scope or scope in (m, os.path.basename(m))]
+        if not matched:
+            raise SystemExit(f"--variants: {key!r} names method {scope!r}, which is not in --methods {','.join(methods)}")
+        for m in matched:
+            runs[m].append((name, changes))
+    empty = [m for m in methods if not runs[m]]
+    if empty:
+        raise SystemExit(f"--variants: no variant runs for method(s) {', '.join(empty)}")
+    return runs
 
 
 def parse_variants(spec: str | None) -> dict[str, dict]:
