@@ -45,3 +45,19 @@ def synth_dataset(tmp_path_factory, name: str, **kwargs):
     root = tmp_path_factory.mktemp(name)
     generate(root, **{"scenes": 1, "progress": False, **kwargs})
     return BopDataset(root)
+
+
+def load_benchmark(name: str):
+    """A script of benchmarks/ as a module (its own helpers such as _report importable while it loads)."""
+    import importlib.util
+    import sys
+
+    folder = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks")
+    sys.path.insert(0, folder)
+    try:
+        spec = importlib.util.spec_from_file_location(name, os.path.join(folder, f"{name}.py"))
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(folder)
+    return module

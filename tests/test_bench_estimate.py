@@ -1,25 +1,14 @@
 """bench_estimate's accept sweep: the picks an ``accept_score`` would give, from one funnel run."""
-import importlib.util
-import os
-import sys
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from conftest import load_benchmark
 
 
 @pytest.fixture(scope="module")
 def bench():
-    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))  # its own helpers (_report)
-    try:
-        spec = importlib.util.spec_from_file_location("bench_estimate", os.path.join(ROOT, "benchmarks", "bench_estimate.py"))
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-    finally:
-        sys.path.remove(os.path.join(ROOT, "benchmarks"))
-    return module
+    return load_benchmark("bench_estimate")
 
 
 def _pose(x: float) -> np.ndarray:

@@ -1,23 +1,12 @@
 """bench_refine's variants: schedule changes for every method, or scoped to one with NAME@METHOD."""
-import importlib.util
-import os
-import sys
 
 import pytest
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from conftest import load_benchmark
 
 
 @pytest.fixture(scope="module")
 def bench():
-    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))  # its own helpers (_report)
-    try:
-        spec = importlib.util.spec_from_file_location("bench_refine", os.path.join(ROOT, "benchmarks", "bench_refine.py"))
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-    finally:
-        sys.path.remove(os.path.join(ROOT, "benchmarks"))
-    return module
+    return load_benchmark("bench_refine")
 
 
 def test_scoped_variants_run_for_their_method_only(bench):

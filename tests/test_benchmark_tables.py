@@ -2,21 +2,18 @@
 and every result file there matches the schema."""
 import fnmatch
 import glob
-import importlib.util
 import json
 import os
 
 import pytest
+from conftest import load_benchmark
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 @pytest.fixture(scope="module")
 def tables():
-    spec = importlib.util.spec_from_file_location("tables", os.path.join(ROOT, "benchmarks", "tables.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("tables")
 
 
 def test_results_are_kept_for_the_package_version(tables):
