@@ -160,4 +160,3 @@ def tracking_scores(dataset: Any, estimates: Sequence[Any], *, max_error: float 
     add_s = [e for o, (a, s) in per_obj.items() for e in (s if o in symmetric else a)]
     return TrackingScores(auc(add_all, max_error), auc(adds_all, max_error), per_object, recoveries,
                           frames=len(add_all), missing=missing, auc_add_s=auc(add_s, max_error), symmetric=symmetric)
-
