@@ -9,9 +9,9 @@ CROP = dict(crop_width=96, crop_height=64)  # a 16 x 24 grid: the small preset's
 TINY_SMALL = replace(NetworkConfig.small(), **CROP)
 
 
-def make_dataset(root, split="train", images=2):
+def make_dataset(root, split="train", images=2, first_obj_id=1, seed=0):
     from cir.data.synth import generate
 
     generate(root, scenes=1, images=images, width=160, height=120, num_procedural=2, objects_per_image=(1, 2),
-             split=split, seed=0, progress=False)
+             split=split, seed=seed, first_obj_id=first_obj_id, progress=False)
     return root

@@ -156,6 +156,26 @@ def test_objects_from_a_models_folder(tmp_path, synth_root):
     assert open(os.path.join(out, "models", "obj_000001.ply"), "rb").read() == open(src, "rb").read()
 
 
+def test_first_obj_id_moves_the_ids_and_keeps_the_shapes(tmp_path, synth_root, capsys):
+    from cir.data.procedural import procedural_objects
+
+    a, b = procedural_objects(3, seed=4), procedural_objects(3, seed=4, first_id=101)
+    assert sorted(a) == [1, 2, 3] and sorted(b) == [101, 102, 103]
+    for i in (1, 2, 3):
+        assert np.array_equal(a[i].mesh.vertices, b[i + 100].mesh.vertices)
+    out = str(tmp_path / "moved")
+    assert main(["synth", out, "--first-obj-id", "101", "--num-objects", "2", "--images", "1",
+                 "--width", "160", "--height", "120", "--quiet"]) == 0
+    ds = BopDataset(out, "test")
+    assert sorted(ds.obj_ids) == [101, 102]
+    assert {i.obj_id for i in ds.image(1, 0).instances} <= {101, 102}
+    with pytest.raises(ValueError, match="first_id must be an int"):
+        procedural_objects(2, first_id=0)
+    assert main(["synth", str(tmp_path / "v"), "--first-obj-id", "5", "--objects",
+                 os.path.join(synth_root, "models"), "--quiet"]) == 2
+    assert "first_obj_id applies to procedural objects" in capsys.readouterr().err
+
+
 def test_bad_arguments(tmp_path, capsys):
     assert main(["synth", str(tmp_path / "x"), "--scenes", "0", "--quiet"]) == 2  # usage error: exit 2, as every command
     assert "scenes must be at least 1" in capsys.readouterr().err

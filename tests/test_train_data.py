@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from _train_data import make_dataset
-from cir.train.data import NO_AUGMENT, AugmentConfig, InstanceSampler, augment, fill_depth_holes
+from cir.train.data import NO_AUGMENT, AugmentConfig, InstanceSampler, MixedSampler, augment, fill_depth_holes
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -109,3 +109,30 @@ def test_hue_and_sharpness():
                        (dict(background_prob=-0.1), "background_prob")):
         with pytest.raises(ValueError, match=match):
             AugmentConfig(**bad).validate()
+
+
+def test_a_mix_draws_every_dataset_by_weight_and_needs_disjoint_ids(tmp_path):
+    from cir.data.bop import BopDataset
+
+    a = InstanceSampler(BopDataset(make_dataset(tmp_path / "a", images=3), "train"), augment=NO_AUGMENT)
+    b = InstanceSampler(BopDataset(make_dataset(tmp_path / "b", images=3, first_obj_id=11, seed=1), "train"),
+                        augment=NO_AUGMENT)
+    mix = MixedSampler([a, b], weights=[1, 3])
+    assert mix.obj_ids == a.obj_ids + b.obj_ids and len(mix) == len(a) + len(b)
+    ids = [s.obj_id for s in mix.batch(np.random.default_rng(0), 200)]
+    from_b = sum(i >= 11 for i in ids) / len(ids)
+    assert 0.65 < from_b < 0.85  # 3 of 4 samples from b
+    clash = InstanceSampler(BopDataset(make_dataset(tmp_path / "c", seed=2), "train"))
+    with pytest.raises(ValueError, match=r"object id 1 is in both .*a and .*c.*--first-obj-id"):
+        MixedSampler([a, clash])
+    with pytest.raises(ValueError, match="2 positive numbers"):
+        MixedSampler([a, b], weights=[1, 0])
+    bad = a.items[0][:2]  # a failed image is reported with its dataset
+    a.bad_images[bad] = "broken"
+    messages = []
+    mix.log = messages.append
+    a.log("scene 1 image 0: broken")
+    assert list(mix.bad_images) == [(str(tmp_path / "a"), *bad)]
+    assert messages == [f"{tmp_path / 'a'}: scene 1 image 0: broken"]
+    even = MixedSampler([a, b])  # default: by instances
+    assert np.allclose(even.weights, [len(a) / len(even), len(b) / len(even)])

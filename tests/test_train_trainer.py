@@ -194,3 +194,23 @@ def test_init_from_warm_starts_an_rgb_run_and_its_errors(dataset, tmp_path, caps
     assert main(["train", dataset, "--out", str(tmp_path / "d"), "--split", "train", "--init-from",
                  str(tmp_path / "missing.pth"), "--steps", "1", "--no-progress"]) == 2
     assert "init_from: no weights file" in capsys.readouterr().err
+
+
+def test_a_run_trains_on_a_mix_of_datasets(dataset, tmp_path, capsys):
+    other = str(make_dataset(tmp_path / "other", first_obj_id=21, seed=3))
+    trainer = Trainer(_config([dataset, other], tmp_path / "mix", steps=2, dataset_weights=[1.0, 1.0]))
+    assert sorted(trainer.objects) == trainer.sampler.obj_ids and max(trainer.objects) > 20
+    trainer.fit()
+    assert trainer.step == 2
+    restricted = Trainer(_config([dataset, other], tmp_path / "one", obj_ids=[21]))
+    assert restricted.sampler.obj_ids == [21]
+    common = ["--split", "train", "--out", str(tmp_path / "cli"), "--steps", "1", "--no-progress", "--crop", "96", "64"]
+    assert main(["train", dataset, other, *common, "--dataset-weights", "1"]) == 2
+    assert "dataset_weights must be 2 positive numbers" in capsys.readouterr().err
+    assert main(["train", dataset, dataset, *common]) == 2
+    assert "names a dataset twice" in capsys.readouterr().err
+    assert main(["train", dataset, other, *common, "--obj-ids", "99"]) == 2
+    assert "unknown object(s) [99]" in capsys.readouterr().err
+    clash = str(make_dataset(tmp_path / "clash", seed=4))
+    assert main(["train", dataset, clash, *common]) == 2
+    assert "disjoint object ids" in capsys.readouterr().err

@@ -287,13 +287,19 @@ def procedural_object(obj_id: int, rng: np.random.Generator, kind: str | None = 
     return make_object(mesh, obj_id, info=info, info_scale=0.001)
 
 
-def procedural_objects(count: int = 8, seed: int = 0, variety: str = "basic") -> dict[int, ObjectModel]:
-    """``count`` objects with ids 1..count, covering every shape family, deterministic in ``seed``.
+def procedural_objects(count: int = 8, seed: int = 0, variety: str = "basic",
+                       first_id: int = 1) -> dict[int, ObjectModel]:
+    """``count`` objects with ids first_id..first_id + count - 1, covering every shape family,
+    deterministic in ``seed`` (the ids do not change the shapes).
 
     The first two rounds of the families are textured, then not; later objects toss a coin.
+    ``first_id`` > 1 keeps the ids of two datasets apart, so one run can train on both.
     """
     if count < 1:
         raise ValueError(f"count must be at least 1, got {count}")
+    if isinstance(first_id, bool) or not isinstance(first_id, (int, np.integer)) or not 1 <= first_id <= 999_999 - count + 1:
+        raise ValueError(f"first_id must be an int in [1, {999_999 - count + 1}] (BOP writes 6-digit object ids), "
+                         f"got {first_id!r}")
     if variety not in VARIETIES:
         raise ValueError(f"variety must be one of {VARIETIES}, got {variety!r}")
     kinds = KINDS if variety == "basic" else RICH_KINDS
@@ -302,5 +308,6 @@ def procedural_objects(count: int = 8, seed: int = 0, variety: str = "basic") ->
     for i in range(count):
         kind = kinds[i % len(kinds)]
         textured = (i // len(kinds)) % 2 == 0 if i < 2 * len(kinds) else None
-        out[i + 1] = procedural_object(i + 1, rng, kind=kind, textured=textured, variety=variety)
+        obj_id = int(first_id) + i
+        out[obj_id] = procedural_object(obj_id, rng, kind=kind, textured=textured, variety=variety)
     return out

@@ -260,6 +260,7 @@ def generate(
     objects_per_image: tuple[int, int] = (3, 8),
     variety: str = "basic",
     video: bool = False,
+    first_obj_id: int = 1,
     progress: bool = True,
 ) -> SynthSummary:
     """Write a complete BOP-format dataset to ``out``.
@@ -274,6 +275,8 @@ def generate(
         variety: ``"basic"`` or ``"rich"`` objects and scenes (see the module docstring).
         video: each scene a sequence of ``images`` frames with a moving camera and moving objects
             (:mod:`cir.data.sequences`); ``objects_per_image`` then counts the objects of a sequence.
+        first_obj_id: the procedural objects' first id; datasets with disjoint ids can be trained on
+            together (``cir train A B``).
     """
     from tqdm import tqdm
 
@@ -283,12 +286,14 @@ def generate(
     lo, hi = objects_per_image
     if not 1 <= lo <= hi:
         raise ValueError(f"objects_per_image must be 1 <= min <= max, got {objects_per_image}")
+    if first_obj_id != 1 and objects != "procedural":
+        raise ValueError(f"first_obj_id applies to procedural objects; the models folder {objects!r} names its own ids")
     out = os.fspath(out)
     start = time.perf_counter()
     os.makedirs(out, exist_ok=True)
     models_dir = os.path.join(out, "models")
     if objects == "procedural":
-        models = procedural_objects(num_procedural, seed=seed, variety=variety)
+        models = procedural_objects(num_procedural, seed=seed, variety=variety, first_id=first_obj_id)
         write_models(models_dir, models)
     else:
         models = load_objects(objects)
@@ -342,6 +347,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--height", type=int, default=480)
     parser.add_argument("--split", default="test", help="split folder name (default 'test')")
     parser.add_argument("--num-objects", type=int, default=10, help="number of procedural objects (default 10)")
+    parser.add_argument("--first-obj-id", type=int, default=1, metavar="ID",
+                        help="id of the first procedural object (default 1); datasets with disjoint ids can be "
+                             "trained on together")
     parser.add_argument("--min-per-image", type=int, default=3)
     parser.add_argument("--max-per-image", type=int, default=8)
     parser.add_argument("--variety", choices=VARIETIES, default="basic",
@@ -370,7 +378,7 @@ def run(args: argparse.Namespace) -> int:
             args.out, objects=args.objects, scenes=args.scenes, images=args.images, seed=args.seed,
             width=args.width, height=args.height, split=args.split, num_procedural=args.num_objects,
             objects_per_image=(args.min_per_image, args.max_per_image), variety=args.variety, video=args.video,
-            progress=not args.quiet,
+            first_obj_id=args.first_obj_id, progress=not args.quiet,
         )
     except (ValueError, KeyError, OSError, RuntimeError) as err:
         print(f"cir synth: error: {err}", file=sys.stderr)

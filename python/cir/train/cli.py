@@ -14,7 +14,12 @@ from .step import BACKENDS
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("dataset", help="BOP dataset root (camera.json, models/, the split folders)")
+    parser.add_argument("dataset", nargs="+",
+                        help="BOP dataset root (camera.json, models/, the split folders); several with disjoint "
+                             "object ids are trained on as one mix")
+    parser.add_argument("--dataset-weights", type=float, nargs="+", default=None, metavar="W",
+                        help="with several datasets: each one's share of the samples (default: in proportion to "
+                             "their instances)")
     parser.add_argument("--out", required=True, help="run folder: last.pth (with optimiser state) and log.csv")
     parser.add_argument("--split", default="train_pbr", help="split folder to train on (default: train_pbr)")
     parser.add_argument("--obj-ids", type=int, nargs="+", default=None, help="objects to train on (default: all)")
@@ -62,6 +67,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
+    from .data import describe_bad_image
     from .step import TrainConfig
     from .trainer import CHECKPOINT, Trainer, TrainerConfig
     from .validate import ValidationConfig
@@ -82,7 +88,8 @@ def run(args: argparse.Namespace) -> int:
             validation = ValidationConfig(dataset=args.val_dataset, split=args.val_split, every=args.val_every,
                                           outer_loops=args.val_loops[0], inner_loops=args.val_loops[1])
         config = TrainerConfig(
-            dataset=args.dataset, out=args.out, split=args.split, obj_ids=args.obj_ids, network=args.network,
+            dataset=args.dataset[0] if len(args.dataset) == 1 else args.dataset, dataset_weights=args.dataset_weights,
+            out=args.out, split=args.split, obj_ids=args.obj_ids, network=args.network,
             crop_width=args.crop[0] if args.crop else None, crop_height=args.crop[1] if args.crop else None,
             rgb_only=args.rgb, init_from=args.init_from, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
             warmup_steps=args.warmup,
@@ -111,7 +118,7 @@ def run(args: argparse.Namespace) -> int:
     bad = trainer.sampler.bad_images
     if main:
         summary = RunSummary(unit="step", done=trainer.step,
-                             skipped=[f"scene {s} image {i}: {why}" for (s, i), why in bad.items()])
+                             skipped=[describe_bad_image(key, why) for key, why in bad.items()])
         if bad:
             print(f"cir train: {len(bad)} training image(s) could not be loaded and were skipped:", file=sys.stderr)
             summary.print("cir train")

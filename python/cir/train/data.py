@@ -221,3 +221,63 @@ class InstanceSampler:
 
     def batch(self, rng: np.random.Generator, size: int, noise_scale: float = 1.0) -> list[Sample]:
         return [self.sample(rng, noise_scale) for _ in range(size)]
+
+
+class MixedSampler:
+    """Draws from several ``InstanceSampler`` s, one per dataset: each sample's dataset at random.
+
+    The datasets' object ids must be disjoint (``cir synth --first-obj-id`` makes them so), since
+    one renderer and one set of model points serve the whole run. ``weights``: each dataset's
+    share of the samples (default: in proportion to its instances).
+    """
+
+    def __init__(self, samplers: Sequence[InstanceSampler], weights: Sequence[float] | None = None):
+        if len(samplers) < 2:
+            raise ValueError(f"MixedSampler mixes at least two samplers, got {len(samplers)}")
+        seen: dict[int, str] = {}
+        for s in samplers:
+            root = _root(s)
+            for obj_id in s.obj_ids:
+                if obj_id in seen:
+                    raise ValueError(f"datasets: object id {obj_id} is in both {seen[obj_id]} and {root}; one run "
+                                     "needs disjoint object ids (make them with cir synth --first-obj-id)")
+                seen[obj_id] = root
+        if weights is None:
+            weights = [len(s) for s in samplers]
+        if len(weights) != len(samplers) or not all(np.isfinite(w) and w > 0 for w in weights):
+            raise ValueError(f"dataset weights must be {len(samplers)} positive numbers, one per dataset, got "
+                             f"{list(weights)}")
+        self.samplers = list(samplers)
+        self.weights = np.asarray(weights, dtype=np.float64) / float(np.sum(weights))
+        self.obj_ids = sorted(seen)
+        for s in self.samplers:
+            s.log = self._prefixed(_root(s))
+        self.log: Callable[[str], None] = _log
+
+    def _prefixed(self, root: str) -> Callable[[str], None]:
+        return lambda message: self.log(f"{root}: {message}")
+
+    def __len__(self) -> int:
+        return sum(len(s) for s in self.samplers)
+
+    @property
+    def bad_images(self) -> dict[tuple[str, int, int], str]:
+        """(dataset root, scene_id, im_id) of every image that failed to load -> why."""
+        return {(_root(s), *key): why for s in self.samplers for key, why in s.bad_images.items()}
+
+    def sample(self, rng: np.random.Generator, noise_scale: float = 1.0) -> Sample:
+        which = int(rng.choice(len(self.samplers), p=self.weights))
+        return self.samplers[which].sample(rng, noise_scale)
+
+    def batch(self, rng: np.random.Generator, size: int, noise_scale: float = 1.0) -> list[Sample]:
+        return [self.sample(rng, noise_scale) for _ in range(size)]
+
+
+def _root(sampler: InstanceSampler) -> str:
+    return str(getattr(sampler.dataset, "root", "?"))
+
+
+def describe_bad_image(key: tuple, why: str) -> str:
+    """One line for a skipped image: its (scene_id, im_id) key, or (dataset, scene_id, im_id) of a mix."""
+    where = f"scene {key[-2]} image {key[-1]}"
+    return f"{key[0]}: {where}: {why}" if len(key) == 3 else f"{where}: {why}"

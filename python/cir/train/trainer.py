@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import time
 from dataclasses import asdict, dataclass, field
@@ -22,7 +23,7 @@ from ..model import CIRNetwork, NetworkEstimator, get_config
 from ..model.checkpoint import (FORMAT, load_into, load_state_dict_compat, read_weights_file, saved_config,
                                 warm_start)
 from . import distributed
-from .data import AugmentConfig, InstanceSampler
+from .data import AugmentConfig, InstanceSampler, MixedSampler
 from .schedule import learning_rate
 from .step import Batch, TrainConfig, train_step
 from .validate import FIELDS as VAL_FIELDS, ValidationConfig, Validator
@@ -37,7 +38,7 @@ TENSORBOARD = "tensorboard"
 
 @dataclass
 class TrainerConfig:
-    dataset: str  # BOP dataset root
+    dataset: str | list[str]  # BOP dataset root, or several with disjoint object ids (a mix)
     out: str  # run folder: checkpoints and log.csv
     split: str = "train_pbr"
     obj_ids: list[int] | None = None
@@ -64,8 +65,23 @@ class TrainerConfig:
     step: TrainConfig = field(default_factory=TrainConfig)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     validation: ValidationConfig | None = None
+    dataset_weights: list[float] | None = None  # a mix: each dataset's share of the samples (default: by instances)
+
+    @property
+    def datasets(self) -> list[str]:
+        return [self.dataset] if isinstance(self.dataset, (str, os.PathLike)) else list(self.dataset)
 
     def validate(self) -> "TrainerConfig":
+        roots = self.datasets
+        if not roots:
+            raise ValueError("TrainerConfig: dataset names no dataset")
+        if len({os.path.abspath(r) for r in roots}) != len(roots):
+            raise ValueError(f"TrainerConfig: dataset names a dataset twice: {roots}")
+        if self.dataset_weights is not None:
+            w = list(self.dataset_weights)
+            if len(w) != len(roots) or not all(isinstance(x, (int, float)) and math.isfinite(x) and x > 0 for x in w):
+                raise ValueError(f"TrainerConfig: dataset_weights must be {len(roots)} positive numbers, one per "
+                                 f"dataset, got {w}")
         for name in ("steps", "batch_size", "checkpoint_every"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
@@ -138,11 +154,28 @@ class Trainer:
         self.config = config.validate()
         self.dist = dist_info or distributed.from_environment()
         self.device = distributed.resolve_device(config.device, self.dist)
-        dataset = BopDataset(config.dataset, config.split)  # FileNotFoundError names a missing split
-        self.sampler = InstanceSampler(dataset, obj_ids=config.obj_ids, rgb_only=config.rgb_only,
-                                       augment=config.augment)
-        self.sampler.items = distributed.shard(self.sampler.items, self.dist)
-        self.objects = dataset.load_objects(self.sampler.obj_ids)
+        roots = config.datasets
+        datasets = [BopDataset(root, config.split) for root in roots]  # FileNotFoundError names a missing split
+        wanted = None if config.obj_ids is None else set(config.obj_ids)
+        if wanted is not None and len(datasets) > 1:
+            unknown = sorted(wanted - set().union(*(d.obj_ids for d in datasets)))
+            if unknown:
+                raise ValueError(f"obj_ids: unknown object(s) {unknown}; no dataset of {roots} has them")
+        samplers, used, weights, self.objects = [], [], [], {}
+        for i, dataset in enumerate(datasets):
+            ids = config.obj_ids if wanted is None or len(datasets) == 1 else sorted(wanted & set(dataset.obj_ids))
+            if ids == []:
+                continue  # obj_ids: a dataset of the mix without any of them is left out
+            sampler = InstanceSampler(dataset, obj_ids=ids, rgb_only=config.rgb_only, augment=config.augment)
+            sampler.items = distributed.shard(sampler.items, self.dist)
+            samplers.append(sampler)
+            used.append(dataset)
+            weights.append(None if config.dataset_weights is None else config.dataset_weights[i])
+        # one dataset draws exactly as before; a mix checks its object ids are disjoint
+        self.sampler = samplers[0] if len(samplers) == 1 else MixedSampler(
+            samplers, None if config.dataset_weights is None else weights)
+        for dataset, sampler in zip(used, samplers):
+            self.objects.update(dataset.load_objects(sampler.obj_ids))
         self.validator = None
         if config.validation is not None and self.dist.is_main:
             self.validator = Validator(config.validation, rgb_only=config.rgb_only)
