@@ -161,7 +161,7 @@ class Trainer:
             unknown = sorted(wanted - set().union(*(d.obj_ids for d in datasets)))
             if unknown:
                 raise ValueError(f"obj_ids: unknown object(s) {unknown}; no dataset of {roots} has them")
-        samplers, used, weights, self.objects = [], [], [], {}
+        samplers, weights, self.objects = [], [], {}
         for i, dataset in enumerate(datasets):
             ids = config.obj_ids if wanted is None or len(datasets) == 1 else sorted(wanted & set(dataset.obj_ids))
             if ids == []:
@@ -169,13 +169,12 @@ class Trainer:
             sampler = InstanceSampler(dataset, obj_ids=ids, rgb_only=config.rgb_only, augment=config.augment)
             sampler.items = distributed.shard(sampler.items, self.dist)
             samplers.append(sampler)
-            used.append(dataset)
             weights.append(None if config.dataset_weights is None else config.dataset_weights[i])
         # one dataset draws exactly as before; a mix checks its object ids are disjoint
         self.sampler = samplers[0] if len(samplers) == 1 else MixedSampler(
             samplers, None if config.dataset_weights is None else weights)
-        for dataset, sampler in zip(used, samplers):
-            self.objects.update(dataset.load_objects(sampler.obj_ids))
+        for sampler in samplers:
+            self.objects.update(sampler.dataset.load_objects(sampler.obj_ids))
         self.validator = None
         if config.validation is not None and self.dist.is_main:
             self.validator = Validator(config.validation, rgb_only=config.rgb_only)
