@@ -25,7 +25,8 @@ invocation.
 or a checkpoint file. The objects of the default test set (seed 7) are not
 those ``small-synth`` trained on (``cir synth --seed 1000``): held-out shapes.
 
-Prints a table and writes benchmarks/out/bench_refine.json and .md.
+Prints a table and writes benchmarks/out/bench_refine.json and .md (``--name`` renames them); each
+row keeps the per-object recall after refinement (``ar_per_object_after``).
 """
 from __future__ import annotations
 
@@ -85,6 +86,7 @@ def main() -> None:
                     help="torch threads (1: the CPUs are shared, see below); a list such as '1,2' runs every "
                          "configuration at each count in turn and reports the time ratio to the first")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "out"))
+    ap.add_argument("--name", default="bench_refine", help="the report's file name: OUT/NAME.json and .md")
     args = ap.parse_args()
     threads = parse_threads(args.threads)
     torch.set_num_threads(threads[0])
@@ -135,6 +137,7 @@ def main() -> None:
                 "ar_before": before.average_recall, "ar_after": after.average_recall,
                 **{f"ar_{m}_before": before.average_recall_of(m) for m in before.tables},
                 **{f"ar_{m}_after": after.average_recall_of(m) for m in after.tables},
+                "ar_per_object_after": {str(k): v["average"] for k, v in after.per_object().items()},
                 "s_per_object": run.timings.get("total", 0.0) / n,
                 "wall_s_per_object": wall / n,
                 **{f"s_{k}_per_object": run.timings.get(k, 0.0) / n for k in STAGES},
@@ -175,7 +178,7 @@ def main() -> None:
         "command": " ".join(["python", "benchmarks/bench_refine.py", *map(shlex.quote, sys.argv[1:])]),
         "rows": rows,
     }
-    write_report(args.out, "bench_refine", result, "Refinement on a cir synth test set (held-out objects)", table)
+    write_report(args.out, args.name, result, "Refinement on a cir synth test set (held-out objects)", table)
 
 
 def _size(size) -> str:

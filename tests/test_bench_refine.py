@@ -1,5 +1,7 @@
 """bench_refine's variants: schedule changes for every method, or scoped to one with NAME@METHOD."""
 
+import os
+
 import pytest
 from conftest import load_benchmark
 
@@ -25,3 +27,26 @@ def test_scoped_variants_run_for_their_method_only(bench):
 def test_bad_scopes_are_named_before_any_run(bench, spec, match):
     with pytest.raises(SystemExit, match=match):
         bench.variant_runs(["small-synth", "runs/v2/last.pth", "dis"], bench.parse_variants(spec))
+
+
+def test_report_takes_its_name_and_keeps_per_object_recall(bench, tmp_path_factory, monkeypatch, one_torch_thread):
+    import json
+
+    from conftest import synth_dataset
+
+    ds = synth_dataset(tmp_path_factory, "bench_refine_tiny", images=1, seed=5)
+    out = tmp_path_factory.mktemp("bench_refine_out")
+    monkeypatch.setattr("sys.argv", ["bench_refine.py", "--data", ds.root, "--methods", "dis", "--modes", "rgbd",
+                                     "--presets", "fast", "--out", str(out), "--name", "tiny"])
+    bench.main()
+    result = json.loads((out / "tiny.json").read_text())
+    assert not (out / "bench_refine.json").exists()
+    (row,) = result["rows"]
+    per_object = row["ar_per_object_after"]
+    with open(os.path.join(ds.root, "test_targets_bop19.json")) as fh:
+        targets = json.load(fh)
+    assert set(per_object) == {str(t["obj_id"]) for t in targets}
+    assert all(0.0 <= v <= 1.0 for v in per_object.values())
+    # one image: one instance per object, so the instances' recall is the mean of the objects'
+    assert all(t["inst_count"] == 1 for t in targets)
+    assert abs(sum(per_object.values()) / len(per_object) - row["ar_after"]) < 1e-9
