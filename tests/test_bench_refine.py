@@ -1,9 +1,10 @@
 """bench_refine's variants: schedule changes for every method, or scoped to one with NAME@METHOD."""
 
+import json
 import os
 
 import pytest
-from conftest import load_benchmark
+from conftest import load_benchmark, synth_dataset
 
 
 @pytest.fixture(scope="module")
@@ -30,10 +31,6 @@ def test_bad_scopes_are_named_before_any_run(bench, spec, match):
 
 
 def test_report_takes_its_name_and_keeps_per_object_recall(bench, tmp_path_factory, monkeypatch, one_torch_thread):
-    import json
-
-    from conftest import synth_dataset
-
     ds = synth_dataset(tmp_path_factory, "bench_refine_tiny", images=1, seed=5)
     out = tmp_path_factory.mktemp("bench_refine_out")
     monkeypatch.setattr("sys.argv", ["bench_refine.py", "--data", ds.root, "--methods", "dis", "--modes", "rgbd",
