@@ -43,6 +43,7 @@ from cir.eval.tracking import tracking_scores
 from cir.refine.dataset import make_refiner
 from cir.refine.presets import parse_overrides
 from cir.track import Tracker, default_schedule
+from cir.track.tracker import HOLD_UNSEEN
 from cir.track.dataset import track_dataset
 
 
@@ -94,7 +95,7 @@ def main() -> None:
     ap.add_argument("--variants", default="tracker;naive",
                     help="';'-separated: naive, tracker, or NAME=FIELD=VALUE:FIELD=VALUE (a tracker whose "
                          "per-frame schedule changes, e.g. 'tracker7=num_views=7'; 'reacquire=track|full' sets the "
-                         "Tracker's reacquire_schedule)")
+                         "Tracker's reacquire_schedule, 'hold_unseen=VALUE|none' its hold_unseen)")
     ap.add_argument("--motion", default=None, choices=("constant_velocity",))
     ap.add_argument("--mode", default="rgbd", choices=("rgbd", "rgb"), help="rgb: the frames' depth is not used")
     ap.add_argument("--data", default=None, help="reuse/keep the video dataset here")
@@ -128,14 +129,17 @@ def main() -> None:
                 load0 = os.getloadavg()[0]
                 start = time.perf_counter()
                 if name != "naive":  # a tracker, with its schedule changes
-                    items = [f for f in fields.split(":") if f and not f.startswith("reacquire=")]
-                    reacquire = next((f.partition("=")[2] for f in fields.split(":") if f.startswith("reacquire=")),
-                                     "auto")
+                    tracker_fields = ("reacquire=", "hold_unseen=")
+                    items = [f for f in fields.split(":") if f and not f.startswith(tracker_fields)]
+                    given = dict(f.split("=", 1) for f in fields.split(":") if f.startswith(tracker_fields))
+                    reacquire = given.get("reacquire", "auto")
+                    hold = given.get("hold_unseen", HOLD_UNSEEN)
+                    hold = None if str(hold).lower() == "none" else float(hold)
                     schedule = default_schedule(refiner) | parse_overrides(items, "--variants")
 
-                    def make(schedule=schedule, reacquire=reacquire):
+                    def make(schedule=schedule, reacquire=reacquire, hold=hold):
                         return Tracker(objects=objects, refiner=refiner, schedule=schedule, motion=args.motion,
-                                       reacquire_schedule=reacquire)
+                                       reacquire_schedule=reacquire, hold_unseen=hold)
 
                     run = track_dataset(ds, make, init=init, detections=detections, mode=args.mode, progress=False,
                                         report=lambda m: None)

@@ -6,6 +6,7 @@ import pytest
 
 import cir
 from cir.eval.tracking import add_error
+from cir.track.tracker import HOLD_UNSEEN
 from conftest import synth_dataset
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -82,6 +83,8 @@ def test_bad_use_is_named(video):
         cir.Tracker(objects=objects, refiner=cir.Refiner(model="dis", objects=objects), max_step=0)
     with pytest.raises(ValueError, match="reacquire_schedule must be one of"):
         cir.Tracker(objects=objects, refiner=cir.Refiner(model="dis", objects=objects), reacquire_schedule="fast")
+    with pytest.raises(ValueError, match=r"hold_unseen must be None or a number in \(0, 1\]"):
+        cir.Tracker(objects=objects, refiner=cir.Refiner(model="dis", objects=objects), hold_unseen=0)
 
 
 def test_re_acquisition_refines_on_the_schedule_it_is_told(video):
@@ -169,3 +172,36 @@ def test_a_refinement_that_jumps_farther_than_a_crop_sees_is_lost(video, monkeyp
     assert state.lost[0] and state.evidence[0].moved > 1.0
     assert not state.lost[1:].any(), state.evidence
     np.testing.assert_allclose(state.poses[0], f0.instances[0].pose)  # the last good pose is kept
+
+
+@pytest.mark.parametrize("hold", [HOLD_UNSEEN, None])
+def test_an_untextured_solid_of_revolution_keeps_its_predicted_turn(monkeypatch, hold):
+    """No image shows a plain cylinder turning about its axis: the tracker keeps the prediction
+    there, and takes the rest of the refined motion; a textured one is taken as refined."""
+    from types import SimpleNamespace
+
+    import trimesh
+
+    plain = trimesh.creation.cylinder(radius=0.04, height=0.1, sections=64)
+    spotted = plain.copy()
+    colours = np.random.default_rng(0).integers(0, 255, (len(plain.vertices), 4))
+    spotted.visual = trimesh.visual.ColorVisuals(spotted, vertex_colors=colours)
+    objects = cir.Objects.from_meshes({1: plain, 2: spotted})
+    K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
+    poses = np.stack([np.eye(4), np.eye(4)])
+    poses[:, :3, 3] = [[-0.06, 0.0, 0.6], [0.06, 0.0, 0.6]]
+    rgb = np.zeros((240, 320, 3), np.uint8)
+    tracker = cir.Tracker(objects=objects, refiner=cir.Refiner(model="dis", objects=objects), hold_unseen=hold)
+    tracker.start(rgb, None, K, [1, 2], poses)
+    turn = np.eye(4)
+    turn[:3, :3] = trimesh.transformations.rotation_matrix(0.3, [0, 0, 1])[:3, :3]  # about the axis
+    turn[:3, 3] = [0.004, -0.002, 0.0]  # and a shift the silhouette shows
+    refined = poses @ turn
+    monkeypatch.setattr(tracker.refiner, "refine_checked",
+                        lambda image, obj_ids, p, **kw: SimpleNamespace(poses=refined, scores=np.ones(2)))
+    state = tracker.update(rgb, None, K)
+    assert not state.lost.any(), state.evidence
+    np.testing.assert_allclose(state.poses[1], refined[1], atol=1e-9)  # textured: as refined
+    kept = np.eye(4)
+    kept[:3, 3] = turn[:3, 3]
+    np.testing.assert_allclose(state.poses[0], poses[0] @ kept if hold else refined[0], atol=2e-3)

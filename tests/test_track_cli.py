@@ -79,6 +79,10 @@ def test_track_resumes_by_scene_and_names_bad_input(video, tmp_path, capsys, mon
     capsys.readouterr()
     assert main(["track", "--dataset", str(root), "--out", str(tmp_path / "x.csv"), "--flow", "dis"]) == 2
     assert "give --init" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as bad:
+        main(["track", "--dataset", str(root), "--init", str(init), "--out", str(tmp_path / "z.csv"), "--flow", "dis",
+              "--hold-unseen", "2"])
+    assert bad.value.code == 2 and "--hold-unseen: expected a number in (0, 1] or 'none', got '2'" in capsys.readouterr().err
     only_one = tmp_path / "one.csv"
     write_results(str(only_one), [r for r in read_results(str(init)) if r.scene_id == 1])
     assert main(["track", "--dataset", str(root), "--init", str(only_one), "--out", str(tmp_path / "y.csv"),

@@ -9,7 +9,19 @@ import argparse
 
 from ..dataset_run import dataset_order, run_command
 from ..refine.cli_options import add_dataset_arguments, add_model_arguments, add_run_arguments
-from .tracker import MOTIONS, REACQUIRE_SCHEDULES
+from .tracker import HOLD_UNSEEN, MOTIONS, REACQUIRE_SCHEDULES
+
+
+def _hold(text: str) -> float | None:
+    if text.lower() == "none":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not 0 < value <= 1:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1] or 'none', got {text!r}")
+    return value
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
@@ -25,6 +37,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                                             "3 views)")
     parser.add_argument("--motion", choices=[m for m in MOTIONS if m], default=None,
                         help="predict each object's pose from its last motion before refining")
+    parser.add_argument("--hold-unseen", type=_hold, default=HOLD_UNSEEN, metavar="INFO|none",
+                        help="an untextured object keeps its predicted pose along the motions its shape shows less "
+                             f"than this (default {HOLD_UNSEEN}; none: off; docs/tracking.md)")
     parser.add_argument("--reacquire", choices=REACQUIRE_SCHEDULES, default="auto",
                         help="the estimator's refinement, for re-acquiring and for starting from --detections: "
                              "track the per-frame schedule, full the preset's whole schedule (slower), auto "
@@ -68,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
 
         def make_tracker():
             return Tracker(objects=objects, refiner=refiner, schedule=schedule, motion=args.motion,
-                           reacquire_schedule=args.reacquire)
+                           reacquire_schedule=args.reacquire, hold_unseen=args.hold_unseen)
 
         def work(done, sink, critical, say):
             return track_dataset(ds, make_tracker, init=init, detections=detections, mode=args.mode, report=say,

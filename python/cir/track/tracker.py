@@ -20,7 +20,9 @@ object is judged on evidence a user can check (:mod:`cir.track.evidence`):
   same checks is tracked again.
 
 A symmetric object (its models' listed symmetries) is reported in whichever of its equivalent
-poses is nearest the last one, so its track does not jump between them.
+poses is nearest the last one, so its track does not jump between them. An object of one colour
+keeps its predicted pose along the motions its shape does not show (a solid of revolution turning
+about its axis: :mod:`cir.geometry.observability`), where no image can correct a refiner's drift.
 
 Example::
 
@@ -38,6 +40,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from ..geometry import observability
 from ..geometry.symmetry import nearest_symmetric
 from ..refine.validate import check_image, pose_problem
 from .evidence import Evidence, evidence
@@ -48,6 +51,10 @@ REACQUIRE_SCHEDULES = ("auto", "track", "full")
 # per second of three on the bench sequences, for 1.5 points of AUC ADD (benchmarks/README.md)
 TRACK_SCHEDULE = {"outer_loops": 1, "num_views": 3}
 DIS_TRACK_SCHEDULE = {"outer_loops": 1, "num_views": 1}
+# Below this colour spread (0-255) an object shows its motion by its shape alone
+UNIFORM_SPREAD = 2.0
+# Default Tracker(hold_unseen=): the information below which an untextured object's motion is unseen
+HOLD_UNSEEN = 0.04
 
 
 def _is_dis(refiner: Any) -> bool:
@@ -101,13 +108,16 @@ class Tracker:
             of AUC ADD, benchmarks/README.md).
         motion: None or ``"constant_velocity"`` (each object's last frame-to-frame motion applied
             again before refining).
+        hold_unseen: for an object of one colour, the information (an eigenvalue of
+            :func:`cir.geometry.observability.shape_information`, in [0, 1]) below which a motion
+            counts as unseen and keeps the prediction; None: every refined pose is taken as it is.
         min_in_view, min_depth_agreement, min_depth_support, max_step, min_score: the lost
             criteria (module docstring).
     """
 
     def __init__(self, objects: Any = None, refiner: Any = None, *, schedule: dict | None = None,
                  estimator: Any = None, reacquire_schedule: str = "auto", motion: str | None = None,
-                 min_in_view: float = 0.2,
+                 hold_unseen: float | None = HOLD_UNSEEN, min_in_view: float = 0.2,
                  min_depth_agreement: float = 0.5, min_depth_support: float = 0.05, max_step: float = 1.0,
                  min_score: float = 0.0):
         from ..refine.refiner import Refiner
@@ -121,6 +131,9 @@ class Tracker:
                             ("min_depth_support", min_depth_support), ("min_score", min_score)):
             if not (isinstance(value, (int, float)) and not isinstance(value, bool) and 0 <= value <= 1):
                 raise ValueError(f"Tracker: {name} must be a number in [0, 1], got {value!r}")
+        if hold_unseen is not None and not (isinstance(hold_unseen, (int, float)) and not isinstance(hold_unseen, bool)
+                                            and 0 < hold_unseen <= 1):
+            raise ValueError(f"Tracker: hold_unseen must be None or a number in (0, 1], got {hold_unseen!r}")
         if not (isinstance(max_step, (int, float)) and not isinstance(max_step, bool) and max_step > 0):
             raise ValueError(f"Tracker: max_step must be a positive number of diameters, got {max_step!r}")
         self.base = refiner if refiner is not None else Refiner(objects=objects)
@@ -131,6 +144,8 @@ class Tracker:
         self._estimator = estimator
         self.reacquire_schedule = reacquire_schedule
         self.motion = motion
+        self.hold_unseen = hold_unseen
+        self._shapes: dict[int, observability.ShapeInformation | None] = {}  # per obj_id; None: textured, never held
         self.min_in_view, self.min_depth_agreement, self.min_score = min_in_view, min_depth_agreement, min_score
         self.min_depth_support, self.max_step = min_depth_support, float(max_step)
         self.state: TrackState | None = None
@@ -183,6 +198,7 @@ class Tracker:
                                               objects=self.objects, check_depth=False, poses_checked=True)
             for i, pose, score in zip(ok, out.poses, out.scores):
                 if np.all(np.isfinite(pose)):
+                    pose = self._held(s.obj_ids[i], pose, start[i])
                     poses[i], scores[i] = self._continued(s.obj_ids[i], pose, s.poses[i]), float(score)
                 else:
                     lost[i] = True
@@ -264,6 +280,17 @@ class Tracker:
                 step = s.poses[i] @ np.linalg.inv(self._previous[i])  # camera-frame motion, applied on the left
                 start[i] = step @ s.poses[i]
         return start
+
+    def _held(self, obj_id: int, pose: np.ndarray, predicted: np.ndarray) -> np.ndarray:
+        """``pose`` kept at ``predicted`` along the motions an untextured object's shape does not show."""
+        if self.hold_unseen is None:
+            return pose
+        if obj_id not in self._shapes:
+            mesh = self.objects[obj_id].mesh
+            uniform = observability.appearance_spread(mesh) < UNIFORM_SPREAD
+            self._shapes[obj_id] = observability.shape_information(mesh) if uniform else None
+        info = self._shapes[obj_id]
+        return pose if info is None else observability.hold_unseen(pose, predicted, info, self.hold_unseen)
 
     def _continued(self, obj_id: int, pose: np.ndarray, last: np.ndarray) -> np.ndarray:
         """Of the poses a symmetric object looks the same in, the one nearest its last pose."""
