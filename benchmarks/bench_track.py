@@ -43,7 +43,7 @@ from cir.eval.tracking import tracking_scores
 from cir.refine.dataset import make_refiner
 from cir.refine.presets import parse_overrides
 from cir.track import Tracker, default_schedule
-from cir.track.tracker import HOLD_UNSEEN
+from cir.track.tracker import HOLD_UNSEEN, parse_hold_unseen
 from cir.track.dataset import track_dataset
 
 
@@ -133,8 +133,7 @@ def main() -> None:
                     items = [f for f in fields.split(":") if f and not f.startswith(tracker_fields)]
                     given = dict(f.split("=", 1) for f in fields.split(":") if f.startswith(tracker_fields))
                     reacquire = given.get("reacquire", "auto")
-                    hold = given.get("hold_unseen", HOLD_UNSEEN)
-                    hold = None if str(hold).lower() == "none" else float(hold)
+                    hold = parse_hold_unseen(given["hold_unseen"]) if "hold_unseen" in given else HOLD_UNSEEN
                     schedule = default_schedule(refiner) | parse_overrides(items, "--variants")
 
                     def make(schedule=schedule, reacquire=reacquire, hold=hold):

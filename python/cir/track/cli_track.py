@@ -9,19 +9,14 @@ import argparse
 
 from ..dataset_run import dataset_order, run_command
 from ..refine.cli_options import add_dataset_arguments, add_model_arguments, add_run_arguments
-from .tracker import HOLD_UNSEEN, MOTIONS, REACQUIRE_SCHEDULES
+from .tracker import HOLD_UNSEEN, MOTIONS, REACQUIRE_SCHEDULES, parse_hold_unseen
 
 
 def _hold(text: str) -> float | None:
-    if text.lower() == "none":
-        return None
     try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not 0 < value <= 1:
-        raise argparse.ArgumentTypeError(f"expected a number in (0, 1] or 'none', got {text!r}")
-    return value
+        return parse_hold_unseen(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:

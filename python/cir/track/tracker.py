@@ -57,6 +57,19 @@ UNIFORM_SPREAD = 2.0
 HOLD_UNSEEN = 0.04
 
 
+def parse_hold_unseen(text: str) -> float | None:
+    """A ``hold_unseen`` value written as text: a number in (0, 1], or ``none`` (off)."""
+    if str(text).lower() == "none":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not 0 < value <= 1:
+        raise ValueError(f"expected a number in (0, 1] or 'none', got {text!r}")
+    return value
+
+
 def _is_dis(refiner: Any) -> bool:
     """Whether a refiner runs DIS flow (the defaults differ from a learned model's)."""
     from ..refine.dis import DisEstimator
