@@ -95,7 +95,8 @@ def main() -> None:
     ap.add_argument("--variants", default="tracker;naive",
                     help="';'-separated: naive, tracker, or NAME=FIELD=VALUE:FIELD=VALUE (a tracker whose "
                          "per-frame schedule changes, e.g. 'tracker7=num_views=7'; 'reacquire=track|full' sets the "
-                         "Tracker's reacquire_schedule, 'hold_unseen=VALUE|none' its hold_unseen)")
+                         "Tracker's reacquire_schedule, 'hold_unseen=VALUE|none' its hold_unseen, "
+                         "'reacquire_score=VALUE' its reacquire_score)")
     ap.add_argument("--motion", default=None, choices=("constant_velocity",))
     ap.add_argument("--mode", default="rgbd", choices=("rgbd", "rgb"), help="rgb: the frames' depth is not used")
     ap.add_argument("--data", default=None, help="reuse/keep the video dataset here")
@@ -129,16 +130,19 @@ def main() -> None:
                 load0 = os.getloadavg()[0]
                 start = time.perf_counter()
                 if name != "naive":  # a tracker, with its schedule changes
-                    tracker_fields = ("reacquire=", "hold_unseen=")
+                    tracker_fields = ("reacquire=", "hold_unseen=", "reacquire_score=")
                     items = [f for f in fields.split(":") if f and not f.startswith(tracker_fields)]
                     given = dict(f.split("=", 1) for f in fields.split(":") if f.startswith(tracker_fields))
-                    reacquire = given.get("reacquire", "auto")
-                    hold = parse_hold_unseen(given["hold_unseen"]) if "hold_unseen" in given else HOLD_UNSEEN
+                    options = {"reacquire_schedule": given.get("reacquire", "auto"),
+                               "hold_unseen": parse_hold_unseen(given["hold_unseen"]) if "hold_unseen" in given
+                               else HOLD_UNSEEN,
+                               "reacquire_score": float(given["reacquire_score"]) if "reacquire_score" in given
+                               else None}
                     schedule = default_schedule(refiner) | parse_overrides(items, "--variants")
 
-                    def make(schedule=schedule, reacquire=reacquire, hold=hold):
+                    def make(schedule=schedule, options=options):
                         return Tracker(objects=objects, refiner=refiner, schedule=schedule, motion=args.motion,
-                                       reacquire_schedule=reacquire, hold_unseen=hold)
+                                       **options)
 
                     run = track_dataset(ds, make, init=init, detections=detections, mode=args.mode, progress=False,
                                         report=lambda m: None)

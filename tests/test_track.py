@@ -83,6 +83,8 @@ def test_bad_use_is_named(video):
         cir.Tracker(objects=objects, refiner=cir.Refiner(model="dis", objects=objects), max_step=0)
     with pytest.raises(ValueError, match="reacquire_schedule must be one of"):
         cir.Tracker(objects=objects, refiner=cir.Refiner(model="dis", objects=objects), reacquire_schedule="fast")
+    with pytest.raises(ValueError, match="reacquire_score must be a number in"):
+        cir.Tracker(objects=objects, refiner=cir.Refiner(model="dis", objects=objects), reacquire_score=1.5)
     with pytest.raises(ValueError, match=r"hold_unseen must be None or a number in \(0, 1\]"):
         cir.Tracker(objects=objects, refiner=cir.Refiner(model="dis", objects=objects), hold_unseen=0)
 
@@ -205,3 +207,29 @@ def test_an_untextured_solid_of_revolution_keeps_its_predicted_turn(monkeypatch,
     kept = np.eye(4)
     kept[:3, 3] = turn[:3, 3]
     np.testing.assert_allclose(state.poses[0], poses[0] @ kept if hold else refined[0], atol=2e-3)
+
+
+@pytest.mark.parametrize("how,reacquire_score,taken", [("track", None, True), ("full", None, False),
+                                                         ("full", 0.2, True), ("track", 0.5, False)])
+def test_a_re_acquired_estimate_must_score_reacquire_score(video, how, reacquire_score, taken):
+    """An estimate from one (perhaps false) detection has no frames before it to vouch for it: it
+    must also score ``reacquire_score``; by default 0.25 for the whole funnel's finished poses and
+    nothing for the per-frame schedule's rough ones, which the next frames refine."""
+    from types import SimpleNamespace
+
+    from cir.track.tracker import REACQUIRE_SCORE
+
+    ds, frames, objects = video
+    f0 = frames[0]
+    estimator = SimpleNamespace(estimate=lambda rgb, depth, K, dets: SimpleNamespace(
+        poses=np.stack([f0.instances[0].pose]), scores=np.array([0.2])))
+    tracker = cir.Tracker(objects=objects, refiner=cir.Refiner(model="dis", objects=objects), estimator=estimator,
+                          reacquire_schedule=how, reacquire_score=reacquire_score)
+    assert tracker.reacquire_score == (REACQUIRE_SCORE[how] if reacquire_score is None else reacquire_score)
+    assert REACQUIRE_SCORE["track"] <= 0.2 < REACQUIRE_SCORE["full"]
+    ids = [i.obj_id for i in f0.instances]
+    state = tracker.start(f0.rgb(), f0.depth(), f0.K, ids, np.stack([i.pose for i in f0.instances]))
+    assert not state.lost.any()
+    state.lost[0] = True  # object 0 was lost; its true pose comes back from the estimator, scored 0.2
+    found = tracker.reacquire([cir.Detection(obj_id=ids[0], box=(10, 10, 40, 40))])
+    assert found == ([0] if taken else []) and state.lost[0] == (not taken)

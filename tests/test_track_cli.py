@@ -83,6 +83,9 @@ def test_track_resumes_by_scene_and_names_bad_input(video, tmp_path, capsys, mon
         main(["track", "--dataset", str(root), "--init", str(init), "--out", str(tmp_path / "z.csv"), "--flow", "dis",
               "--hold-unseen", "2"])
     assert bad.value.code == 2 and "--hold-unseen: expected a number in (0, 1] or 'none', got '2'" in capsys.readouterr().err
+    assert main(["track", "--dataset", str(root), "--init", str(init), "--out", str(tmp_path / "z.csv"), "--flow", "dis",
+                 "--reacquire-score", "high"]) == 2
+    assert "--reacquire-score must be a number in [0, 1], got 'high'" in capsys.readouterr().err
     only_one = tmp_path / "one.csv"
     write_results(str(only_one), [r for r in read_results(str(init)) if r.scene_id == 1])
     assert main(["track", "--dataset", str(root), "--init", str(only_one), "--out", str(tmp_path / "y.csv"),
@@ -102,3 +105,26 @@ def test_a_bad_tracker_setting_fails_the_run_instead_of_skipping_every_scene(vid
     with pytest.raises(ValueError, match="crop_size"):
         track_dataset(ds, lambda: cir.Tracker(objects=objects, refiner=refiner, schedule={"crop_size": "160,120"}),
                       init=read_results(str(init)), progress=False, report=lambda m: None)
+
+
+def test_the_tracker_options_reach_the_tracker(video, tmp_path, monkeypatch):
+    from cir.track import tracker as tracker_module
+
+    root, init, _ = video
+    made = []
+    real = tracker_module.Tracker
+
+    def recording(*args, **kw):
+        made.append(kw)
+        return real(*args, **kw)
+
+    monkeypatch.setattr(tracker_module, "Tracker", recording)
+    assert main(["track", "--dataset", str(root), "--init", str(init), "--out", str(tmp_path / "t.csv"),
+                 "--flow", "dis", "--quiet", "--reacquire-score", "0.4", "--hold-unseen", "none",
+                 "--reacquire", "full"]) == 0
+    assert made and all(kw["reacquire_score"] == 0.4 and kw["hold_unseen"] is None
+                        and kw["reacquire_schedule"] == "full" for kw in made)
+    made.clear()
+    assert main(["track", "--dataset", str(root), "--init", str(init), "--out", str(tmp_path / "u.csv"),
+                 "--flow", "dis", "--quiet"]) == 0
+    assert made and all(kw["reacquire_score"] is None for kw in made)  # the schedule's default

@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 
 from ..dataset_run import dataset_order, run_command
+from ..estimate.cli_estimate import parse_accept_score
 from ..refine.cli_options import add_dataset_arguments, add_model_arguments, add_run_arguments
 from .tracker import HOLD_UNSEEN, MOTIONS, REACQUIRE_SCHEDULES, parse_hold_unseen
 
@@ -39,12 +40,20 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help="the estimator's refinement, for re-acquiring and for starting from --detections: "
                              "track the per-frame schedule, full the preset's whole schedule (slower), auto "
                              "(default) track for --flow dis, full for a learned model")
+    parser.add_argument("--reacquire-score", default=None, metavar="S",
+                        help="the estimator's score in [0, 1] a re-acquired pose needs (default: 0.25 with --reacquire "
+                             "full, 0 with track; docs/tracking.md)")
     add_run_arguments(parser, unit="scenes")
 
 
 def _check_options(args: argparse.Namespace) -> str | None:
     if not args.init and not args.detections:
         return "give --init (the first frames' poses) or --detections (to start from the estimator), or both"
+    if args.reacquire_score is not None:
+        try:
+            parse_accept_score(args.reacquire_score, "--reacquire-score", allow_none=False)
+        except ValueError as err:
+            return str(err)
     return None
 
 
@@ -78,7 +87,9 @@ def run(args: argparse.Namespace) -> int:
 
         def make_tracker():
             return Tracker(objects=objects, refiner=refiner, schedule=schedule, motion=args.motion,
-                           reacquire_schedule=args.reacquire, hold_unseen=args.hold_unseen)
+                           reacquire_schedule=args.reacquire, hold_unseen=args.hold_unseen,
+                           reacquire_score=None if args.reacquire_score is None
+                           else parse_accept_score(args.reacquire_score, "--reacquire-score", allow_none=False))
 
         def work(done, sink, critical, say):
             return track_dataset(ds, make_tracker, init=init, detections=detections, mode=args.mode, report=say,

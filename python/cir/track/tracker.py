@@ -17,7 +17,8 @@ object is judged on evidence a user can check (:mod:`cir.track.evidence`):
 * a lost object is not reported (``TrackState.lost``) and not refined until it is found again:
   :meth:`Tracker.reacquire` (or the ``detections`` of :meth:`Tracker.update`) runs the estimator
   on the frame's detections of the lost objects alone, and an object whose estimate passes the
-  same checks is tracked again.
+  same checks and scores at least ``reacquire_score`` (the estimator's score: a false detection's
+  estimate can pass the checks a running track must keep passing) is tracked again.
 
 A symmetric object (its models' listed symmetries) is reported in whichever of its equivalent
 poses is nearest the last one, so its track does not jump between them. An object of one colour
@@ -53,6 +54,10 @@ TRACK_SCHEDULE = {"outer_loops": 1, "num_views": 3}
 DIS_TRACK_SCHEDULE = {"outer_loops": 1, "num_views": 1}
 # Below this colour spread (0-255) an object shows its motion by its shape alone
 UNIFORM_SPREAD = 2.0
+# Default Tracker(reacquire_score=) per re-acquisition schedule. On the bench sequences estimates
+# from false detections scored 0.22-0.24; so did rough "track" ones the next frames would refine,
+# which therefore need none (docs/tracking.md)
+REACQUIRE_SCORE = {"track": 0.0, "full": 0.25}
 # Default Tracker(hold_unseen=): the information below which an untextured object's motion is unseen
 HOLD_UNSEEN = 0.04
 
@@ -126,13 +131,18 @@ class Tracker:
             counts as unseen and keeps the prediction; None: every refined pose is taken as it is.
         min_in_view, min_depth_agreement, min_depth_support, max_step, min_score: the lost
             criteria (module docstring).
+        reacquire_score: the estimator's score (``EstimateOutput.scores``) a re-acquired pose needs
+            besides passing those criteria: a track vouches for its pose by the frames before, an
+            estimate from one (perhaps false) detection does not. None (default): by the
+            re-acquisition schedule (:data:`REACQUIRE_SCORE`): 0.25 for ``"full"``, whose poses are
+            finished, and 0 for ``"track"``, whose rough poses the next frames refine.
     """
 
     def __init__(self, objects: Any = None, refiner: Any = None, *, schedule: dict | None = None,
                  estimator: Any = None, reacquire_schedule: str = "auto", motion: str | None = None,
                  hold_unseen: float | None = HOLD_UNSEEN, min_in_view: float = 0.2,
                  min_depth_agreement: float = 0.5, min_depth_support: float = 0.05, max_step: float = 1.0,
-                 min_score: float = 0.0):
+                 min_score: float = 0.0, reacquire_score: float | None = None):
         from ..refine.refiner import Refiner
 
         if motion not in MOTIONS:
@@ -141,7 +151,8 @@ class Tracker:
             raise ValueError(f"Tracker: reacquire_schedule must be one of {REACQUIRE_SCHEDULES}, "
                              f"got {reacquire_schedule!r}")
         for name, value in (("min_in_view", min_in_view), ("min_depth_agreement", min_depth_agreement),
-                            ("min_depth_support", min_depth_support), ("min_score", min_score)):
+                            ("min_depth_support", min_depth_support), ("min_score", min_score),
+                            *([("reacquire_score", reacquire_score)] if reacquire_score is not None else [])):
             if not (isinstance(value, (int, float)) and not isinstance(value, bool) and 0 <= value <= 1):
                 raise ValueError(f"Tracker: {name} must be a number in [0, 1], got {value!r}")
         if hold_unseen is not None and not (isinstance(hold_unseen, (int, float)) and not isinstance(hold_unseen, bool)
@@ -161,6 +172,7 @@ class Tracker:
         self._shapes: dict[int, observability.ShapeInformation | None] = {}  # per obj_id; None: textured, never held
         self.min_in_view, self.min_depth_agreement, self.min_score = min_in_view, min_depth_agreement, min_score
         self.min_depth_support, self.max_step = min_depth_support, float(max_step)
+        self._reacquire_score = reacquire_score
         self.state: TrackState | None = None
         self._previous: np.ndarray | None = None  # (M, 4, 4) poses one frame before, for the motion prior
         self._image = None  # the last frame, for reacquire
@@ -256,7 +268,7 @@ class Tracker:
                     continue
                 pose = self._continued(det.obj_id, pose, s.poses[i])
                 ev = self._judge(image, det.obj_id, pose)
-                if self._good(ev, float(score)):
+                if score >= self.reacquire_score and self._good(ev, float(score)):
                     taken.add(i)
                     s.poses[i], s.scores[i], s.lost[i] = pose, float(score), False
                     s.evidence[i] = ev
@@ -273,16 +285,27 @@ class Tracker:
         if self._estimator is None:
             from ..estimate.estimator import REFINE_TOP, Estimator
 
-            how = self.reacquire_schedule
-            if how == "auto":
-                how = "track" if _is_dis(self.base) else "full"
-            if how == "track":  # the per-frame schedule as it is, also after a funnel's DIS
+            if self.reacquire_how == "track":  # the per-frame schedule as it is, also after a funnel's DIS
                 self._estimator = Estimator(objects=self.objects, refiner=self.refiner, fine_schedule=None)
             else:  # the whole funnel: a re-acquired pose is what the next frames start from (the
                 # estimator's cheaper default cost the learned tracker 10 points of AUC ADD)
                 self._estimator = Estimator(objects=self.objects, refiner=self.base, refine_top=REFINE_TOP,
                                             accept_score=None, fine_schedule=None)
         return self._estimator
+
+    @property
+    def reacquire_how(self) -> str:
+        """The re-acquisition schedule in effect: ``"track"`` or ``"full"`` (``"auto"`` resolved)."""
+        if self.reacquire_schedule != "auto":
+            return self.reacquire_schedule
+        return "track" if _is_dis(self.base) else "full"
+
+    @property
+    def reacquire_score(self) -> float:
+        """The score a re-acquired estimate needs (as given, or the schedule's default)."""
+        if self._reacquire_score is not None:
+            return float(self._reacquire_score)
+        return REACQUIRE_SCORE[self.reacquire_how]
 
     def _predict(self, live: list[int]) -> np.ndarray:
         """Start poses of this frame: the last ones, moved on by their last motion with the prior."""
