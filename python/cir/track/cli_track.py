@@ -30,7 +30,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                              "--init, the tracks start from them)")
     parser.add_argument("--out", required=True, help="BOP results CSV: one row per tracked object per frame")
     add_model_arguments(parser, preset_help="the refiner's preset (each frame refines one outer loop of it, "
-                                            "3 views)")
+                                            "7 views)")
     parser.add_argument("--motion", choices=[m for m in MOTIONS if m], default=None,
                         help="predict each object's pose from its last motion before refining")
     parser.add_argument("--hold-unseen", type=_hold, default=HOLD_UNSEEN, metavar="INFO|none",

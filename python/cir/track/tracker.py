@@ -2,7 +2,7 @@
 
 Each frame, every tracked object is refined from its previous pose (optionally moved on by its
 last frame-to-frame motion, ``motion="constant_velocity"``) with a cheap schedule of the same
-refiner: by default one outer loop with 3 views for a learned model (:data:`TRACK_SCHEDULE`) and
+refiner: by default one outer loop with 7 views for a learned model (:data:`TRACK_SCHEDULE`) and
 with one view for DIS flow (:data:`DIS_TRACK_SCHEDULE`); a schedule, not another loop. Then each
 object is judged on evidence a user can check (:mod:`cir.track.evidence`):
 
@@ -48,9 +48,10 @@ from .evidence import Evidence, evidence
 
 MOTIONS = (None, "constant_velocity")
 REACQUIRE_SCHEDULES = ("auto", "track", "full")
-# RefineConfig fields of the per-frame refinement. DIS with one view: about twice the object-frames
-# per second of three on the bench sequences, for 1.5 points of AUC ADD (benchmarks/README.md)
-TRACK_SCHEDULE = {"outer_loops": 1, "num_views": 3}
+# RefineConfig fields of the per-frame refinement (benchmarks/README.md). DIS with one view: about
+# twice the object-frames per second of three, for 1.5 points of AUC ADD. The network with 7: 4-8
+# points of AUC ADD above 3 views (3 pushed an untextured ellipsoid off the sensor's surface)
+TRACK_SCHEDULE = {"outer_loops": 1, "num_views": 7}
 DIS_TRACK_SCHEDULE = {"outer_loops": 1, "num_views": 1}
 # Below this colour spread (0-255) an object shows its motion by its shape alone
 UNIFORM_SPREAD = 2.0
@@ -114,7 +115,7 @@ class Tracker:
         refiner: a ``cir.Refiner``; default: the shipped model. It is left as it is: the tracker
             refines with a copy (:meth:`cir.Refiner.copy`) whose schedule ``schedule`` changes.
         schedule: ``RefineConfig`` fields changed for the per-frame refinement (default
-            :data:`TRACK_SCHEDULE`, one outer loop with 3 views, for a learned model;
+            :data:`TRACK_SCHEDULE`, one outer loop with 7 views, for a learned model;
             :data:`DIS_TRACK_SCHEDULE`, one outer loop with one view, for DIS flow).
         estimator: a ``cir.Estimator`` for :meth:`reacquire`; default one made on first use, whose
             refiner is chosen by ``reacquire_schedule``.
