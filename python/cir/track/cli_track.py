@@ -78,6 +78,8 @@ def run(args: argparse.Namespace) -> int:
         objects = Objects(ds.load_objects())
         refiner = make_refiner(objects, weights=args.weights, flow=args.flow, preset=args.preset,
                                threads=args.threads or None, precision=args.precision)
+        reacquire_score = (None if args.reacquire_score is None
+                           else parse_accept_score(args.reacquire_score, "--reacquire-score", allow_none=False))
         schedule = None
         if args.schedule:
             from ..refine.presets import parse_overrides
@@ -88,8 +90,7 @@ def run(args: argparse.Namespace) -> int:
         def make_tracker():
             return Tracker(objects=objects, refiner=refiner, schedule=schedule, motion=args.motion,
                            reacquire_schedule=args.reacquire, hold_unseen=args.hold_unseen,
-                           reacquire_score=None if args.reacquire_score is None
-                           else parse_accept_score(args.reacquire_score, "--reacquire-score", allow_none=False))
+                           reacquire_score=reacquire_score)
 
         def work(done, sink, critical, say):
             return track_dataset(ds, make_tracker, init=init, detections=detections, mode=args.mode, report=say,
