@@ -267,9 +267,11 @@ class Tracker:
                 i = next((j for j in np.flatnonzero(s.lost) if s.obj_ids[j] == det.obj_id and j not in taken), None)
                 if i is None:
                     continue
+                if score < self.reacquire_score:  # refused before its render is judged
+                    continue
                 pose = self._continued(det.obj_id, pose, s.poses[i])
                 ev = self._judge(image, det.obj_id, pose)
-                if score >= self.reacquire_score and self._good(ev, float(score)):
+                if self._good(ev, float(score)):
                     taken.add(i)
                     s.poses[i], s.scores[i], s.lost[i] = pose, float(score), False
                     s.evidence[i] = ev
