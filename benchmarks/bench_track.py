@@ -42,7 +42,7 @@ from cir.data.synth import generate
 from cir.eval.tracking import tracking_scores
 from cir.refine.dataset import make_refiner
 from cir.refine.presets import parse_overrides
-from cir.track import Tracker, default_schedule
+from cir.track import Tracker
 from cir.track.tracker import HOLD_UNSEEN, parse_hold_unseen
 from cir.track.dataset import track_dataset
 
@@ -69,12 +69,12 @@ def naive(ds, refiner, objects, starts, mode: str = "rgbd") -> tuple[list, int]:
     return rows, count
 
 
-def warm_up(ds, refiner, objects, starts, mode: str = "rgbd") -> None:
+def warm_up(ds, refiner, objects, starts, mode: str = "rgbd", second_refiner=None) -> None:
     """An untimed start and update on the first scene's first two frames: the renderers and caches
     the refiner builds on first use would otherwise count against the first variant only."""
     scene_id, init = next(iter(starts.items()))
     frames = sorted(im for s, im in ds.image_keys if s == scene_id)[:2]
-    tracker = Tracker(objects=objects, refiner=refiner)
+    tracker = Tracker(objects=objects, refiner=refiner, second_refiner=second_refiner)
     for k, im_id in enumerate(frames):
         image = ds.image(scene_id, im_id)
         depth = image.depth() if mode == "rgbd" else None
@@ -96,7 +96,8 @@ def main() -> None:
                     help="';'-separated: naive, tracker, or NAME=FIELD=VALUE:FIELD=VALUE (a tracker whose "
                          "per-frame schedule changes, e.g. 'tracker7=num_views=7'; 'reacquire=track|full' sets the "
                          "Tracker's reacquire_schedule, 'hold_unseen=VALUE|none' its hold_unseen, "
-                         "'reacquire_score=VALUE' its reacquire_score)")
+                         "'reacquire_score=VALUE' its reacquire_score, 'second_refiner=none' no second "
+                         "refiner beside a learned model)")
     ap.add_argument("--motion", default=None, choices=("constant_velocity",))
     ap.add_argument("--mode", default="rgbd", choices=("rgbd", "rgb"), help="rgb: the frames' depth is not used")
     ap.add_argument("--data", default=None, help="reuse/keep the video dataset here")
@@ -124,21 +125,24 @@ def main() -> None:
         for method in args.methods.split(","):
             refiner = make_refiner(objects, flow="dis" if method == "dis" else None,
                                    weights=None if method == "dis" else method)
-            warm_up(ds, refiner, objects, starts, args.mode)
+            # the trackers' default second refiner beside a learned model, made once for every variant
+            second = None if method == "dis" else make_refiner(objects, flow="dis")
+            warm_up(ds, refiner, objects, starts, args.mode, second)
             for variant in args.variants.split(";"):
                 name, _, fields = variant.partition("=")
                 load0 = os.getloadavg()[0]
                 start = time.perf_counter()
                 if name != "naive":  # a tracker, with its schedule changes
-                    tracker_fields = ("reacquire=", "hold_unseen=", "reacquire_score=")
+                    tracker_fields = ("reacquire=", "hold_unseen=", "reacquire_score=", "second_refiner=")
                     items = [f for f in fields.split(":") if f and not f.startswith(tracker_fields)]
                     given = dict(f.split("=", 1) for f in fields.split(":") if f.startswith(tracker_fields))
                     options = {"reacquire_schedule": given.get("reacquire", "auto"),
                                "hold_unseen": parse_hold_unseen(given["hold_unseen"]) if "hold_unseen" in given
                                else HOLD_UNSEEN,
                                "reacquire_score": float(given["reacquire_score"]) if "reacquire_score" in given
-                               else None}
-                    schedule = default_schedule(refiner) | parse_overrides(items, "--variants")
+                               else None,
+                               "second_refiner": None if given.get("second_refiner") == "none" else second}
+                    schedule = parse_overrides(items, "--variants")  # changes to the per-frame defaults
 
                     def make(schedule=schedule, options=options):
                         return Tracker(objects=objects, refiner=refiner, schedule=schedule, motion=args.motion,

@@ -105,15 +105,26 @@ def test_re_acquisition_refines_on_the_schedule_it_is_told(video):
 
 
 def test_the_per_frame_schedule_follows_the_refiner(video):
-    from cir.track import DIS_TRACK_SCHEDULE, TRACK_SCHEDULE, default_schedule
+    from cir.track import DIS_TRACK_SCHEDULE, RGB_TRACK_SCHEDULE, TRACK_SCHEDULE, default_schedule
 
     _, _, objects = video
     dis, learned = cir.Refiner(model="dis", objects=objects), cir.Refiner(objects=objects)
-    assert default_schedule(dis) == DIS_TRACK_SCHEDULE and default_schedule(learned) == TRACK_SCHEDULE
-    for refiner, fields in ((dis, DIS_TRACK_SCHEDULE), (learned, TRACK_SCHEDULE)):
-        config = cir.Tracker(objects=objects, refiner=refiner).refiner.config
-        assert all(getattr(config, k) == v for k, v in fields.items())
+    assert default_schedule(dis) == DIS_TRACK_SCHEDULE == default_schedule(dis, "rgb")
+    assert default_schedule(learned) == TRACK_SCHEDULE and default_schedule(learned, "rgb") == RGB_TRACK_SCHEDULE
+    assert TRACK_SCHEDULE["num_views"] == 3 and RGB_TRACK_SCHEDULE["num_views"] == 7
+    for refiner, fields, rgb_fields in ((dis, DIS_TRACK_SCHEDULE, DIS_TRACK_SCHEDULE),
+                                        (learned, TRACK_SCHEDULE, RGB_TRACK_SCHEDULE)):
+        copy = cir.Tracker(objects=objects, refiner=refiner).refiner
+        for rgb_only, want in ((False, fields), (True, rgb_fields)):
+            config = copy.setup(rgb_only).config
+            assert all(getattr(config, k) == v for k, v in want.items()), (rgb_only, config)
     assert cir.Tracker(objects=objects, refiner=dis, schedule={"num_views": 7}).refiner.config.num_views == 7
+    # given fields change the defaults, the others stay theirs
+    changed = cir.Tracker(objects=objects, refiner=learned, schedule={"inner_loops": 5}).refiner
+    configs = (changed.setup(False).config, changed.setup(True).config)
+    assert [(c.outer_loops, c.num_views, c.inner_loops) for c in configs] == [(1, 3, 5), (1, 7, 5)]
+    with pytest.raises(ValueError, match="mode"):
+        default_schedule(learned, "depth")
 
 
 def test_constant_velocity_applies_the_last_motion_again(video):
@@ -233,3 +244,99 @@ def test_a_re_acquired_estimate_must_score_reacquire_score(video, how, reacquire
     state.lost[0] = True  # object 0 was lost; its true pose comes back from the estimator, scored 0.2
     found = tracker.reacquire([cir.Detection(obj_id=ids[0], box=(10, 10, 40, 40))])
     assert found == ([0] if taken else []) and state.lost[0] == (not taken)
+
+
+def test_a_start_from_detections_refuses_estimates_as_re_acquisition_does(video):
+    """A first frame's false detection must not start a track on something else: an estimate that
+    scores below ``reacquire_score``, or is no pose at all, starts lost; ``cir track`` without
+    initial poses starts this way."""
+    from types import SimpleNamespace
+
+    from cir.data.results import PoseEstimate
+    from cir.track.dataset import track_dataset
+
+    ds, frames, objects = video
+    f0 = frames[0]
+    a, b, c = f0.instances[:3]
+    estimator = SimpleNamespace(estimate=lambda rgb, depth, K, dets: SimpleNamespace(
+        poses=np.stack([a.pose, b.pose, np.full((4, 4), np.nan)])[:len(dets)],
+        scores=np.array([0.9, 0.2, np.nan])[:len(dets)]))
+    dets = [cir.Detection(obj_id=i.obj_id, box=(10, 10, 40, 40)) for i in (a, b, c)]
+
+    def make():
+        return cir.Tracker(objects=objects, refiner=cir.Refiner(model="dis", objects=objects), estimator=estimator,
+                           reacquire_score=0.25)
+
+    state = make().start_from_detections(f0.rgb(), f0.depth(), f0.K, dets)
+    assert state.obj_ids == [a.obj_id, b.obj_id, c.obj_id]
+    assert state.lost.tolist() == [False, True, True]
+    np.testing.assert_allclose(state.scores, [0.9, 0.0, 0.0])
+    assert state.evidence[1] is None and state.evidence[2] is None
+    with pytest.raises(ValueError, match="no detections"):
+        make().start_from_detections(f0.rgb(), f0.depth(), f0.K, [])
+    with pytest.raises(ValueError, match=r"detections\[0\].obj_id = 99"):
+        make().start_from_detections(f0.rgb(), f0.depth(), f0.K, [cir.Detection(obj_id=99, box=(1, 1, 5, 5))])
+
+    run = track_dataset(ds, make, detections={(1, 0): dets[:2]}, progress=False, report=lambda m: None)
+    first = [e.obj_id for e in run.estimates if e.im_id == 0]
+    assert first == [a.obj_id]
+    assert not any(e.obj_id == b.obj_id for e in run.estimates)  # no later detection finds it again
+    assert isinstance(run.estimates[0], PoseEstimate)
+
+
+def test_the_second_refiner_is_dis_beside_a_learned_model_and_named_when_bad(video):
+    from cir.track.tracker import _is_dis
+
+    ds, frames, objects = video
+    dis = cir.Refiner(model="dis", objects=objects)
+    learned = cir.Tracker(objects=objects, refiner=cir.Refiner(objects=objects))
+    assert _is_dis(learned.second_refiner) and learned.second_refiner.config.num_views == 1
+    assert cir.Tracker(objects=objects, refiner=dis).second_refiner is None
+    assert cir.Tracker(objects=objects, refiner=cir.Refiner(objects=objects), second_refiner=None).second_refiner is None
+    for bad in ("dis", 3):
+        with pytest.raises(ValueError, match="second_refiner"):
+            cir.Tracker(objects=objects, refiner=dis, second_refiner=bad)
+
+
+def test_each_object_keeps_the_candidate_the_sensor_supports_more(video, monkeypatch):
+    """With depth, each object is refined by both refiners and keeps the pose whose render the
+    measured depth confirms on more of its visible surface; without depth only the first runs."""
+    from types import SimpleNamespace
+
+    from cir.eval.tracking import adds_error
+
+    ds, frames, objects = video
+    f0, f1, f2 = frames[:3]
+    ids = [i.obj_id for i in f0.instances]
+    tracker = cir.Tracker(objects=objects, refiner=cir.Refiner(model="dis", objects=objects),
+                          second_refiner=cir.Refiner(model="dis", objects=objects), hold_unseen=None,
+                          min_depth_agreement=0.0, min_depth_support=0.0)
+    tracker.start(f0.rgb(), f0.depth(), f0.K, ids, np.stack([i.pose for i in f0.instances]))
+    truth = np.stack([i.pose for i in f1.instances])
+    off = truth.copy()
+    off[:, :3, 3] += np.array([0.0, 0.0, 0.03])  # 3 cm behind the surface the sensor sees
+    calls = []
+
+    def answering(name, poses):
+        def refine_checked(image, obj_ids, init, **kw):
+            calls.append(name)
+            return SimpleNamespace(poses=poses[: len(obj_ids)], scores=np.full(len(obj_ids), 0.5))
+        return refine_checked
+
+    first_says, second_says = truth.copy(), truth.copy()
+    first_says[0], second_says[1:] = off[0], off[1:]
+    monkeypatch.setattr(tracker.refiner, "refine_checked", answering("first", first_says))
+    monkeypatch.setattr(tracker.second_refiner, "refine_checked", answering("second", second_says))
+    state = tracker.update(f1.rgb(), f1.depth(), f1.K)
+    assert calls == ["first", "second"]
+    for k, inst in enumerate(f1.instances):
+        if state.evidence[k].depth_support is None:
+            continue
+        err = adds_error(state.poses[k][:3, :3], state.poses[k][:3, 3], inst.pose[:3, :3], inst.pose[:3, 3],
+                         objects[inst.obj_id].points)
+        assert err < 1e-6, (k, err, state.evidence[k])  # the true pose won, whichever refiner gave it
+    assert state.evidence[0].depth_support is not None
+
+    calls.clear()
+    tracker.update(f2.rgb(), None, f2.K)
+    assert calls == ["first"]  # without depth there is nothing to pick by

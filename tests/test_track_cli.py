@@ -128,3 +128,32 @@ def test_the_tracker_options_reach_the_tracker(video, tmp_path, monkeypatch):
     assert main(["track", "--dataset", str(root), "--init", str(init), "--out", str(tmp_path / "u.csv"),
                  "--flow", "dis", "--quiet"]) == 0
     assert made and all(kw["reacquire_score"] is None for kw in made)  # the schedule's default
+
+
+def test_the_second_refiner_is_dis_beside_a_learned_model_unless_told_none(video, tmp_path, monkeypatch):
+    import argparse
+
+    from cir.track import tracker as tracker_module
+    from cir.track.cli_track import configure_parser, second_refiner
+    from cir.track.tracker import _is_dis
+
+    root, init, _ = video
+    parser = argparse.ArgumentParser()
+    configure_parser(parser)
+    import cir
+    from cir.data.bop import BopDataset
+
+    objects = cir.Objects(BopDataset(str(root)).load_objects())
+    base = ["--dataset", str(root), "--init", str(init), "--out", "x.csv"]
+    assert _is_dis(second_refiner(parser.parse_args(base), objects))
+    assert second_refiner(parser.parse_args(base + ["--second-refiner", "none"]), objects) is None
+    assert second_refiner(parser.parse_args(base + ["--flow", "dis"]), objects) is None
+    made = []
+    real = tracker_module.Tracker
+    monkeypatch.setattr(tracker_module, "Tracker", lambda *a, **kw: made.append(kw) or real(*a, **kw))
+    assert main(["track", *base[:4], "--out", str(tmp_path / "t.csv"), "--flow", "dis", "--quiet",
+                 "--second-refiner", "none"]) == 0
+    assert made and all(kw["second_refiner"] is None for kw in made)
+    with pytest.raises(SystemExit) as bad:
+        main(["track", *base[:4], "--out", str(tmp_path / "u.csv"), "--quiet", "--second-refiner", "sometimes"])
+    assert bad.value.code == 2

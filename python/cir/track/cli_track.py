@@ -30,7 +30,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                              "--init, the tracks start from them)")
     parser.add_argument("--out", required=True, help="BOP results CSV: one row per tracked object per frame")
     add_model_arguments(parser, preset_help="the refiner's preset (each frame refines one outer loop of it, "
-                                            "7 views)")
+                                            "3 views with depth, 7 without)")
     parser.add_argument("--motion", choices=[m for m in MOTIONS if m], default=None,
                         help="predict each object's pose from its last motion before refining")
     parser.add_argument("--hold-unseen", type=_hold, default=HOLD_UNSEEN, metavar="INFO|none",
@@ -41,8 +41,12 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                              "track the per-frame schedule, full the preset's whole schedule (slower), auto "
                              "(default) track for --flow dis, full for a learned model")
     parser.add_argument("--reacquire-score", default=None, metavar="S",
-                        help="the estimator's score in [0, 1] a re-acquired pose needs (default: 0.25 with --reacquire "
-                             "full, 0 with track; docs/tracking.md)")
+                        help="the estimator's score in [0, 1] a re-acquired pose, or a first-frame one from "
+                             "--detections, needs (default: 0.25 with --reacquire full, 0 with track; "
+                             "docs/tracking.md)")
+    parser.add_argument("--second-refiner", choices=("auto", "none"), default="auto",
+                        help="auto (default): beside a learned model, DIS flow also refines each object of an RGB-D "
+                             "frame and the pose the measured depth supports more is kept; none: the model alone")
     add_run_arguments(parser, unit="scenes")
 
 
@@ -55,6 +59,15 @@ def _check_options(args: argparse.Namespace) -> str | None:
         except ValueError as err:
             return str(err)
     return None
+
+
+def second_refiner(args: argparse.Namespace, objects) -> object | None:
+    """The trackers' second refiner: DIS flow beside a learned model (``--second-refiner auto``), else none."""
+    if args.second_refiner == "none" or args.flow:
+        return None
+    from ..refine.dataset import make_refiner
+
+    return make_refiner(objects, flow="dis", threads=args.threads or None)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -83,14 +96,15 @@ def run(args: argparse.Namespace) -> int:
         schedule = None
         if args.schedule:
             from ..refine.presets import parse_overrides
-            from .tracker import default_schedule
 
-            schedule = default_schedule(refiner) | parse_overrides(args.schedule)
+            schedule = parse_overrides(args.schedule)  # changes to the tracker's per-frame defaults
+
+        second = second_refiner(args, objects)  # made once: the scenes' trackers share its renderers
 
         def make_tracker():
             return Tracker(objects=objects, refiner=refiner, schedule=schedule, motion=args.motion,
                            reacquire_schedule=args.reacquire, hold_unseen=args.hold_unseen,
-                           reacquire_score=reacquire_score)
+                           reacquire_score=reacquire_score, second_refiner=second)
 
         def work(done, sink, critical, say):
             return track_dataset(ds, make_tracker, init=init, detections=detections, mode=args.mode, report=say,

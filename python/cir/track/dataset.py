@@ -79,12 +79,10 @@ def track_dataset(dataset: Any, make_tracker: Callable[[], Any], *, init: list |
                 rgb, depth, K = load(scene_id, im_id)
                 if not started:
                     if scene_id in starts:
-                        ids = [e.obj_id for e in starts[scene_id]]
-                        poses = np.stack([e.pose for e in starts[scene_id]])
+                        state = tracker.start(rgb, depth, K, [e.obj_id for e in starts[scene_id]],
+                                              np.stack([e.pose for e in starts[scene_id]]))
                     else:
-                        out = tracker.estimator.estimate(rgb, depth, K, dets)
-                        ids, poses = [d.obj_id for d in dets], out.poses
-                    state = tracker.start(rgb, depth, K, ids, poses)
+                        state = tracker.start_from_detections(rgb, depth, K, dets)
                     started = True
                 else:
                     state = tracker.update(rgb, depth, K, detections=dets)

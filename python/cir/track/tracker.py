@@ -2,9 +2,11 @@
 
 Each frame, every tracked object is refined from its previous pose (optionally moved on by its
 last frame-to-frame motion, ``motion="constant_velocity"``) with a cheap schedule of the same
-refiner: by default one outer loop with 7 views for a learned model (:data:`TRACK_SCHEDULE`) and
-with one view for DIS flow (:data:`DIS_TRACK_SCHEDULE`); a schedule, not another loop. Then each
-object is judged on evidence a user can check (:mod:`cir.track.evidence`):
+refiner: by default one outer loop with 3 views for a learned model (7 without depth) and with one
+view for DIS flow (:func:`default_schedule`); a schedule, not another loop. With depth, a learned
+model's tracker also refines each object with DIS flow (``second_refiner``) and keeps the pose the
+measured depth supports more. Then each object is judged on evidence a user can check
+(:mod:`cir.track.evidence`):
 
 * it is **lost** when less than ``min_in_view`` of its rendered silhouette falls inside the
   image; when (with depth) less than ``min_depth_agreement`` of its rendered pixels with a
@@ -31,6 +33,7 @@ Example::
     state = tracker.start(rgb0, depth0, K, obj_ids, poses0)
     for rgb, depth in frames:
         state = tracker.update(rgb, depth, K)                # or update(..., detections=dets) to re-acquire
+    # from a detector instead of poses: tracker.start_from_detections(rgb0, depth0, K, dets0)
         state.poses[~state.lost], state.scores
 """
 from __future__ import annotations
@@ -49,9 +52,11 @@ from .evidence import Evidence, evidence
 MOTIONS = (None, "constant_velocity")
 REACQUIRE_SCHEDULES = ("auto", "track", "full")
 # RefineConfig fields of the per-frame refinement (benchmarks/README.md). DIS with one view: about
-# twice the object-frames per second of three, for 1.5 points of AUC ADD. The network with 7: 4-8
-# points of AUC ADD above 3 views (3 pushed an untextured ellipsoid off the sensor's surface)
-TRACK_SCHEDULE = {"outer_loops": 1, "num_views": 7}
+# twice the object-frames per second of three, for 1.5 points of AUC ADD. The network with depth, DIS
+# beside it: 3 views as accurate as 7 at half the time. Without depth, and so without DIS beside it,
+# 7 views (3 found one of the two returning objects again, 7 both)
+TRACK_SCHEDULE = {"outer_loops": 1, "num_views": 3}
+RGB_TRACK_SCHEDULE = {"outer_loops": 1, "num_views": 7}
 DIS_TRACK_SCHEDULE = {"outer_loops": 1, "num_views": 1}
 # Below this colour spread (0-255) an object shows its motion by its shape alone
 UNIFORM_SPREAD = 2.0
@@ -83,9 +88,21 @@ def _is_dis(refiner: Any) -> bool:
     return isinstance(getattr(refiner, "estimator", None), DisEstimator)
 
 
-def default_schedule(refiner: Any) -> dict:
-    """The per-frame schedule fields a tracker uses for this refiner by default."""
-    return dict(DIS_TRACK_SCHEDULE if _is_dis(refiner) else TRACK_SCHEDULE)
+def _supported_better(ev: Evidence, than: Evidence) -> bool:
+    """Whether the sensor's depth confirms more of a candidate's visible surface than of another's
+    (without a verdict on either, the first candidate stays)."""
+    a, b = ev.depth_support, than.depth_support
+    return a is not None and b is not None and a > b
+
+
+def default_schedule(refiner: Any, mode: str = "rgbd") -> dict:
+    """The per-frame schedule fields a tracker uses for this refiner by default, in ``mode``
+    (``"rgbd"`` or ``"rgb"``)."""
+    if mode not in ("rgbd", "rgb"):
+        raise ValueError(f"default_schedule: mode must be 'rgbd' or 'rgb', got {mode!r}")
+    if _is_dis(refiner):
+        return dict(DIS_TRACK_SCHEDULE)
+    return dict(TRACK_SCHEDULE if mode == "rgbd" else RGB_TRACK_SCHEDULE)
 
 
 @dataclass
@@ -114,9 +131,14 @@ class Tracker:
         objects: the models (``cir.Objects``); default: the refiner's.
         refiner: a ``cir.Refiner``; default: the shipped model. It is left as it is: the tracker
             refines with a copy (:meth:`cir.Refiner.copy`) whose schedule ``schedule`` changes.
-        schedule: ``RefineConfig`` fields changed for the per-frame refinement (default
-            :data:`TRACK_SCHEDULE`, one outer loop with 7 views, for a learned model;
-            :data:`DIS_TRACK_SCHEDULE`, one outer loop with one view, for DIS flow).
+        schedule: ``RefineConfig`` fields changed from the per-frame defaults
+            (:func:`default_schedule`: for a learned model one outer loop with 3 views with depth,
+            :data:`TRACK_SCHEDULE`, and 7 without, :data:`RGB_TRACK_SCHEDULE`; for DIS flow one
+            outer loop with one view, :data:`DIS_TRACK_SCHEDULE`), in both modes.
+        second_refiner: a second ``cir.Refiner`` that also refines each object of an RGB-D frame
+            (on its :func:`default_schedule`); each object keeps the pose whose render the measured
+            depth supports more. ``"auto"`` (default): DIS flow beside a learned model, none beside
+            DIS; None: off.
         estimator: a ``cir.Estimator`` for :meth:`reacquire`; default one made on first use, whose
             refiner is chosen by ``reacquire_schedule``.
         reacquire_schedule: the default estimator's refinement: ``"track"``, the per-frame schedule (a
@@ -143,7 +165,7 @@ class Tracker:
                  estimator: Any = None, reacquire_schedule: str = "auto", motion: str | None = None,
                  hold_unseen: float | None = HOLD_UNSEEN, min_in_view: float = 0.2,
                  min_depth_agreement: float = 0.5, min_depth_support: float = 0.05, max_step: float = 1.0,
-                 min_score: float = 0.0, reacquire_score: float | None = None):
+                 min_score: float = 0.0, reacquire_score: float | None = None, second_refiner: Any = "auto"):
         from ..refine.refiner import Refiner
 
         if motion not in MOTIONS:
@@ -165,7 +187,17 @@ class Tracker:
         self.objects = objects if objects is not None else self.base.objects
         if self.objects is None:
             raise ValueError("Tracker: no objects; pass objects=cir.Objects.from_bop_models(...)")
-        self.refiner = self.base.copy().configure(**(default_schedule(self.base) if schedule is None else dict(schedule)))
+        self.refiner = self.base.copy()
+        for mode in ("rgbd", "rgb"):  # the defaults of each mode, with the fields given changed
+            self.refiner.configure(mode=mode, **(default_schedule(self.base, mode) | dict(schedule or {})))
+        if isinstance(second_refiner, str) and second_refiner != "auto":
+            raise ValueError(f"Tracker: second_refiner must be 'auto', None or a cir.Refiner, got {second_refiner!r}")
+        if second_refiner == "auto":
+            second_refiner = None if _is_dis(self.base) else Refiner(model="dis", objects=self.objects)
+        elif second_refiner is not None and not hasattr(second_refiner, "refine_checked"):
+            raise ValueError(f"Tracker: second_refiner must be 'auto', None or a cir.Refiner, got {second_refiner!r}")
+        self.second_refiner = (None if second_refiner is None
+                               else second_refiner.copy().configure(mode="rgbd", **default_schedule(second_refiner)))
         self._estimator = estimator
         self.reacquire_schedule = reacquire_schedule
         self.motion = motion
@@ -193,14 +225,44 @@ class Tracker:
             problem = pose_problem(pose, image.K, image.size, np.asarray(self.objects[o].points, np.float64))
             if problem:
                 raise ValueError(f"Tracker.start: poses[{i}] (obj_id {o}): {problem}")
+        return self._begin(image, obj_ids, poses, np.zeros(len(obj_ids), bool))
+
+    def _begin(self, image: Any, obj_ids: list[int], poses: np.ndarray, refused: np.ndarray) -> TrackState:
+        """Frame 0: each pose judged (the ``refused`` ones start lost unjudged)."""
         start = time.perf_counter()
-        ev = [self._judge(image, o, p) for o, p in zip(obj_ids, poses)]
-        lost = np.array([not self._good(e, 1.0) for e in ev], bool)
+        ev = [None if r else self._judge(image, o, p) for o, p, r in zip(obj_ids, poses, refused)]
+        lost = np.array([e is None or not self._good(e, 1.0) for e in ev], bool)
         self.state = TrackState(0, obj_ids, poses.copy(), np.where(lost, 0.0, 1.0), lost, ev,
                                 timings={"judge": time.perf_counter() - start})
         self._previous = None
         self._image = image
         return self.state
+
+    def start_from_detections(self, rgb: Any, depth: Any, K: Any, detections: Any) -> TrackState:
+        """Start tracking from the estimator on this frame's detections (``cir.Detection`` list), one
+        track per detection. An estimate is taken as a re-acquired one would be: one that fails the
+        lost checks, or scores below ``reacquire_score``, starts lost (a false detection would
+        otherwise start a track on something else) and can be found again from later detections."""
+        from ..data.detections import as_detections
+
+        image = check_image(rgb, depth, K)
+        dets = as_detections(detections)
+        if not dets:
+            raise ValueError("Tracker.start_from_detections: no detections to start from")
+        for i, d in enumerate(dets):
+            if d.obj_id not in self.objects:
+                raise ValueError(f"Tracker.start_from_detections: detections[{i}].obj_id = {d.obj_id} is not among "
+                                 f"the objects {sorted(self.objects)}")
+        out = self.estimator.estimate(image.rgb, image.depth, image.K, dets)
+        poses = np.asarray(out.poses, np.float64).reshape(-1, 4, 4)
+        scores = np.asarray(out.scores, np.float64)
+        refused = np.array([not score >= self.reacquire_score  # nan refused too
+                            or bool(pose_problem(p, image.K, image.size,
+                                                 np.asarray(self.objects[d.obj_id].points, np.float64)))
+                            for d, p, score in zip(dets, poses, scores)], bool)
+        state = self._begin(image, [d.obj_id for d in dets], poses, refused)
+        state.scores = np.where(state.lost, 0.0, scores)
+        return state
 
     def update(self, rgb: Any, depth: Any, K: Any, detections: Any = None) -> TrackState:
         """Track into the next frame; with ``detections`` (``cir.Detection`` list) the lost objects
@@ -219,21 +281,30 @@ class Tracker:
         for i in set(live) - set(ok):  # the prediction left the image: lost
             lost[i] = True
         timings: dict[str, float] = {}
+        outs = []
         if ok:
-            out = self.refiner.refine_checked(image, [s.obj_ids[i] for i in ok], np.stack([start[i] for i in ok]),
-                                              objects=self.objects, check_depth=False, poses_checked=True)
-            for i, pose, score in zip(ok, out.poses, out.scores):
-                if np.all(np.isfinite(pose)):
-                    pose = self._held(s.obj_ids[i], pose, start[i])
-                    poses[i], scores[i] = self._continued(s.obj_ids[i], pose, s.poses[i]), float(score)
-                else:
-                    lost[i] = True
+            ids, starts = [s.obj_ids[i] for i in ok], np.stack([start[i] for i in ok])
+            refiners = [self.refiner] + ([self.second_refiner] if self.second_refiner is not None
+                                         and image.depth is not None else [])
+            outs = [r.refine_checked(image, ids, starts, objects=self.objects, check_depth=False, poses_checked=True)
+                    for r in refiners]
         t1 = time.perf_counter()
         timings["refine"] = t1 - t0
-        for i in ok:
-            if lost[i]:
+        for k, i in enumerate(ok):
+            o = s.obj_ids[i]
+            best = None  # (pose, score, evidence) of the candidate kept
+            for out in outs:
+                pose = out.poses[k]
+                if not np.all(np.isfinite(pose)):
+                    continue
+                pose = self._continued(o, self._held(o, pose, start[i]), s.poses[i])
+                ev = self._judge(image, o, pose, moved_from=start[i])
+                if best is None or _supported_better(ev, best[2]):
+                    best = (pose, float(out.scores[k]), ev)
+            if best is None:
+                lost[i] = True
                 continue
-            evidence_now[i] = self._judge(image, s.obj_ids[i], poses[i], moved_from=start[i])
+            poses[i], scores[i], evidence_now[i] = best
             if not self._good(evidence_now[i], scores[i]):
                 lost[i] = True
                 poses[i] = s.poses[i]  # keep the last good pose
@@ -269,7 +340,8 @@ class Tracker:
                     continue
                 if score < self.reacquire_score:  # refused before its render is judged
                     continue
-                pose = self._continued(det.obj_id, pose, s.poses[i])
+                if np.all(np.isfinite(s.poses[i])):  # no last pose when a track started lost from a bad estimate
+                    pose = self._continued(det.obj_id, pose, s.poses[i])
                 ev = self._judge(image, det.obj_id, pose)
                 if self._good(ev, float(score)):
                     taken.add(i)
