@@ -340,3 +340,26 @@ def test_each_object_keeps_the_candidate_the_sensor_supports_more(video, monkeyp
     calls.clear()
     tracker.update(f2.rgb(), None, f2.K)
     assert calls == ["first"]  # without depth there is nothing to pick by
+
+
+def test_each_frame_is_refined_with_its_own_intrinsics(video, monkeypatch):
+    """Intrinsics may change between frames (a zoom, another crop of the sensor): each update uses its own."""
+    from types import SimpleNamespace
+
+    ds, frames, objects = video
+    f0, f1, f2 = frames[:3]
+    tracker = cir.Tracker(objects=objects, refiner=cir.Refiner(model="dis", objects=objects))
+    tracker.start(f0.rgb(), f0.depth(), f0.K, [i.obj_id for i in f0.instances], np.stack([i.pose for i in f0.instances]))
+    seen = []
+
+    def refine_checked(image, obj_ids, poses, **kw):
+        seen.append(np.array(image.K))
+        return SimpleNamespace(poses=np.asarray(poses), scores=np.ones(len(obj_ids)))
+
+    monkeypatch.setattr(tracker.refiner, "refine_checked", refine_checked)
+    zoomed = np.array(f2.K, np.float64)
+    zoomed[:2, :2] *= 1.2
+    tracker.update(f1.rgb(), f1.depth(), f1.K)
+    tracker.update(f2.rgb(), f2.depth(), zoomed)
+    np.testing.assert_allclose(seen[0], f1.K)
+    np.testing.assert_allclose(seen[1], zoomed)

@@ -157,3 +157,20 @@ def test_the_second_refiner_is_dis_beside_a_learned_model_unless_told_none(video
     with pytest.raises(SystemExit) as bad:
         main(["track", *base[:4], "--out", str(tmp_path / "u.csv"), "--quiet", "--second-refiner", "sometimes"])
     assert bad.value.code == 2
+
+
+def test_an_unreadable_frame_is_skipped_with_a_message_and_the_tracks_go_on(video, tmp_path, capsys):
+    import shutil
+
+    root, init, _ = video
+    broken = tmp_path / "broken"
+    shutil.copytree(root, broken)
+    rgb = sorted((broken / "test" / "000001" / "rgb").iterdir())[2]  # scene 1, image 2
+    rgb.write_bytes(b"not an image")
+    out = tmp_path / "tracks.csv"
+    rc = main(["track", "--dataset", str(broken), "--init", str(init), "--out", str(out), "--flow", "dis", "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 1 and "scene 1 image 2" in err and "frame skipped" in err, err
+    rows = read_results(str(out))
+    assert {r.im_id for r in rows if r.scene_id == 1} == {0, 1, 3, 4, 5}  # the frames after it are tracked
+    assert {r.im_id for r in rows if r.scene_id == 2} == set(range(6))
