@@ -30,10 +30,9 @@ about its axis: :mod:`cir.geometry.observability`), where no image can correct a
 Example::
 
     tracker = cir.Tracker(objects=objects)                  # the shipped model; refiner=cir.Refiner(model="dis")
-    state = tracker.start(rgb0, depth0, K, obj_ids, poses0)
+    state = tracker.start(rgb0, depth0, K, obj_ids, poses0)  # or start_from_detections(rgb0, depth0, K, dets0)
     for rgb, depth in frames:
         state = tracker.update(rgb, depth, K)                # or update(..., detections=dets) to re-acquire
-    # from a detector instead of poses: tracker.start_from_detections(rgb0, depth0, K, dets0)
         state.poses[~state.lost], state.scores
 """
 from __future__ import annotations
