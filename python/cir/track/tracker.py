@@ -189,9 +189,7 @@ class Tracker:
         self.refiner = self.base.copy()
         for mode in ("rgbd", "rgb"):  # the defaults of each mode, with the fields given changed
             self.refiner.configure(mode=mode, **(default_schedule(self.base, mode) | dict(schedule or {})))
-        if isinstance(second_refiner, str) and second_refiner != "auto":
-            raise ValueError(f"Tracker: second_refiner must be 'auto', None or a cir.Refiner, got {second_refiner!r}")
-        if second_refiner == "auto":
+        if isinstance(second_refiner, str) and second_refiner == "auto":
             second_refiner = None if _is_dis(self.base) else Refiner(model="dis", objects=self.objects)
         elif second_refiner is not None and not hasattr(second_refiner, "refine_checked"):
             raise ValueError(f"Tracker: second_refiner must be 'auto', None or a cir.Refiner, got {second_refiner!r}")
@@ -221,17 +219,18 @@ class Tracker:
         for i, (o, pose) in enumerate(zip(obj_ids, poses)):
             if o not in self.objects:
                 raise ValueError(f"Tracker.start: obj_ids[{i}] = {o} is not among the objects {sorted(self.objects)}")
-            problem = pose_problem(pose, image.K, image.size, np.asarray(self.objects[o].points, np.float64))
+            problem = self._pose_problem(image, o, pose)
             if problem:
                 raise ValueError(f"Tracker.start: poses[{i}] (obj_id {o}): {problem}")
-        return self._begin(image, obj_ids, poses, np.zeros(len(obj_ids), bool))
+        return self._begin(image, obj_ids, poses, np.ones(len(obj_ids)), np.zeros(len(obj_ids), bool))
 
-    def _begin(self, image: Any, obj_ids: list[int], poses: np.ndarray, refused: np.ndarray) -> TrackState:
+    def _begin(self, image: Any, obj_ids: list[int], poses: np.ndarray, scores: np.ndarray,
+               refused: np.ndarray) -> TrackState:
         """Frame 0: each pose judged (the ``refused`` ones start lost unjudged)."""
         start = time.perf_counter()
         ev = [None if r else self._judge(image, o, p) for o, p, r in zip(obj_ids, poses, refused)]
         lost = np.array([e is None or not self._good(e, 1.0) for e in ev], bool)
-        self.state = TrackState(0, obj_ids, poses.copy(), np.where(lost, 0.0, 1.0), lost, ev,
+        self.state = TrackState(0, obj_ids, poses.copy(), np.where(lost, 0.0, scores), lost, ev,
                                 timings={"judge": time.perf_counter() - start})
         self._previous = None
         self._image = image
@@ -255,13 +254,9 @@ class Tracker:
         out = self.estimator.estimate(image.rgb, image.depth, image.K, dets)
         poses = np.asarray(out.poses, np.float64).reshape(-1, 4, 4)
         scores = np.asarray(out.scores, np.float64)
-        refused = np.array([not score >= self.reacquire_score  # nan refused too
-                            or bool(pose_problem(p, image.K, image.size,
-                                                 np.asarray(self.objects[d.obj_id].points, np.float64)))
+        refused = np.array([self._refused(score) or bool(self._pose_problem(image, d.obj_id, p))
                             for d, p, score in zip(dets, poses, scores)], bool)
-        state = self._begin(image, [d.obj_id for d in dets], poses, refused)
-        state.scores = np.where(state.lost, 0.0, scores)
-        return state
+        return self._begin(image, [d.obj_id for d in dets], poses, scores, refused)
 
     def update(self, rgb: Any, depth: Any, K: Any, detections: Any = None) -> TrackState:
         """Track into the next frame; with ``detections`` (``cir.Detection`` list) the lost objects
@@ -275,8 +270,7 @@ class Tracker:
         evidence_now: list[Evidence | None] = [None] * len(s.obj_ids)
         live = [i for i in range(len(s.obj_ids)) if not lost[i]]
         start = self._predict(live)
-        ok = [i for i in live if not pose_problem(start[i], image.K, image.size,
-                                                  np.asarray(self.objects[s.obj_ids[i]].points, np.float64))]
+        ok = [i for i in live if not self._pose_problem(image, s.obj_ids[i], start[i])]
         for i in set(live) - set(ok):  # the prediction left the image: lost
             lost[i] = True
         timings: dict[str, float] = {}
@@ -337,10 +331,9 @@ class Tracker:
                 i = next((j for j in np.flatnonzero(s.lost) if s.obj_ids[j] == det.obj_id and j not in taken), None)
                 if i is None:
                     continue
-                if score < self.reacquire_score:  # refused before its render is judged
+                if self._refused(score):  # before its render is judged
                     continue
-                if np.all(np.isfinite(s.poses[i])):  # no last pose when a track started lost from a bad estimate
-                    pose = self._continued(det.obj_id, pose, s.poses[i])
+                pose = self._continued(det.obj_id, pose, s.poses[i])
                 ev = self._judge(image, det.obj_id, pose)
                 if self._good(ev, float(score)):
                     taken.add(i)
@@ -403,7 +396,10 @@ class Tracker:
         return pose if info is None else observability.hold_unseen(pose, predicted, info, self.hold_unseen)
 
     def _continued(self, obj_id: int, pose: np.ndarray, last: np.ndarray) -> np.ndarray:
-        """Of the poses a symmetric object looks the same in, the one nearest its last pose."""
+        """Of the poses a symmetric object looks the same in, the one nearest its last pose (as it
+        is without one: a track that started lost from an estimate that was no pose)."""
+        if not np.all(np.isfinite(last)):
+            return pose
         return nearest_symmetric(pose, last, self.objects[obj_id].symmetries)
 
     def _judge(self, image: Any, obj_id: int, pose: np.ndarray, moved_from: np.ndarray | None = None) -> Evidence:
@@ -413,6 +409,13 @@ class Tracker:
         if moved_from is not None:
             ev.moved = float(np.linalg.norm(pose[:3, 3] - moved_from[:3, 3]) / obj.diameter)
         return ev
+
+    def _pose_problem(self, image: Any, obj_id: int, pose: np.ndarray) -> str | None:
+        return pose_problem(pose, image.K, image.size, np.asarray(self.objects[obj_id].points, np.float64))
+
+    def _refused(self, score: float) -> bool:
+        """Whether an estimate scores too little to start or resume a track (nan included)."""
+        return not score >= self.reacquire_score
 
     def _good(self, ev: Evidence, score: float) -> bool:
         if ev.in_view < self.min_in_view or ev.moved > self.max_step:
