@@ -20,14 +20,17 @@ adds, from the same funnel run, the picks each ``accept_score`` would give.
 
     python benchmarks/bench_estimate.py --configs dis:rgbd:600:4,dis:rgbd:150:4 [--name NAME]
 
-A config is METHOD:MODE:HYPOTHESES:TOP_K[:FINE_TOP[:APPEARANCE[:START[:ACCEPT[:FINE]]]]], METHOD ``dis``, a shipped
+A config is METHOD:MODE:HYPOTHESES:TOP_K[:FINE_TOP[:APPEARANCE[:START[:ACCEPT[:FINE[:KEEP[:COARSE]]]]]]], METHOD ``dis``, a shipped
 model's name or a checkpoint. With FINE_TOP the estimate is a funnel: DIS (``--coarse-preset``)
 refines the TOP_K hypotheses, the render agreement re-scores them and METHOD refines the best
 FINE_TOP, from DIS's pose or (START ``hypothesis``) from the hypothesis it was picked by.
 APPEARANCE is the estimator's ``appearance_weight`` (default its own; 0: masks and depth only);
 ACCEPT its ``accept_score`` (a detection whose DIS result agrees at least this well skips METHOD;
 ``none``: never; default the estimator's, none under ``--accept-sweep``); FINE ``funnel`` (default)
-runs METHOD on the estimator's funnel schedule, ``refiner`` on ``--preset`` as it is.
+runs METHOD on the estimator's funnel schedule (``funnel;outer_loops=1``: with that change), ``refiner`` on
+``--preset`` as it is; KEEP the estimator's
+``coarse_keep`` (DIS's later loops refine only the KEEP best after its first; default: all); COARSE
+``;``-separated FIELD=VALUE changes of this config's DIS schedule, after ``--coarse-set`` (``num_views=3x7``).
 
 Besides AR, each row reports, on the objects whose shape is symmetric but whose texture is not
 (procedural textured superquadrics and solids of revolution; a ``heldout_meshes.py`` set's list),
@@ -92,6 +95,12 @@ def _accepted(run, threshold: float):
             else:
                 out_estimates.append(PoseEstimate(scene_id, im_id, obj_id, out.poses[i], float(out.scores[i])))
     return out_estimates, kept / max(total, 1)
+
+
+def _schedule_fields(config) -> dict:
+    """The loops of a schedule, as the JSON keeps them."""
+    return {"outer_loops": config.outer_loops, "inner_loops": config.inner_loops, "num_views": config.num_views,
+            "crop_size": config.crop_size}
 
 
 def shape_symmetric_textured(root: str, seed: int) -> set[int]:
@@ -174,7 +183,8 @@ def main() -> None:
                    else make_refiner(objects, weights=method, preset=args.preset, schedule=args.schedule))
         options = {"coarse": None}  # no funnel unless FINE_TOP is given
         if funnel and funnel[0]:
-            coarse = make_refiner(objects, flow="dis", preset=args.coarse_preset, schedule=args.coarse_schedule)
+            own = funnel[6].split(";") if len(funnel) > 6 and funnel[6] else []
+            coarse = make_refiner(objects, flow="dis", preset=args.coarse_preset, schedule=args.coarse_schedule + own)
             options = dict(coarse=coarse, fine_top=int(funnel[0]))
             if thresholds:  # the sweep needs every detection refined
                 options["accept_score"] = None
@@ -185,8 +195,11 @@ def main() -> None:
         if len(funnel) > 3 and funnel[3]:
             options["accept_score"] = None if funnel[3] == "none" else float(funnel[3])
         if funnel and funnel[0]:  # as cir estimate: the fields given with --set stay the user's
-            fine = funnel[4] if len(funnel) > 4 and funnel[4] else "funnel"
-            options["fine_schedule"] = funnel_schedule(parse_overrides(args.schedule)) if fine == "funnel" else None
+            fine, *changes = (funnel[4] if len(funnel) > 4 and funnel[4] else "funnel").split(";")
+            own = parse_overrides(changes, "FINE")
+            options["fine_schedule"] = (funnel_schedule(parse_overrides(args.schedule)) | own) if fine == "funnel" else None
+            if len(funnel) > 5 and funnel[5]:
+                options["coarse_keep"] = int(funnel[5])
         est = Estimator(objects=objects, refiner=refiner, hypotheses=n_hyp, refine_top=k, **options)
         load0 = os.getloadavg()[0]
         start = time.perf_counter()
@@ -215,7 +228,8 @@ def main() -> None:
                 "hypotheses_after_symmetry": [min(hyps), max(hyps)], "refine_top": k, "pick": pick,
                 "fine_top": est.fine_top if est.coarse is not None else None,
                 "appearance_weight": est.appearance_weight, "fine_start": est.fine_start,
-                "accept_score": est.accept_score, "fine_schedule": est.fine_schedule,
+                "accept_score": est.accept_score, "fine_schedule": est.fine_schedule, "coarse_keep": est.coarse_keep,
+                "coarse_schedule": _schedule_fields(est.coarse.setup(mode == "rgb").config) if est.coarse else None,
                 "symmetric_textured_within_15deg": rotations_within(ds, ests, symmetric, 15.0),
                 "measured_time": measured, "images": run.images, "detections": n_det, "targets": sc.targets_count,
                 "ar": sc.average_recall, **{f"ar_{m}": sc.average_recall_of(m) for m in sc.tables},
@@ -283,8 +297,26 @@ def check_configs(spec: str) -> None:
                 parse_accept_score(fields[7])
             except ValueError:
                 raise SystemExit(f"--configs: {config!r}: ACCEPT must be a number in [0, 1] or 'none'") from None
-        if len(fields) > 8 and fields[8] and fields[8] not in FINE_SCHEDULES:
-            raise SystemExit(f"--configs: {config!r}: FINE must be one of {', '.join(FINE_SCHEDULES)}")
+        if len(fields) > 8 and fields[8]:
+            fine, *changes = fields[8].split(";")
+            if fine not in FINE_SCHEDULES or (changes and fine != "funnel"):
+                raise SystemExit(f"--configs: {config!r}: FINE must be one of {', '.join(FINE_SCHEDULES)}, "
+                                 f"funnel with ;FIELD=VALUE changes")
+            try:
+                parse_overrides(changes, "FINE")
+            except ValueError as err:
+                raise SystemExit(f"--configs: {config!r}: {err}") from None
+        if len(fields) > 9 and fields[9] and not (fields[9].isdigit() and int(fields[9]) >= 1):
+            raise SystemExit(f"--configs: {config!r}: KEEP must be an int >= 1")
+        if len(fields) > 9 and fields[9] and not fields[4]:
+            raise SystemExit(f"--configs: {config!r}: KEEP needs a funnel (FINE_TOP)")
+        if len(fields) > 10 and fields[10]:
+            if not fields[4]:
+                raise SystemExit(f"--configs: {config!r}: COARSE needs a funnel (FINE_TOP)")
+            try:
+                parse_overrides(fields[10].split(";"), "COARSE")
+            except ValueError as err:
+                raise SystemExit(f"--configs: {config!r}: {err}") from None
 
 
 def parse_thresholds(spec: str) -> list[float]:

@@ -133,10 +133,22 @@ def refine_table() -> str:
                    "x DIS (same run)", "command"], "refine_*.json", cells)
 
 
+def _coarse(r: dict) -> str:
+    """How DIS ran in a funnel row, where it ran other than on the funnel's default: its views per loop,
+    and how many hypotheses its later loops kept."""
+    parts = []
+    views = (r.get("coarse_schedule") or {}).get("num_views")
+    if isinstance(views, list):
+        parts.append("/".join(map(str, views)) + " views")
+    if r.get("coarse_keep"):
+        parts.append(f"later loops on the best {r['coarse_keep']}")
+    return f" ({', '.join(parts)})" if parts else ""
+
+
 def estimate_table() -> str:
     """AR, seconds per image and the shape-symmetric textured objects' rotations, per estimator row."""
     def cells(result, r):
-        refined = f"top {r['refine_top']}" + (f" by DIS, best {r['fine_top']} by {r['method']}"
+        refined = f"top {r['refine_top']}" + (f" by DIS{_coarse(r)}, best {r['fine_top']} by {r['method']}"
                                                if r.get("fine_top") else f" by {r['method']}")
         if r.get("fine_top") and r.get("fine_schedule") and r["mode"] == "rgbd":  # RGB keeps its schedule
             refined += " (" + ", ".join(f"{k}={v}" for k, v in r["fine_schedule"].items()) + ")"

@@ -191,6 +191,9 @@ def test_estimate_cli_argument_errors(hidden_split, tmp_path, capsys):
     for bad in ("1.5", "high", "nan"):
         assert main(base + ["--accept-score", bad]) == 2
         assert "--accept-score must be a number in [0, 1] or 'none'" in capsys.readouterr().err
+    for bad in ("0", "1.5", "some"):
+        assert main(base + ["--coarse-keep", bad]) == 2
+        assert "--coarse-keep must be an int >= 1, 'all' or 'auto'" in capsys.readouterr().err
     assert main(["estimate", "--dataset", str(tmp_path / "nothing"), "--detections", dets, "--out", "x.csv"]) == 2
     assert "not found" in capsys.readouterr().err
     assert main(base[:4] + [str(tmp_path / "missing.json")] + base[5:]) == 2
@@ -293,7 +296,7 @@ def test_estimate_cli_funnel_options():
     """--fine-schedule and --set: the fields a user set stay theirs; --accept-score 'none' is None."""
     import argparse
 
-    from cir.estimate.cli_estimate import _fine_schedule, parse_accept_score
+    from cir.estimate.cli_estimate import _fine_schedule, parse_accept_score, parse_coarse_keep
     from cir.estimate.estimator import FUNNEL_SCHEDULE
 
     args = argparse.Namespace(fine_schedule="funnel", schedule=["outer_loops=3"])
@@ -306,3 +309,4 @@ def test_estimate_cli_funnel_options():
             parse_accept_score(text)
     with pytest.raises(ValueError, match="--sweep must be a number in \\[0, 1\\], got 'none'"):
         parse_accept_score("none", "--sweep", allow_none=False)
+    assert parse_coarse_keep("all") is None and parse_coarse_keep("Auto") == "auto" and parse_coarse_keep(" 2") == 2

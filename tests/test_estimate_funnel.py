@@ -126,6 +126,15 @@ class _Recording:
     def renderer_for(self, objects):
         return self.refiner.renderer_for(objects)
 
+    def setup(self, rgb_only):
+        return self.refiner.setup(rgb_only)
+
+    def split(self, first):
+        halves = [_Recording(r) for r in self.refiner.split(first)]
+        for h in halves:
+            h.calls = self.calls  # one record, in call order
+        return tuple(halves)
+
 
 def test_the_funnel_refines_the_best_coarse_results_with_the_refiner():
     objects = _cube(textured=True)
@@ -135,7 +144,8 @@ def test_the_funnel_refines_the_best_coarse_results_with_the_refiner():
     fine = _Recording(cir.Refiner(model="dis", preset="fast", objects=objects))
     est = cir.Estimator(objects=objects, refiner=fine, coarse=coarse, refine_top=3, fine_top=1, accept_score=None)
     out = est.estimate(rgb, depth, K, [det, det])
-    assert [len(ids) for ids, _ in coarse.calls] == [6] and [len(ids) for ids, _ in fine.calls] == [2]
+    # the coarse refiner's second loop on each detection's best after its first (the default coarse_keep)
+    assert [len(ids) for ids, _ in coarse.calls] == [6, 2] and [len(ids) for ids, _ in fine.calls] == [2]
     # the refiner starts from coarse results, the best re-scored of each detection
     started = fine.calls[0][1]
     best = np.nanargmax(out.coarse_scores, axis=1)
@@ -156,6 +166,51 @@ def test_the_funnel_refines_the_best_coarse_results_with_the_refiner():
     cir.Estimator(objects=objects, refiner=fine, coarse=coarse, refine_top=3, accept_score=0.0).estimate(
         rgb, None, K, [det])
     assert [len(ids) for ids, _ in fine.calls] == [1]
+
+
+def test_coarse_keep_runs_the_later_coarse_loops_on_the_best_only():
+    objects = _cube(textured=True)
+    _, rgb, depth, _ = _scene(objects)
+    det = _detection(depth)
+    fine = cir.Refiner(model="dis", preset="fast", objects=objects)
+
+    def run(keep):
+        coarse = _Recording(cir.Refiner(model="dis", preset="fast", objects=objects))
+        est = cir.Estimator(objects=objects, refiner=fine, coarse=coarse, refine_top=3, coarse_keep=keep,
+                            accept_score=None)
+        return est, coarse, est.estimate(rgb, depth, K, [det, det])
+
+    _, whole, plain = run(None)
+    assert [len(ids) for ids, _ in whole.calls] == [6]
+    # keeping every hypothesis is the plain funnel, in two calls: the split loses nothing
+    _, both, kept_all = run(3)
+    assert [len(ids) for ids, _ in both.calls] == [6, 6]
+    np.testing.assert_allclose(kept_all.coarse_poses, plain.coarse_poses, atol=1e-9)
+    np.testing.assert_allclose(kept_all.poses, plain.poses, atol=1e-9)
+    # keeping one: the second loop refines only each detection's best after the first
+    est, coarse, out = run(1)
+    assert [len(ids) for ids, _ in coarse.calls] == [6, 1 * 2]
+    after_first = coarse.calls[1][1]
+    head, _ = est._coarse_stages
+    first = head.refine(rgb, depth, K, [1] * 6, whole.calls[0][1], objects=objects).poses
+    first = first.reshape(2, 3, 4, 4)
+    assert all(any(np.allclose(p, q, atol=1e-9) for q in first[i]) for i, p in enumerate(after_first))
+    continued = np.isfinite(out.coarse_scores) & np.array([[np.allclose(out.coarse_poses[i, j], first[i, j], atol=1e-9)
+                                                             for j in range(3)] for i in range(2)])
+    assert continued.sum(axis=1).tolist() == [2, 2]  # the other two of each detection keep their first-loop pose
+    assert np.isfinite(out.coarse_scores).all()
+
+
+def test_coarse_keep_is_checked():
+    objects = _cube(textured=False)
+    fine = cir.Refiner(model="dis", objects=objects)
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match="coarse_keep"):
+            cir.Estimator(objects=objects, refiner=fine, coarse=cir.Refiner(model="dis", objects=objects),
+                          coarse_keep=bad)
+    one_loop = cir.Refiner(model="dis", preset="fast", objects=objects).configure(outer_loops=1)
+    with pytest.raises(ValueError, match="coarse_keep needs a coarse refiner of at least 2 outer loops"):
+        cir.Estimator(objects=objects, refiner=fine, coarse=one_loop, coarse_keep=1)
 
 
 def test_the_image_is_checked_once_for_every_stage(monkeypatch):
@@ -192,8 +247,9 @@ def test_the_image_is_checked_once_for_every_stage(monkeypatch):
     dets = [cir.Detection(obj_id=1, box=det.box, rle=rle), cir.Detection(obj_id=1, box=det.box, rle=rle)]
     est.estimate(rgb, depth, K, dets)
     # one image check for the coarse and the fine refinement; each pose checked once: the 6
-    # hypotheses, then the 6 coarse results; each detection's mask decoded and observed once
-    assert counts == {"rgb": 1, "depth": 1, "pose": 12, "decode": 2, "observe": 2}
+    # hypotheses, the 6 results of the coarse first loop, the 2 of its second (the best of each
+    # detection); each detection's mask decoded and observed once
+    assert counts == {"rgb": 1, "depth": 1, "pose": 14, "decode": 2, "observe": 2}
 
 
 @pytest.mark.parametrize("kwargs, match", [(dict(fine_top=0), "fine_top"), (dict(fine_top=True), "fine_top"),
@@ -211,7 +267,7 @@ def test_funnel_settings_are_checked(kwargs, match):
 
 
 def test_funnel_defaults_and_the_fine_schedule():
-    from cir.estimate.estimator import FUNNEL_ACCEPT, FUNNEL_SCHEDULE, FUNNEL_TOP, REFINE_TOP
+    from cir.estimate.estimator import FUNNEL_ACCEPT, FUNNEL_KEEP, FUNNEL_SCHEDULE, FUNNEL_TOP, REFINE_TOP
 
     objects = _cube(textured=True)
     _, rgb, depth, _ = _scene(objects)
@@ -219,9 +275,13 @@ def test_funnel_defaults_and_the_fine_schedule():
     coarse = _Recording(cir.Refiner(model="dis", preset="fast", objects=objects))
     fine = cir.Refiner(model="dis", preset="default", objects=objects)
     est = cir.Estimator(objects=objects, refiner=fine, coarse=coarse)
-    assert est.refine_top == FUNNEL_TOP and est.accept_score == FUNNEL_ACCEPT
+    assert est.refine_top == FUNNEL_TOP and est.accept_score == FUNNEL_ACCEPT and est.coarse_keep == FUNNEL_KEEP
     est.estimate(rgb, depth, K, [det])
-    assert [len(ids) for ids, _ in coarse.calls] == [FUNNEL_TOP]
+    assert [len(ids) for ids, _ in coarse.calls] == [FUNNEL_TOP, FUNNEL_KEEP]
+    # a coarse refiner of one outer loop has no later loops: "auto" keeps every hypothesis
+    one_loop = cir.Refiner(model="dis", preset="fast", objects=objects).configure("rgb", outer_loops=1)
+    assert cir.Estimator(objects=objects, refiner=fine, coarse=one_loop).coarse_keep is None
+    assert cir.Estimator(objects=objects, refiner=fine, coarse=coarse, coarse_keep=None).coarse_keep is None
     # the network runs the funnel's RGB-D schedule on a copy; RGB and the user's refiner keep theirs
     assert est.refiner is not fine
     rgbd, rgb_cfg = est.refiner.setup(False).config, est.refiner.setup(True).config

@@ -407,3 +407,23 @@ def test_configure_outer_loops_keeps_a_per_loop_schedule_valid():
         ref.configure(outer_loops="2")
     with pytest.raises(ValueError, match="RefineConfig.num_views"):
         ref.configure(outer_loops=2, num_views=(3, 3, 7))
+
+
+def test_split_loops_divides_the_schedule_and_refiner_split_keeps_each_mode():
+    import cir
+    from cir.refine.presets import RefineConfig
+
+    cfg = RefineConfig(outer_loops=3, inner_loops=(2, 3, 4), num_views=(3, 3, 7), coarse_loops=2).validate()
+    head, tail = cfg.split_loops(1)
+    assert head.loops(False) == [(3, 2)] and head.coarse_loops == 1
+    assert tail.loops(False) == [(3, 3), (7, 4)] and tail.coarse_loops == 1
+    head, tail = cfg.split_loops(2)
+    assert (head.outer_loops, head.coarse_loops, tail.outer_loops, tail.coarse_loops) == (2, 2, 1, 0)
+    for bad in (0, 3, 1.0, True):
+        with pytest.raises(ValueError, match="split_loops: first"):
+            cfg.split_loops(bad)
+    ref = cir.Refiner(model="dis").configure("rgb", outer_loops=4)
+    h, t = ref.split(1)
+    assert (h.setup(False).config.outer_loops, t.setup(False).config.outer_loops) == (1, 2)
+    assert (h.setup(True).config.outer_loops, t.setup(True).config.outer_loops) == (1, 3)
+    assert ref.config.outer_loops == 3 and h.estimator is ref.estimator  # the original is left as it was

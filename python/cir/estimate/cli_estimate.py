@@ -17,7 +17,7 @@ from .dataset import estimate_dataset, load_targets
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     from ..refine.cli_options import add_dataset_arguments, add_model_arguments, add_run_arguments
-    from .estimator import FUNNEL_ACCEPT
+    from .estimator import FUNNEL_ACCEPT, FUNNEL_KEEP
     from .hypotheses import DEFAULT_HYPOTHESES
 
     add_dataset_arguments(parser)
@@ -33,6 +33,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help="with a learned refiner: DIS refines the --refine-top hypotheses first, their render "
                              "agreement re-scores them and the learned model refines the best N (default 1); "
                              "0: the learned model refines them all")
+    parser.add_argument("--coarse-keep", default="auto", metavar="N",
+                        help="in the funnel, DIS runs its first outer loop on every --refine-top hypothesis and its "
+                             "others on the N best by render agreement; 'all': every loop on every hypothesis; "
+                             f"'auto' (default): {_keep_text(FUNNEL_KEEP)}")
     parser.add_argument("--accept-score", default=str(FUNNEL_ACCEPT), metavar="S",
                         help="in the funnel, a detection whose DIS result agrees with the image at least this well "
                              f"(0-1) keeps it and skips the learned model (default {FUNNEL_ACCEPT}); 'none': never")
@@ -56,6 +60,7 @@ def _check_options(args: argparse.Namespace) -> str | None:
             return f"{name} must be {'at least 1' if low else '0 or more'}, got {value}"
     try:
         parse_accept_score(args.accept_score)
+        parse_coarse_keep(args.coarse_keep)
     except ValueError as err:
         return str(err)
     if not np.isfinite(args.min_score):
@@ -78,6 +83,20 @@ def parse_accept_score(text: str, name: str = "--accept-score", allow_none: bool
         allowed = "a number in [0, 1] or 'none'" if allow_none else "a number in [0, 1]"
         raise ValueError(f"{name} must be {allowed}, got {text!r}")
     return value
+
+
+def _keep_text(keep: int | None) -> str:
+    return "all" if keep is None else str(keep)
+
+
+def parse_coarse_keep(text: str) -> int | str | None:
+    """``--coarse-keep``: an int >= 1, 'all' (None) or 'auto'; ValueError naming the option otherwise."""
+    word = text.strip().lower()
+    if word in ("all", "auto"):
+        return None if word == "all" else "auto"
+    if not word.isdigit() or int(word) < 1:
+        raise ValueError(f"--coarse-keep must be an int >= 1, 'all' or 'auto', got {text!r}")
+    return int(word)
 
 
 def _fine_schedule(args: argparse.Namespace) -> dict | None:
@@ -115,7 +134,8 @@ def run(args: argparse.Namespace) -> int:
             import torch
 
             torch.set_num_threads(args.threads)
-        funnel = {"fine_top": args.fine_top} if args.fine_top else {"coarse": None}
+        funnel = {"fine_top": args.fine_top, "coarse_keep": parse_coarse_keep(args.coarse_keep)} if args.fine_top \
+            else {"coarse": None}
         estimator = Estimator(objects=objects, refiner=refiner, hypotheses=args.hypotheses,
                               refine_top=args.refine_top, accept_score=parse_accept_score(args.accept_score),
                               fine_schedule=_fine_schedule(args), **funnel)

@@ -19,7 +19,8 @@ With a ``coarse`` refiner the estimate is a funnel: the best ``refine_top`` hypo
 detection are refined by it (DIS flow: a fraction of a network's cost), re-scored by their render
 agreement, texture included (:mod:`cir.estimate.appearance`), and only the best ``fine_top`` go on
 to ``refiner``, on a short schedule (``fine_schedule``), and only for detections whose coarse result
-agrees less than ``accept_score``. Every pick (after the coarse refiner and the final one) weighs the texture
+agrees less than ``accept_score``. With ``coarse_keep`` the coarse refiner runs its first outer loop on
+every hypothesis and its other loops on the ``coarse_keep`` best by render agreement only. Every pick (after the coarse refiner and the final one) weighs the texture
 agreement in, so that poses with the same silhouette and depth but another face turned to the
 camera lose.
 """
@@ -48,12 +49,14 @@ SYMMETRY_TOLERANCE = 0.75
 # The funnel's defaults (measured on seed 7 and the pybullet meshes, benchmarks/README.md "The fast
 # path"): DIS refines the best FUNNEL_TOP hypotheses (REFINE_TOP without a funnel); the network then
 # runs FUNNEL_SCHEDULE from DIS's pose, and only for detections whose DIS result agrees less than
-# FUNNEL_ACCEPT. Both are RGB-D only: RGB keeps the refiner's schedule, whose 7 views it needs, and
+# FUNNEL_ACCEPT. DIS's second loop refines only the FUNNEL_KEEP best after its first. The schedule
+# and the threshold are RGB-D only: RGB keeps the refiner's schedule, whose 7 views it needs, and
 # refines every detection, its agreement being the masks' alone.
 REFINE_TOP = 4
 FUNNEL_TOP = 3
 FUNNEL_SCHEDULE = {"outer_loops": 2, "num_views": 3, "skip_mm": None}
 FUNNEL_ACCEPT = 0.5
+FUNNEL_KEEP = 1
 
 
 def funnel_schedule(keep: Any = ()) -> dict:
@@ -80,6 +83,13 @@ class EstimateOutput:
     coarse_poses: np.ndarray | None = None  # (M, K, 4, 4) the hypotheses after the coarse refiner (a funnel)
     coarse_scores: np.ndarray | None = None  # (M, K) their render agreement, which picks the finalists and
     # ``accept_score`` compares (nan where not refined)
+
+
+def _splits(refiner: Any) -> bool:
+    """Whether a refiner's schedule has two or more outer loops in each mode (:meth:`cir.Refiner.split`)."""
+    setup = getattr(refiner, "setup", None)
+    return callable(getattr(refiner, "split", None)) and callable(setup) and \
+        all(setup(rgb_only).config.outer_loops >= 2 for rgb_only in (False, True))
 
 
 def coarse_refiner(objects: Any = None) -> Any:
@@ -109,6 +119,10 @@ class Estimator:
             (default 1), the best by render agreement.
         appearance_weight: share of the texture agreement in every render-agreement score
             (the rest: mask and depth); 0 leaves texture out.
+        coarse_keep: with ``coarse``, how many hypotheses per detection, the best by render agreement
+            after the coarse refiner's first outer loop, go through its other loops; None: all; ``"auto"``
+            (default): :data:`FUNNEL_KEEP` where the coarse refiner has two or more outer loops in each
+            mode, all otherwise. An int needs such a coarse refiner.
         fine_start: where ``refiner`` starts in a funnel: ``"coarse"`` (the coarse refiner's pose) or
             ``"hypothesis"`` (the hypothesis the coarse refiner picked it by).
         accept_score: in an RGB-D funnel, a detection whose best coarse result agrees with the observation
@@ -123,7 +137,7 @@ class Estimator:
     def __init__(self, objects: Any = None, refiner: Any = None, *, hypotheses: int = DEFAULT_HYPOTHESES,
                  refine_top: int | None = None, resolution: int = 40, n_points: int = 3000,
                  final_weight: float = 0.25, coarse: Any = "auto", fine_top: int = 1, appearance_weight: float = 0.3,
-                 fine_start: str = "coarse", accept_score: float | None = FUNNEL_ACCEPT,
+                 coarse_keep: int | str | None = "auto", fine_start: str = "coarse", accept_score: float | None = FUNNEL_ACCEPT,
                  fine_schedule: dict | None = FUNNEL_SCHEDULE):
         if refiner is None and refine_top:
             from ..refine.refiner import Refiner
@@ -143,6 +157,10 @@ class Estimator:
         if accept_score is not None and (isinstance(accept_score, bool) or not isinstance(accept_score, (int, float))
                                          or not 0.0 <= accept_score <= 1.0):
             raise ValueError(f"Estimator: accept_score must be None or a number in [0, 1], got {accept_score!r}")
+        auto_keep = isinstance(coarse_keep, str) and coarse_keep == "auto"
+        if not auto_keep and coarse_keep is not None and (isinstance(coarse_keep, bool)
+                                                          or not isinstance(coarse_keep, int) or coarse_keep < 1):
+            raise ValueError(f"Estimator: coarse_keep must be 'auto', None or an int >= 1, got {coarse_keep!r}")
         if fine_start not in ("coarse", "hypothesis"):
             raise ValueError(f"Estimator: fine_start must be 'coarse' or 'hypothesis', got {fine_start!r}")
         if isinstance(coarse, str) and coarse == "auto":
@@ -163,6 +181,16 @@ class Estimator:
         self.objects = objects
         self.refiner = refiner
         self.coarse = coarse if refine_top else None
+        self._coarse_stages = None  # the coarse refiner's first outer loop and the rest
+        if auto_keep:  # the funnel's default where the coarse refiner can run it
+            coarse_keep = FUNNEL_KEEP if self.coarse is not None and _splits(self.coarse) else None
+        self.coarse_keep = coarse_keep if self.coarse is not None else None
+        if self.coarse_keep is not None:
+            if not callable(getattr(self.coarse, "split", None)):
+                raise TypeError(f"Estimator: coarse_keep needs a coarse cir.Refiner (one with split), got {self.coarse!r}")
+            if not _splits(self.coarse):
+                raise ValueError("Estimator: coarse_keep needs a coarse refiner of at least 2 outer loops in each mode")
+            self._coarse_stages = self.coarse.split(1)
         self.refine_top = refine_top
         self.fine_top = min(fine_top, max(refine_top, 1)) if coarse is not None else max(refine_top, 1)
         self.final_weight = float(final_weight)
@@ -276,15 +304,23 @@ class Estimator:
 
             jobs = [(i, j) for i, j in candidates if fine(i, j, init[i, j])]
             if self.coarse is not None and jobs:
-                t0 = time.perf_counter()
-                self._refine(self.coarse, image, dets, jobs, refined, None)
-                for i, j in jobs:  # a coarse pose that left the image falls back to its hypothesis
-                    if not fine(i, j, refined[i, j]):
-                        refined[i, j] = init[i, j]
+                stages = [(self.coarse, None)] if self._coarse_stages is None else \
+                    [(self._coarse_stages[0], None), (self._coarse_stages[1], self.coarse_keep)]
+                for refiner, keep in stages:
+                    t0 = time.perf_counter()
+                    jobs_in = jobs if keep is None else \
+                        [(i, j) for i in range(M) for j in self._best(agreement[i], keep)]  # the best go on
+                    self._refine(refiner, image, dets, jobs_in, refined, None)
+                    for i, j in jobs_in:  # a coarse pose that left the image falls back to its hypothesis
+                        if not fine(i, j, refined[i, j]):
+                            refined[i, j] = init[i, j]
+                    timings["coarse"] += time.perf_counter() - t0
+                    t0 = time.perf_counter()
+                    scored = self._agreement(img, Kn, dets, observations, refined, jobs_in)
+                    agreement = scored if keep is None else np.where(np.isnan(scored), agreement, scored)
+                    timings["rescore"] += time.perf_counter() - t0
                 coarse_poses = refined.copy()
-                timings["coarse"] += time.perf_counter() - t0
                 t0 = time.perf_counter()
-                agreement = self._agreement(img, Kn, dets, observations, refined, jobs)
                 coarse_scores = agreement.copy()
                 jobs = [(i, j) for i in range(M) for j in self._best(agreement[i], self.fine_top)]
                 # the final pick is among the finalists (a detection without any keeps its candidates)

@@ -85,6 +85,23 @@ class RefineConfig:
         return list(zip(_per_loop(self.views_for(rgb_only), self.outer_loops),
                         _per_loop(self.inner_loops, self.outer_loops)))
 
+    def split_loops(self, first: int) -> tuple["RefineConfig", "RefineConfig"]:
+        """This schedule as two run one after the other: its first ``first`` outer loops and the rest.
+
+        Per-loop tuples and ``coarse_loops`` are divided between them. Only the pose passes from one
+        to the other, so with ``skip_mm`` the second does not know how far the first's last loop moved.
+        """
+        if not (isinstance(first, int) and not isinstance(first, bool) and 1 <= first < self.outer_loops):
+            raise ValueError(f"RefineConfig.split_loops: first must be an int in 1..{self.outer_loops - 1} "
+                             f"(outer_loops={self.outer_loops}), got {first!r}")
+
+        def part(lo: int, hi: int) -> "RefineConfig":
+            cut = lambda v: tuple(v[lo:hi]) if isinstance(v, (tuple, list)) else v  # noqa: E731
+            return replace(self, outer_loops=hi - lo, inner_loops=cut(self.inner_loops), num_views=cut(self.num_views),
+                           coarse_loops=min(max(self.coarse_loops - lo, 0), hi - lo)).validate()
+
+        return part(0, first), part(first, self.outer_loops)
+
     @property
     def total_inner_loops(self) -> int:
         return sum(_per_loop(self.inner_loops, self.outer_loops))

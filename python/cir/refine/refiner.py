@@ -165,6 +165,16 @@ class Refiner:
             self._modes[rgb_only] = setup.with_config(replace(setup.config, **(fitted | changes)))
         return self
 
+    def split(self, first: int = 1) -> tuple["Refiner", "Refiner"]:
+        """Two refiners sharing this one's networks: its first ``first`` outer loops and the rest, in
+        every mode (:meth:`RefineConfig.split_loops`). Refining with one and then the other from its
+        poses is refining with this one, so a caller can stop some objects in between."""
+        head, tail = self.copy(), self.copy()
+        for rgb_only, setup in self._modes.items():
+            h, t = setup.config.split_loops(first)
+            head._modes[rgb_only], tail._modes[rgb_only] = setup.with_config(h), setup.with_config(t)
+        return head, tail
+
     @classmethod
     def from_pretrained(cls, path: str | os.PathLike = "small-synth", *, preset: str = "default",
                         **kwargs: Any) -> "Refiner":
