@@ -29,7 +29,8 @@ ACCEPT its ``accept_score`` (a detection whose DIS result agrees at least this w
 ``none``: never; default the estimator's, none under ``--accept-sweep``); FINE ``funnel`` (default)
 runs METHOD on the estimator's funnel schedule (``funnel;outer_loops=1``: with that change), ``refiner`` on
 ``--preset`` as it is; KEEP the estimator's
-``coarse_keep`` (DIS's later loops refine only the KEEP best after its first; default: all); COARSE
+``coarse_keep`` (DIS's later loops refine only the KEEP best after its first; ``all``: every one; default
+the estimator's); COARSE
 ``;``-separated FIELD=VALUE changes of this config's DIS schedule, after ``--coarse-set`` (``num_views=3x7``).
 
 Besides AR, each row reports, on the objects whose shape is symmetric but whose texture is not
@@ -55,7 +56,7 @@ import cir
 from cir.data.bop import BopDataset
 from cir.data.results import PoseEstimate
 from cir.data.synth import generate
-from cir.estimate.cli_estimate import parse_accept_score
+from cir.estimate.cli_estimate import parse_accept_score, parse_coarse_keep
 from cir.estimate.dataset import estimate_dataset
 from cir.data.detections import filter_detections
 from cir.estimate.estimator import STAGES, Estimator, funnel_schedule
@@ -199,7 +200,7 @@ def main() -> None:
             own = parse_overrides(changes, "FINE")
             options["fine_schedule"] = (funnel_schedule(parse_overrides(args.schedule)) | own) if fine == "funnel" else None
             if len(funnel) > 5 and funnel[5]:
-                options["coarse_keep"] = int(funnel[5])
+                options["coarse_keep"] = parse_coarse_keep(funnel[5])
         est = Estimator(objects=objects, refiner=refiner, hypotheses=n_hyp, refine_top=k, **options)
         load0 = os.getloadavg()[0]
         start = time.perf_counter()
@@ -306,8 +307,11 @@ def check_configs(spec: str) -> None:
                 parse_overrides(changes, "FINE")
             except ValueError as err:
                 raise SystemExit(f"--configs: {config!r}: {err}") from None
-        if len(fields) > 9 and fields[9] and not (fields[9].isdigit() and int(fields[9]) >= 1):
-            raise SystemExit(f"--configs: {config!r}: KEEP must be an int >= 1")
+        if len(fields) > 9 and fields[9]:
+            try:
+                parse_coarse_keep(fields[9])
+            except ValueError:
+                raise SystemExit(f"--configs: {config!r}: KEEP must be an int >= 1, 'all' or 'auto'") from None
         if len(fields) > 9 and fields[9] and not fields[4]:
             raise SystemExit(f"--configs: {config!r}: KEEP needs a funnel (FINE_TOP)")
         if len(fields) > 10 and fields[10]:
