@@ -45,6 +45,7 @@ import argparse
 import json
 import os
 import platform
+import shlex
 import tempfile
 import time
 
@@ -342,7 +343,7 @@ def _flags(parser, args) -> list[str]:
         if action.dest in ("help", "out") or value in (None, "", 0, []):
             continue
         for v in value if isinstance(value, list) else [value]:
-            out.append(f"{action.option_strings[0]} {v}")
+            out.append(f"{action.option_strings[0]} {shlex.quote(str(v))}")  # a FINE's ';' stays one argument
     return out
 
 

@@ -54,7 +54,7 @@ SYMMETRY_TOLERANCE = 0.75
 # refines every detection, its agreement being the masks' alone.
 REFINE_TOP = 4
 FUNNEL_TOP = 3
-FUNNEL_SCHEDULE = {"outer_loops": 2, "num_views": 3, "skip_mm": None}
+FUNNEL_SCHEDULE = {"outer_loops": 1, "num_views": 3, "skip_mm": None}
 FUNNEL_ACCEPT = 0.5
 FUNNEL_KEEP = 1
 
