@@ -53,5 +53,5 @@ def test_bad_thresholds_are_named(bench, spec):
 def test_bad_configs_are_named_before_any_run(bench, spec, match):
     with pytest.raises(SystemExit, match=match):
         bench.check_configs(spec)
-    bench.check_configs("small-synth:rgbd:600:3:1:::none:refiner,dis:rgbd:600:4,small-synth:rgbd:600:3:1::::funnel;outer_loops=1:1:num_views=3x7,"
-                       "small-synth:rgbd:600:3:1:::::all")
+    bench.check_configs("small-synth:rgbd:600:3:1:::none:refiner,dis:rgbd:600:4,"
+                        "small-synth:rgbd:600:3:1::::funnel;outer_loops=1:1:num_views=3x7,small-synth:rgbd:600:3:1:::::all")

@@ -20,9 +20,9 @@ detection are refined by it (DIS flow: a fraction of a network's cost), re-score
 agreement, texture included (:mod:`cir.estimate.appearance`), and only the best ``fine_top`` go on
 to ``refiner``, on a short schedule (``fine_schedule``), and only for detections whose coarse result
 agrees less than ``accept_score``. With ``coarse_keep`` the coarse refiner runs its first outer loop on
-every hypothesis and its other loops on the ``coarse_keep`` best by render agreement only. Every pick (after the coarse refiner and the final one) weighs the texture
-agreement in, so that poses with the same silhouette and depth but another face turned to the
-camera lose.
+every hypothesis and its other loops on the ``coarse_keep`` best by render agreement only. Every pick
+(after the coarse refiner and the final one) weighs the texture agreement in, so that poses with the
+same silhouette and depth but another face turned to the camera lose.
 """
 from __future__ import annotations
 
@@ -137,8 +137,8 @@ class Estimator:
     def __init__(self, objects: Any = None, refiner: Any = None, *, hypotheses: int = DEFAULT_HYPOTHESES,
                  refine_top: int | None = None, resolution: int = 40, n_points: int = 3000,
                  final_weight: float = 0.25, coarse: Any = "auto", fine_top: int = 1, appearance_weight: float = 0.3,
-                 coarse_keep: int | str | None = "auto", fine_start: str = "coarse", accept_score: float | None = FUNNEL_ACCEPT,
-                 fine_schedule: dict | None = FUNNEL_SCHEDULE):
+                 coarse_keep: int | str | None = "auto", fine_start: str = "coarse",
+                 accept_score: float | None = FUNNEL_ACCEPT, fine_schedule: dict | None = FUNNEL_SCHEDULE):
         if refiner is None and refine_top:
             from ..refine.refiner import Refiner
 
