@@ -100,6 +100,7 @@ def test_re_acquisition_refines_on_the_schedule_it_is_told(video):
     auto = cir.Tracker(objects=objects, refiner=learned).estimator
     assert auto.refiner is learned and auto.coarse is not None
     assert auto.refine_top == 4 and auto.accept_score is None and auto.fine_schedule is None
+    assert auto.coarse_keep is None  # every hypothesis through all of DIS's loops
     track = cir.Tracker(objects=objects, refiner=learned, reacquire_schedule="track")
     assert track.estimator.refiner is track.refiner  # not the funnel's schedule either
 

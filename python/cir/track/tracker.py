@@ -142,8 +142,8 @@ class Tracker:
             refiner is chosen by ``reacquire_schedule``.
         reacquire_schedule: the default estimator's refinement: ``"track"``, the per-frame schedule (a
             rough pose suffices: the next frames refine it on); ``"full"``, ``refiner`` as it is (its own
-            schedule) through the estimator's whole funnel (4 hypotheses, none accepted from DIS
-            alone); ``"auto"`` (default): ``"track"`` for DIS flow, ``"full"`` for a learned model (on
+            schedule) through the estimator's whole funnel (4 hypotheses, each through all of DIS's
+            loops, none accepted from DIS alone); ``"auto"`` (default): ``"track"`` for DIS flow, ``"full"`` for a learned model (on
             the bench sequences DIS lost nothing at half the time; the learned model lost 10 points
             of AUC ADD, benchmarks/README.md).
         motion: None or ``"constant_velocity"`` (each object's last frame-to-frame motion applied
@@ -357,7 +357,7 @@ class Tracker:
             else:  # the whole funnel: a re-acquired pose is what the next frames start from (the
                 # estimator's cheaper default cost the learned tracker 10 points of AUC ADD)
                 self._estimator = Estimator(objects=self.objects, refiner=self.base, refine_top=REFINE_TOP,
-                                            accept_score=None, fine_schedule=None)
+                                            coarse_keep=None, accept_score=None, fine_schedule=None)
         return self._estimator
 
     @property
