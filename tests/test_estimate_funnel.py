@@ -191,7 +191,7 @@ def test_coarse_keep_runs_the_later_coarse_loops_on_the_best_only():
     est, coarse, out = run(1)
     assert [len(ids) for ids, _ in coarse.calls] == [6, 1 * 2]
     after_first = coarse.calls[1][1]
-    head, _ = est._coarse_stages
+    (head, _), _ = est._coarse_stages
     first = head.refine(rgb, depth, K, [1] * 6, whole.calls[0][1], objects=objects).poses
     first = first.reshape(2, 3, 4, 4)
     assert all(any(np.allclose(p, q, atol=1e-9) for q in first[i]) for i, p in enumerate(after_first))

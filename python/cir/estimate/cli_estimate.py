@@ -36,7 +36,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--coarse-keep", default="auto", metavar="N",
                         help="in the funnel, DIS runs its first outer loop on every --refine-top hypothesis and its "
                              "others on the N best by render agreement; 'all': every loop on every hypothesis; "
-                             f"'auto' (default): {_keep_text(FUNNEL_KEEP)}")
+                             f"'auto' (default): {'all' if FUNNEL_KEEP is None else FUNNEL_KEEP}")
     parser.add_argument("--accept-score", default=str(FUNNEL_ACCEPT), metavar="S",
                         help="in the funnel, a detection whose DIS result agrees with the image at least this well "
                              f"(0-1) keeps it and skips the learned model (default {FUNNEL_ACCEPT}); 'none': never")
@@ -83,10 +83,6 @@ def parse_accept_score(text: str, name: str = "--accept-score", allow_none: bool
         allowed = "a number in [0, 1] or 'none'" if allow_none else "a number in [0, 1]"
         raise ValueError(f"{name} must be {allowed}, got {text!r}")
     return value
-
-
-def _keep_text(keep: int | None) -> str:
-    return "all" if keep is None else str(keep)
 
 
 def parse_coarse_keep(text: str) -> int | str | None:

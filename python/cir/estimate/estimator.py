@@ -181,16 +181,18 @@ class Estimator:
         self.objects = objects
         self.refiner = refiner
         self.coarse = coarse if refine_top else None
-        self._coarse_stages = None  # the coarse refiner's first outer loop and the rest
         if auto_keep:  # the funnel's default where the coarse refiner can run it
             coarse_keep = FUNNEL_KEEP if self.coarse is not None and _splits(self.coarse) else None
         self.coarse_keep = coarse_keep if self.coarse is not None else None
+        # (refiner, how many hypotheses per detection it refines: None all, else the best after the stage before)
+        self._coarse_stages = [(self.coarse, None)]
         if self.coarse_keep is not None:
             if not callable(getattr(self.coarse, "split", None)):
                 raise TypeError(f"Estimator: coarse_keep needs a coarse cir.Refiner (one with split), got {self.coarse!r}")
             if not _splits(self.coarse):
                 raise ValueError("Estimator: coarse_keep needs a coarse refiner of at least 2 outer loops in each mode")
-            self._coarse_stages = self.coarse.split(1)
+            head, tail = self.coarse.split(1)
+            self._coarse_stages = [(head, None), (tail, self.coarse_keep)]
         self.refine_top = refine_top
         self.fine_top = min(fine_top, max(refine_top, 1)) if coarse is not None else max(refine_top, 1)
         self.final_weight = float(final_weight)
@@ -304,9 +306,7 @@ class Estimator:
 
             jobs = [(i, j) for i, j in candidates if fine(i, j, init[i, j])]
             if self.coarse is not None and jobs:
-                stages = [(self.coarse, None)] if self._coarse_stages is None else \
-                    [(self._coarse_stages[0], None), (self._coarse_stages[1], self.coarse_keep)]
-                for refiner, keep in stages:
+                for refiner, keep in self._coarse_stages:
                     t0 = time.perf_counter()
                     jobs_in = jobs if keep is None else \
                         [(i, j) for i in range(M) for j in self._best(agreement[i], keep)]  # the best go on

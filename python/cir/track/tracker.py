@@ -143,9 +143,9 @@ class Tracker:
         reacquire_schedule: the default estimator's refinement: ``"track"``, the per-frame schedule (a
             rough pose suffices: the next frames refine it on); ``"full"``, ``refiner`` as it is (its own
             schedule) through the estimator's whole funnel (4 hypotheses, each through all of DIS's
-            loops, none accepted from DIS alone); ``"auto"`` (default): ``"track"`` for DIS flow, ``"full"`` for a learned model (on
-            the bench sequences DIS lost nothing at half the time; the learned model lost 10 points
-            of AUC ADD, benchmarks/README.md).
+            loops, none accepted from DIS alone); ``"auto"`` (default): ``"track"`` for DIS flow,
+            ``"full"`` for a learned model (on the bench sequences DIS lost nothing at half the time;
+            the learned model lost 10 points of AUC ADD, benchmarks/README.md).
         motion: None or ``"constant_velocity"`` (each object's last frame-to-frame motion applied
             again before refining).
         hold_unseen: for an object of one colour, the information (an eigenvalue of
