@@ -26,7 +26,9 @@ or a checkpoint file. The objects of the default test set (seed 7) are not
 those ``small-synth`` trained on (``cir synth --seed 1000``): held-out shapes.
 
 Prints a table and writes benchmarks/out/bench_refine.json and .md (``--name`` renames them); each
-row keeps the per-object recall after refinement (``ar_per_object_after``).
+row keeps the per-object recall after refinement (``ar_per_object_after``), every instance's
+rotation and translation error before and after with its visible fraction (``instances``), and the
+share within 5 deg and 10 mm by visible fraction (``good_by_visibility``).
 """
 from __future__ import annotations
 
@@ -39,6 +41,7 @@ import tempfile
 import time
 
 import torch
+from _instances import by_visibility, instance_errors
 from _report import write_report
 
 import cir
@@ -125,6 +128,7 @@ def main() -> None:
             after = score_estimates(ds, run.estimates)
             n = max(run.objects, 1)
             used = refiner.setup(mode == "rgb")  # a shipped RGB-D model hands RGB images to DIS
+            instances = instance_errors(ds, init, run.estimates, objects)
             row = {
                 "method": os.path.basename(method) + (" (-> dis)" if used.fallback else ""), "mode": mode, "preset": preset,
                 "variant": variant, "threads": nthreads, "objects": run.objects, "images": run.images, "skipped": run.skipped,
@@ -138,6 +142,8 @@ def main() -> None:
                 **{f"ar_{m}_before": before.average_recall_of(m) for m in before.tables},
                 **{f"ar_{m}_after": after.average_recall_of(m) for m in after.tables},
                 "ar_per_object_after": {str(k): v["average"] for k, v in after.per_object().items()},
+                "good_by_visibility": by_visibility(instances),
+                "instances": instances,
                 "s_per_object": run.timings.get("total", 0.0) / n,
                 "wall_s_per_object": wall / n,
                 **{f"s_{k}_per_object": run.timings.get(k, 0.0) / n for k in STAGES},
@@ -146,6 +152,9 @@ def main() -> None:
             rows.append(row)
             print(f"{row['method']:12s} {variant:8s} {mode:5s} {preset:8s} {nthreads} thr AR {row['ar_before']:.3f} -> {row['ar_after']:.3f}  "
                   f"{row['s_per_object']:.3f} s/object  (load {load0:.1f}-{load1:.1f})", flush=True)
+            print("    within 5 deg and 10 mm, by visible fraction: " + ", ".join(
+                f"{k} {v['good_before']:.2f}->{v['good_after']:.2f} of {v['instances']}"
+                for k, v in row["good_by_visibility"].items() if v["instances"]), flush=True)
 
     for r in rows:  # time against the same configuration on the first thread count, and the first variant
         for key, same in (("time_vs_first_threads", ("method", "variant", "mode", "preset")),

@@ -47,3 +47,55 @@ def test_report_takes_its_name_and_keeps_per_object_recall(bench, tmp_path_facto
     # one image: one instance per object, so the instances' recall is the mean of the objects'
     assert all(t["inst_count"] == 1 for t in targets)
     assert abs(sum(per_object.values()) / len(per_object) - row["ar_after"]) < 1e-9
+
+
+def test_instance_errors_pair_each_estimate_with_its_instance(bench, tmp_path_factory):
+    import numpy as np
+
+    import cir
+    from cir.data.perturb import perturbed_ground_truth
+    from cir.data.results import PoseEstimate
+
+    ds = synth_dataset(tmp_path_factory, "bench_refine_instances", images=1, seed=5)
+    objects = cir.Objects(ds.load_objects())
+    init = perturbed_ground_truth(ds, seed=0)
+    (image,) = list(ds.images(targets_only=True))
+    shift = np.eye(4)
+    shift[:3, 3] = [0.0, 0.004, 0.003]  # 5 mm in the object's frame
+    refined = [PoseEstimate(e.scene_id, e.im_id, e.obj_id, inst.pose @ shift) for e, inst in zip(init, image.instances)]
+    rows = bench.instance_errors(ds, init, refined, objects)
+    assert [r["obj_id"] for r in rows] == [i.obj_id for i in image.instances]
+    assert [r["visib_fract"] for r in rows] == [i.visib_fract for i in image.instances]
+    for r in rows:
+        assert r["rot_deg_after"] < 1e-4 and abs(r["trans_mm_after"] - 5.0) < 1e-6
+        assert r["rot_deg_before"] > 0.1  # the perturbation, measured against its own instance
+    summary = bench.by_visibility(rows)
+    assert sum(v["instances"] for v in summary.values()) == len(rows)
+    assert all(v["good_after"] == 1.0 for v in summary.values() if v["instances"])
+    # pairs out of order are named, a skipped row leaves its image out
+    if len({e.obj_id for e in init}) > 1:
+        with pytest.raises(ValueError, match="same order"):
+            bench.instance_errors(ds, init, refined[::-1], objects)
+    assert bench.instance_errors(ds, init, refined[1:], objects) == []
+
+
+def test_pose_error_forgives_a_symmetry(tmp_path_factory):
+    import numpy as np
+
+    import cir
+    from cir.geometry.symmetry import axis_angle_matrix
+
+    instances = load_benchmark("_instances")
+
+    ds = synth_dataset(tmp_path_factory, "bench_refine_instances", images=1, seed=5)
+    objects = cir.Objects(ds.load_objects())
+    obj = next(o for o in ds.obj_ids if len(objects[o].symmetries) > 1)
+    gt = np.eye(4)
+    gt[:3, 3] = [0.1, 0.0, 0.8]
+    S = objects[obj].symmetries[1]
+    rot, trans = instances.pose_error(gt @ S, gt, objects[obj].symmetries)
+    assert rot < 1e-4 and trans < 1e-6
+    turn = np.eye(4)
+    turn[:3, :3] = axis_angle_matrix(np.radians(30), [1.0, 0.0, 0.0])
+    rot, _ = instances.pose_error(gt @ turn, gt, np.eye(4)[None])
+    assert abs(rot - 30.0) < 1e-6
