@@ -47,6 +47,9 @@ def test_report_takes_its_name_and_keeps_per_object_recall(bench, tmp_path_facto
     # one image: one instance per object, so the instances' recall is the mean of the objects'
     assert all(t["inst_count"] == 1 for t in targets)
     assert abs(sum(per_object.values()) / len(per_object) - row["ar_after"]) < 1e-9
+    # and every instance's errors, counted once in the visibility buckets
+    assert sorted(i["obj_id"] for i in row["instances"]) == sorted(t["obj_id"] for t in targets)
+    assert sum(v["instances"] for v in row["good_by_visibility"].values()) == len(targets)
 
 
 def test_instance_errors_pair_each_estimate_with_its_instance(bench, tmp_path_factory):
