@@ -100,7 +100,8 @@ def _schedule(config: dict) -> str:
     """A row's loops as run: outer x inner, views, crop, and the options that were on."""
     per_loop = lambda v: "/".join(map(str, v)) if isinstance(v, (list, tuple)) else str(v)  # noqa: E731
     return (f"{config['outer_loops']} x {per_loop(config['inner_loops'])}, {per_loop(config['views'])} views, "
-            f"{'x'.join(map(str, config['crop_size']))}"
+            + (f"{'x'.join(map(str, config['early_crop_size']))} then " if config.get("early_crop_size") else "")
+            + f"{'x'.join(map(str, config['crop_size']))}"
             + (f", first {config['coarse_loops']} by DIS" if config.get("coarse_loops") else "")
             + (f", skip {config['skip_mm']:g} mm" if config.get("skip_mm") else ""))
 

@@ -427,3 +427,49 @@ def test_split_loops_divides_the_schedule_and_refiner_split_keeps_each_mode():
     assert (h.setup(False).config.outer_loops, t.setup(False).config.outer_loops) == (1, 2)
     assert (h.setup(True).config.outer_loops, t.setup(True).config.outer_loops) == (1, 3)
     assert ref.config.outer_loops == 3 and h.estimator is ref.estimator  # the original is left as it was
+
+
+class _Crops(_Recording):
+    """The oracle, noting the crop size of each outer loop (its 1/4 grid)."""
+
+    def begin(self, pairs):
+        H4, W4 = pairs.crop_invd.shape[-2:]
+        self.loops.append([4 * W4, 4 * H4])
+        return self.oracle.begin(pairs)
+
+    def revise(self, state, G, r2i, i2r):
+        return self.oracle.revise(state, G, r2i, i2r)
+
+
+def test_early_crop_size_crops_every_loop_but_the_last_smaller(scene):
+    s = scene
+    rec = _Crops(OracleEstimator(s["gt"], s["renderer"], s["ids"]))
+    cfg = RefineConfig(outer_loops=3, inner_loops=2, crop_size=(160, 120), early_crop_size=(96, 72))
+    res = refine_objects(s["rgb"], s["depth"], torch.from_numpy(K), s["ids"], s["points"], s["init"],
+                         s["renderer"], rec, cfg)
+    assert rec.loops == [[96, 72], [96, 72], [160, 120]] and res.crop_size == (160, 120)
+    t_mm, deg = _errors(res.poses, s["gt"])
+    assert (t_mm < 1.0).all() and (deg < 0.1).all()
+    assert [cfg.crop_size_of_loop(k) for k in range(3)] == [(96, 72), (96, 72), (160, 120)]
+    assert RefineConfig(outer_loops=2, crop_size=(160, 120)).crop_size_of_loop(0) == (160, 120)  # None: crop_size
+    head, tail = cfg.split_loops(2)  # every loop of the head is an early loop
+    assert (head.crop_size, head.early_crop_size) == ((96, 72), None)
+    assert (tail.crop_size, tail.early_crop_size) == ((160, 120), (96, 72))
+
+
+def test_chunks_ending_at_different_crop_sizes_join_their_maps_on_the_larger_grid(scene):
+    s = scene
+    # object 0 settles in loop 1 (early 96 x 72 crops) and skips the rest, object 1 ends in loop 3 (160 x 120)
+    res = refine_objects(s["rgb"], s["depth"], torch.from_numpy(K), s["ids"], s["points"], s["init"],
+                         s["renderer"], _ChunkSchedule([[5.0, 5.0, 0.1, 0.1], [5.0] * 4]),
+                         RefineConfig(outer_loops=3, inner_loops=4, num_views=3, crop_size=(160, 120),
+                                      early_crop_size=(96, 72), skip_mm=1.0, skip_window=2, object_batch=1))
+    assert res.iterations.tolist() == [4, 12] and res.crop_size == (160, 120)
+    for maps in (res.confidence["r2i"], res.confidence["i2r"], res.extras["confidence_r2i"]):
+        assert maps.shape == (2, 3, 30, 40)
+
+
+@pytest.mark.parametrize("value", [(96,), (96, 70), (96.0, 72), (True, 72), "96x72"])
+def test_early_crop_size_is_checked(value):
+    with pytest.raises(ValueError, match="RefineConfig.early_crop_size"):
+        RefineConfig(outer_loops=3, early_crop_size=value).validate()

@@ -124,12 +124,14 @@ def refine_objects(
     w_r2i = render_mask = None
     rev: Revision | None = None
     boxes = None
+    crop_size = tuple(config.crop_size)
     for outer, ((N, inner_loops), est) in enumerate(zip(config.loops(rgb_only), estimators)):
         if finished.all():
             break
         solver, conventions = solver_settings(est, rgb_only), conventions_for(est)
         fine = outer >= config.coarse_loops  # the adaptive stops judge the fine loops only
-        made = make_pairs(rgb, depth, K, G, points, obj_ids, renderer, crop_size=config.crop_size, num_views=N,
+        crop_size = config.crop_size_of_loop(outer)
+        made = make_pairs(rgb, depth, K, G, points, obj_ids, renderer, crop_size=crop_size, num_views=N,
                           stride=config.stride, clock=clock, masks=masks, conventions=conventions)
         boxes, render_mask = made.boxes, made.pairs.render_mask
         state = begin(est, made.pairs, clock=clock)
@@ -161,7 +163,7 @@ def refine_objects(
     timings["total"] = time.perf_counter() - start
     extras = None if rev is None else rev.extras
     return LoopResult(poses=G, scores=scores, timings=timings, history=history,
-                      extras=extras, boxes=boxes, confidence=_confidence(extras), crop_size=tuple(config.crop_size),
+                      extras=extras, boxes=boxes, confidence=_confidence(extras), crop_size=crop_size,
                       stalled=stalled, iterations=iterations)
 
 
@@ -203,20 +205,37 @@ def _joined(start: float, parts: list[LoopResult]) -> LoopResult:
     history = [torch.cat([p.history[min(k, len(p.history) - 1)] for p in parts]) for k in range(longest)]
     timings = {k: sum(p.timings.get(k, 0.0) for p in parts) for k in parts[0].timings}
     timings["total"] = time.perf_counter() - start
+    # chunks may end in loops of different crop sizes (early_crop_size with skip_mm): their
+    # (B, N, h, w) maps join on the grid of the largest
+    crop_size = max((p.crop_size for p in parts), key=lambda wh: wh[0] * wh[1])
+    on_grid = lambda x, p: _on_grid(x, crop_size, p.crop_size) if x.dim() == 4 else x  # noqa: E731
     extras = None
     if all(p.extras for p in parts):  # per-object tensors joined; other entries from the last chunk
         extras = dict(parts[-1].extras)
         for k, v in parts[-1].extras.items():
             if isinstance(v, torch.Tensor) and all(isinstance(p.extras.get(k), torch.Tensor) for p in parts) \
                     and all(p.extras[k].dim() > 0 and len(p.extras[k]) == len(p.poses) for p in parts):
-                extras[k] = _cat_objects([p.extras[k] for p in parts])
+                extras[k] = _cat_objects([on_grid(p.extras[k], p) for p in parts])
     confidence = None
     if all(p.confidence is not None for p in parts):
-        confidence = {d: _cat_objects([p.confidence[d] for p in parts]) for d in ("r2i", "i2r")}
+        confidence = {d: _cat_objects([on_grid(p.confidence[d], p) for p in parts]) for d in ("r2i", "i2r")}
     return LoopResult(poses=cat([p.poses for p in parts]), scores=cat([p.scores for p in parts]), timings=timings,
                       history=history, extras=extras, boxes=cat([p.boxes for p in parts]), confidence=confidence,
-                      crop_size=parts[0].crop_size, stalled=cat([p.stalled for p in parts]),
+                      crop_size=crop_size, stalled=cat([p.stalled for p in parts]),
                       iterations=cat([p.iterations for p in parts]))
+
+
+def _on_grid(maps: torch.Tensor, crop_size: tuple[int, int], own: tuple[int, int]) -> torch.Tensor:
+    """(B, N, h, w) maps of crops at ``own`` size resampled onto the grid of ``crop_size`` crops of the
+    same boxes (bilinear; for display, like the maps themselves)."""
+    if tuple(own) == tuple(crop_size):
+        return maps
+    B, N, h, w = maps.shape
+    scale = (crop_size[1] / own[1], crop_size[0] / own[0])
+    size = (round(h * scale[0]), round(w * scale[1]))
+    out = torch.nn.functional.interpolate(maps.reshape(B * N, 1, h, w).float(), size=size, mode="bilinear",
+                                          align_corners=False)
+    return out.reshape(B, N, *size).to(maps.dtype)
 
 
 def _cat_objects(parts: list[torch.Tensor]) -> torch.Tensor:

@@ -61,6 +61,7 @@ class RefineConfig:
     solver_steps: int = 10
     num_views: int | tuple[int, ...] | None = None
     crop_size: tuple[int, int] | None = None
+    early_crop_size: tuple[int, int] | None = None
     stride: int = 4
     stop_mm: float | None = None
     skip_mm: float | None = None
@@ -80,6 +81,13 @@ class RefineConfig:
         """``num_views`` as set (an int or one count per outer loop), or the mode's default."""
         return self.num_views if self.num_views is not None else (13 if rgb_only else 7)
 
+    def crop_size_of_loop(self, outer: int) -> tuple[int, int]:
+        """(width, height) of the crops of outer loop ``outer`` (0-based), with ``crop_size`` decided."""
+        if self.crop_size is None:
+            raise ValueError("RefineConfig.crop_size_of_loop: crop_size is None; decide it first (crop_size_for)")
+        last = outer == self.outer_loops - 1
+        return tuple(self.crop_size if last or self.early_crop_size is None else self.early_crop_size)
+
     def loops(self, rgb_only: bool) -> list[tuple[int, int]]:
         """(views, inner iterations) of each outer loop."""
         return list(zip(_per_loop(self.views_for(rgb_only), self.outer_loops),
@@ -88,19 +96,21 @@ class RefineConfig:
     def split_loops(self, first: int) -> tuple["RefineConfig", "RefineConfig"]:
         """This schedule as two run one after the other: its first ``first`` outer loops and the rest.
 
-        Per-loop tuples and ``coarse_loops`` are divided between them. Only the pose passes from one
+        Per-loop tuples, ``coarse_loops`` and ``early_crop_size`` (every loop of the first part is an
+        early loop) are divided between them. Only the pose passes from one
         to the other, so with ``skip_mm`` the second does not know how far the first's last loop moved.
         """
         if not (isinstance(first, int) and not isinstance(first, bool) and 1 <= first < self.outer_loops):
             raise ValueError(f"RefineConfig.split_loops: first must be an int in 1..{self.outer_loops - 1} "
                              f"(outer_loops={self.outer_loops}), got {first!r}")
 
-        def part(lo: int, hi: int) -> "RefineConfig":
+        def part(lo: int, hi: int, **fields) -> "RefineConfig":
             cut = lambda v: tuple(v[lo:hi]) if isinstance(v, (tuple, list)) else v  # noqa: E731
             return replace(self, outer_loops=hi - lo, inner_loops=cut(self.inner_loops), num_views=cut(self.num_views),
-                           coarse_loops=min(max(self.coarse_loops - lo, 0), hi - lo)).validate()
+                           coarse_loops=min(max(self.coarse_loops - lo, 0), hi - lo), **fields).validate()
 
-        return part(0, first), part(first, self.outer_loops)
+        head = {} if self.early_crop_size is None else {"crop_size": self.early_crop_size, "early_crop_size": None}
+        return part(0, first, **head), part(first, self.outer_loops)
 
     @property
     def total_inner_loops(self) -> int:
@@ -131,15 +141,20 @@ class RefineConfig:
                              f"got {self.coarse_loops!r}")
         if not isinstance(self.coarse, str) or not self.coarse:
             raise ValueError(f"RefineConfig.coarse must be an estimator name such as 'dis', got {self.coarse!r}")
-        if self.crop_size is None:
-            return self
-        if not (isinstance(self.crop_size, (tuple, list)) and len(self.crop_size) == 2
-                and all(isinstance(v, int) and not isinstance(v, bool) for v in self.crop_size)):
-            raise ValueError(f"RefineConfig.crop_size must be None or (width, height) ints, got {self.crop_size!r}")
-        w, h = self.crop_size
-        if w % self.stride or h % self.stride or w < 4 * self.stride or h < 4 * self.stride:
-            raise ValueError(f"RefineConfig.crop_size {self.crop_size} must be multiples of stride {self.stride}")
+        for name in ("crop_size", "early_crop_size"):
+            self._check_size(name)
         return self
+
+    def _check_size(self, name: str) -> None:
+        size = getattr(self, name)
+        if size is None:
+            return
+        if not (isinstance(size, (tuple, list)) and len(size) == 2
+                and all(isinstance(v, int) and not isinstance(v, bool) for v in size)):
+            raise ValueError(f"RefineConfig.{name} must be None or (width, height) ints, got {size!r}")
+        w, h = size
+        if w % self.stride or h % self.stride or w < 4 * self.stride or h < 4 * self.stride:
+            raise ValueError(f"RefineConfig.{name} {size} must be multiples of stride {self.stride}")
 
 
 @dataclass(frozen=True)
