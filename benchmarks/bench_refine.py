@@ -42,7 +42,7 @@ import time
 
 import torch
 from _instances import by_visibility, instance_errors
-from _report import write_report
+from _report import schedule_text, write_report
 
 import cir
 from cir.data.bop import BopDataset
@@ -168,7 +168,7 @@ def main() -> None:
     for r in rows:
         lines.append(
             f"| {r['method']} | {r['variant']} | {r['mode']} | {r['preset']} | {r['threads']} | "
-            f"{r['time_vs_first_variant']:.2f} | {r['time_vs_first_threads']:.2f} | {_loops(r['config'])} | "
+            f"{r['time_vs_first_variant']:.2f} | {r['time_vs_first_threads']:.2f} | {schedule_text(r['config'])} | "
             f"{r['objects']} | {r['ar_before']:.3f} | **{r['ar_after']:.3f}** | "
             f"{r['ar_vsd_before']:.2f}→{r['ar_vsd_after']:.2f} | {r['ar_mssd_before']:.2f}→{r['ar_mssd_after']:.2f} | "
             f"{r['ar_mspd_before']:.2f}→{r['ar_mspd_after']:.2f} | {r['s_per_object']:.3f} | "
@@ -188,22 +188,6 @@ def main() -> None:
         "rows": rows,
     }
     write_report(args.out, args.name, result, "Refinement on a cir synth test set (held-out objects)", table)
-
-
-def _size(size) -> str:
-    return "x".join(str(v) for v in size) if size else "-"
-
-
-def _loops(config: dict) -> str:
-    """The schedule a row ran: loops, views, crop and the adaptive stops that were on."""
-    per_loop = lambda v: "/".join(map(str, v)) if isinstance(v, (tuple, list)) else str(v)  # noqa: E731
-    text = (f"{config['outer_loops']}x{per_loop(config['inner_loops'])}, {per_loop(config['views'])} views, "
-            f"{_size(config['crop_size'])}")
-    if config.get("stop_mm") is not None:
-        text += f", stop {config['stop_mm']:g} mm"
-    if config.get("skip_mm") is not None:
-        text += f", skip {config['skip_mm']:g} mm / last {config['skip_window']}"
-    return text
 
 
 def parse_threads(spec: str) -> list[int]:

@@ -18,6 +18,8 @@ import os
 import re
 import sys
 
+from _report import schedule_text
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 README = os.path.join(HERE, "README.md")
 
@@ -96,16 +98,6 @@ def _set_name(result: dict) -> str:
     return name + (f" ({data['scenes']} scene)" if data.get("scenes") == 1 else "")
 
 
-def _schedule(config: dict) -> str:
-    """A row's loops as run: outer x inner, views, crop, and the options that were on."""
-    per_loop = lambda v: "/".join(map(str, v)) if isinstance(v, (list, tuple)) else str(v)  # noqa: E731
-    return (f"{config['outer_loops']} x {per_loop(config['inner_loops'])}, {per_loop(config['views'])} views, "
-            + (f"{'x'.join(map(str, config['early_crop_size']))} then " if config.get("early_crop_size") else "")
-            + f"{'x'.join(map(str, config['crop_size']))}"
-            + (f", first {config['coarse_loops']} by DIS" if config.get("coarse_loops") else "")
-            + (f", skip {config['skip_mm']:g} mm" if config.get("skip_mm") else ""))
-
-
 def _table(columns: list[str], pattern: str, cells, rows=lambda result: result["rows"]) -> str:
     """A markdown table: ``columns``, then for each row of every file matching ``pattern`` its
     ``cells(result, row)`` and the command that made the file."""
@@ -127,7 +119,7 @@ def refine_table() -> str:
     def cells(result, r):
         dis = _same_run(result["rows"], r, method="dis", mode=None, threads=None)
         variant = r["preset"] if r["variant"] in ("base", "") else r["variant"]
-        return [_set_name(result), r["mode"], r["method"], variant, _schedule(r["config"]), str(r["objects"]),
+        return [_set_name(result), r["mode"], r["method"], variant, schedule_text(r["config"]), str(r["objects"]),
                 f"**{r['ar_after']:.3f}**", f"{r['s_per_object']:.2f}",
                 f"{r['s_per_object'] / dis['s_per_object']:.1f}x" if dis else "—"]
     return _table(["test set", "mode", "method", "variant", "schedule", "objects", "AR", "s/object",
@@ -166,9 +158,9 @@ def estimate_table() -> str:
 
 def levers_table() -> str:
     """The schedule variants tried on the way (levers/*.json), each row's loops as run."""
-    return _table(["method", "variant", "schedule", "AR", "s/object (loaded)", "inner iterations/object", "command"],
-                  os.path.join("levers", "*.json"),
-                  lambda result, r: [r["method"], r["variant"], _schedule(r["config"]), f"**{r['ar_after']:.3f}**",
+    return _table(["test set", "mode", "method", "variant", "schedule", "AR", "s/object (loaded)", "inner iterations/object",
+                   "command"], os.path.join("levers", "*.json"),
+                  lambda result, r: [_set_name(result), r["mode"], r["method"], r["variant"], schedule_text(r["config"]), f"**{r['ar_after']:.3f}**",
                                      f"{r['s_per_object']:.2f}", f"{r['iterations_per_object']:.1f}"])
 
 

@@ -63,6 +63,6 @@ def test_a_result_that_breaks_the_schema_is_named(tables, tmp_path, monkeypatch)
 
 def test_a_row_schedule_names_its_early_crops(tables):
     config = {"outer_loops": 3, "inner_loops": 10, "views": [3, 3, 7], "crop_size": [160, 120], "skip_mm": 3}
-    assert tables._schedule(config) == "3 x 10, 3/3/7 views, 160x120, skip 3 mm"
+    assert tables.schedule_text(config) == "3 x 10, 3/3/7 views, 160x120, skip 3 mm"
     config["early_crop_size"] = [128, 96]
-    assert tables._schedule(config) == "3 x 10, 3/3/7 views, 128x96 then 160x120, skip 3 mm"
+    assert tables.schedule_text(config) == "3 x 10, 3/3/7 views, 128x96 then 160x120, skip 3 mm"
