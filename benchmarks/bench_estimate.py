@@ -46,17 +46,16 @@ import json
 import os
 import platform
 import shlex
-import tempfile
 import time
 
 import numpy as np
 import torch
+from _dataset import add_dataset_arguments, open_test_set
 from _report import write_report
 
 import cir
 from cir.data.bop import BopDataset
 from cir.data.results import PoseEstimate
-from cir.data.synth import generate
 from cir.estimate.cli_estimate import parse_accept_score, parse_coarse_keep
 from cir.estimate.dataset import estimate_dataset
 from cir.data.detections import filter_detections
@@ -138,9 +137,7 @@ def rotations_within(ds, estimates, obj_ids: set[int], degrees: float) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenes", type=int, default=2)
-    ap.add_argument("--images", type=int, default=5, help="images per scene")
-    ap.add_argument("--seed", type=int, default=7, help="synthetic data seed (7: bench_refine's held-out set)")
+    add_dataset_arguments(ap, seed_help="synthetic data seed (7: bench_refine's held-out set)")
     ap.add_argument("--det-seed", type=int, default=0, help="seed of the detection noise")
     ap.add_argument("--configs", default="dis:rgbd:600:4", help="comma-separated METHOD:MODE:HYPOTHESES:TOP_K")
     ap.add_argument("--max-images", type=int, default=0, help="only the first N target images (0: all)")
@@ -154,7 +151,6 @@ def main() -> None:
                     help="a funnel run without ACCEPT also reports, from its own outputs, the picks that accept_score "
                          "T would give, with the share of detections that skip the refiner and the time per image "
                          "less that share of the refine stage (an estimate, marked so)")
-    ap.add_argument("--data", default=None, help="reuse/keep the synthetic dataset here")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--name", default="bench_estimate")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "out"))
@@ -164,10 +160,8 @@ def main() -> None:
     check_configs(args.configs)
     torch.set_num_threads(args.threads)
 
-    root = args.data or os.path.join(tempfile.gettempdir(), f"cir_bench_refine_{args.scenes}x{args.images}_s{args.seed}")
-    if not os.path.isfile(os.path.join(root, "test_targets_bop19.json")):
-        generate(root, scenes=args.scenes, images=args.images, seed=args.seed, progress=False)
-    ds = BopDataset(root)
+    ds, dataset = open_test_set(args)
+    root = dataset["root"]
     dets = filter_detections(noisy_detections(ds, seed=args.det_seed), targets=ds.targets)
     keys = sorted({(d.scene_id, d.im_id) for d in dets})
     if args.max_images:
@@ -251,12 +245,12 @@ def main() -> None:
             print(f"{method:12s} {mode:5s} {n_hyp:4d} hyp top-{k} fine {row['fine_top']} app {est.appearance_weight:g} "
                   f"{pick:18s} AR {row['ar']:.3f}  sym<15 {sym['share']:.2f} ({sym['count']})  {t}  "
                   f"(load {load0:.1f}-{load1:.1f})", flush=True)
-        report(args, root, dets, keys, rows, final=False)
+        report(args, dataset, dets, keys, rows, final=False)
 
-    report(args, root, dets, keys, rows, final=True)
+    report(args, dataset, dets, keys, rows, final=True)
 
 
-def report(args, root: str, dets: list, keys: list, rows: list[dict], final: bool) -> None:
+def report(args, dataset: dict, dets: list, keys: list, rows: list[dict], final: bool) -> None:
     """Writes the JSON and table of the rows so far: a run stopped midway keeps its finished configs."""
     header = ("| method | mode | hypotheses | refined | pick | AR | VSD | MSSD | MSPD | s/image | hypotheses | scoring | "
               "refine | final |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
@@ -277,8 +271,7 @@ def report(args, root: str, dets: list, keys: list, rows: list[dict], final: boo
     result = {
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(),
                     "torch": torch.__version__, "cir": cir.__version__},
-        "dataset": {"root": root, "scenes": args.scenes, "images_per_scene": args.images, "seed": args.seed,
-                    "det_seed": args.det_seed, "detections": len(dets), "images": len(keys), "preset": args.preset},
+        "dataset": {**dataset, "det_seed": args.det_seed, "detections": len(dets), "images": len(keys), "preset": args.preset},
         "command": "python benchmarks/bench_estimate.py " + " ".join(args.flags),
         "rows": rows,
     }

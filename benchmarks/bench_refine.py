@@ -37,16 +37,14 @@ import os
 import platform
 import shlex
 import sys
-import tempfile
 import time
 
 import torch
+from _dataset import add_dataset_arguments, open_test_set
 from _instances import by_visibility, instance_errors
 from _report import schedule_text, write_report
 
 import cir
-from cir.data.bop import BopDataset
-from cir.data.synth import generate
 from cir.eval import score_estimates
 from cir.refine.dataset import make_refiner, refine_estimates
 from cir.data.perturb import perturbed_ground_truth
@@ -65,9 +63,7 @@ ESTIMATOR_FIELDS = ("precision",)
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenes", type=int, default=2)
-    ap.add_argument("--images", type=int, default=5, help="images per scene")
-    ap.add_argument("--seed", type=int, default=7, help="synthetic data seed")
+    add_dataset_arguments(ap)
     ap.add_argument("--noise-seed", type=int, default=0)
     ap.add_argument("--modes", default="rgbd,rgb")
     ap.add_argument("--presets", default="default")
@@ -81,7 +77,6 @@ def main() -> None:
                          "preset as it is), e.g. "
                          "'base=;fast=stop_mm:1,object_batch:1,crop_size:160x120'; NAME@METHOD=... runs for that "
                          "method only (METHOD as given in --methods, or its file name)")
-    ap.add_argument("--data", default=None, help="reuse/keep the synthetic dataset here")
     ap.add_argument("--winograd", choices=("auto", "on", "off"), default="auto",
                     help="the learned estimators' NNPACK 3x3 convolutions (NetworkEstimator.winograd; "
                          "auto: the estimator's default, on at float32 CPU inference)")
@@ -94,10 +89,7 @@ def main() -> None:
     threads = parse_threads(args.threads)
     torch.set_num_threads(threads[0])
 
-    root = args.data or os.path.join(tempfile.gettempdir(), f"cir_bench_refine_{args.scenes}x{args.images}_s{args.seed}")
-    if not os.path.isfile(os.path.join(root, "test_targets_bop19.json")):
-        generate(root, scenes=args.scenes, images=args.images, seed=args.seed, progress=False)
-    ds = BopDataset(root)
+    ds, dataset = open_test_set(args)
     init = perturbed_ground_truth(ds, seed=args.noise_seed)
     objects = cir.Objects(ds.load_objects())
     t0 = time.perf_counter()
@@ -180,8 +172,7 @@ def main() -> None:
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch_threads": threads,
                     "torch": torch.__version__, "cir": cir.__version__,
                     "nnpack": winograd_available()},  # the learned refiner's 3x3 convolutions (cir.model.conv)
-        "dataset": {"root": root, "scenes": args.scenes, "images_per_scene": args.images, "seed": args.seed,
-                    "noise_seed": args.noise_seed, "targets": before.targets_count, "estimates": len(init)},
+        "dataset": {**dataset, "noise_seed": args.noise_seed, "targets": before.targets_count, "estimates": len(init)},
         "noise": {"euler_std_deg": 15.0, "translation_std_m": [0.01, 0.01, 0.05]},
         "scoring_s": score_s,
         "command": " ".join(["python", "benchmarks/bench_refine.py", *map(shlex.quote, sys.argv[1:])]),

@@ -26,12 +26,11 @@ import time
 
 import numpy as np
 import torch
+from _dataset import add_dataset_arguments, open_test_set
 from _report import write_report
 
 import cir
-from cir.data.bop import BopDataset
 from cir.data.results import read_results, write_results
-from cir.data.synth import generate
 from cir.data.perturb import perturbed_ground_truth
 
 
@@ -64,10 +63,7 @@ def _run(cmd: list[str], threads: int, cwd: str) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", default=None, help="reuse/keep the synthetic dataset here")
-    ap.add_argument("--seed", type=int, default=11, help="synthetic data seed (when --data does not exist)")
-    ap.add_argument("--scenes", type=int, default=2)
-    ap.add_argument("--images", type=int, default=5, help="images per scene")
+    add_dataset_arguments(ap, seed=11, seed_help="synthetic data seed (when --data does not exist)")
     ap.add_argument("--max-images", type=int, default=None, help="refine only the first N images")
     ap.add_argument("--methods", default="dis", help="comma-separated: dis or a shipped model name / checkpoint")
     ap.add_argument("--mode", default="rgbd", choices=("rgbd", "rgb"))
@@ -78,10 +74,8 @@ def main() -> None:
     if args.procs < 2 or args.threads < 1 or (args.max_images is not None and args.max_images < 1):
         raise SystemExit("bench_sharded: --procs must be >= 2, --threads and --max-images >= 1")
 
-    root = args.data or os.path.join(tempfile.gettempdir(), f"cir_bench_refine_{args.scenes}x{args.images}_s{args.seed}")
-    if not os.path.isfile(os.path.join(root, "test_targets_bop19.json")):
-        generate(root, scenes=args.scenes, images=args.images, seed=args.seed, progress=False)
-    ds = BopDataset(root)
+    ds, dataset = open_test_set(args)
+    root = dataset["root"]
     init = perturbed_ground_truth(ds, seed=0)
     images = sorted({(e.scene_id, e.im_id) for e in init})[: args.max_images]
     init = [e for e in init if (e.scene_id, e.im_id) in set(images)]
@@ -114,7 +108,7 @@ def main() -> None:
     print(table)
     result = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": torch.__version__,
                           "cir": cir.__version__},
-              "dataset": {"root": root, "seed": args.seed, "images": len(images)}, "rows": rows}
+              "dataset": {**dataset, "images": len(images)}, "rows": rows}
     write_report(args.out, "bench_sharded", result, "One process against K under torchrun (cir refine)", table)
 
 

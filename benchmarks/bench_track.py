@@ -31,6 +31,7 @@ import time
 
 import numpy as np
 import torch
+from _dataset import held_size, refuse_other_size
 from _report import markdown_table, write_report
 
 import cir
@@ -86,8 +87,8 @@ def warm_up(ds, refiner, objects, starts, mode: str = "rgbd", second_refiner=Non
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenes", type=int, default=2)
-    ap.add_argument("--frames", type=int, default=30)
+    ap.add_argument("--scenes", type=int, default=None, help="sequences of a generated set (default 2)")
+    ap.add_argument("--frames", type=int, default=None, help="frames per sequence of a generated set (default 30)")
     ap.add_argument("--seed", type=int, default=21)
     ap.add_argument("--objects", type=int, default=4, help="objects per sequence")
     ap.add_argument("--methods", default="small-synth,dis")
@@ -105,14 +106,17 @@ def main() -> None:
     ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "out"))
     args = ap.parse_args()
 
-    root = args.data or os.path.join(tempfile.gettempdir(), f"cir_bench_track_{args.scenes}x{args.frames}_s{args.seed}")
+    scenes, frames = args.scenes or 2, args.frames or 30
+    root = args.data or os.path.join(tempfile.gettempdir(), f"cir_bench_track_{scenes}x{frames}_s{args.seed}")
     if not os.path.isfile(os.path.join(root, "test_targets_bop19.json")):
-        generate(root, scenes=args.scenes, images=args.frames, seed=args.seed, video=True,
+        generate(root, scenes=scenes, images=frames, seed=args.seed, video=True,
                  objects_per_image=(args.objects, args.objects), progress=False)
     dets_path = os.path.join(root, "detections.json")
     if not os.path.isfile(dets_path):
         write_noisy_detections(root, dets_path, seed=0)
     ds = BopDataset(root)
+    held = held_size(ds)
+    refuse_other_size(root, held, {"--scenes": (args.scenes, "scenes"), "--frames": (args.frames, "images_per_scene")})
     size = ds.image_size
     detections = by_image(read_detections(dets_path, obj_ids=ds.obj_ids, image_size=(size[1], size[0])))
     objects = cir.Objects(ds.load_objects())
@@ -150,7 +154,8 @@ def main() -> None:
 
                     run = track_dataset(ds, make, init=init, detections=detections, mode=args.mode, progress=False,
                                         report=lambda m: None)
-                    ests, object_frames = run.estimates, sum(len(r) for r in starts.values()) * args.frames
+                    ests, object_frames = run.estimates, sum(len(r) * len(ds.scene(s).im_ids)
+                                                            for s, r in starts.items())
                     stages = {f"s_{k}": run.timings.get(k, 0.0) for k in ("refine", "judge", "reacquire")}
                 else:
                     ests, object_frames = naive(ds, refiner, objects, starts, args.mode)
@@ -178,7 +183,7 @@ def main() -> None:
                              f"{r['recovered']}/{r['returns']} ({r['frames_to_recover_max']})"] for r in rows])
     print(table)
     command = "python benchmarks/bench_track.py " + shlex.join(sys.argv[1:])
-    result = {"command": command.strip(), "dataset": {"root": root, "scenes": args.scenes, "frames": args.frames,
+    result = {"command": command.strip(), "dataset": {"root": root, "scenes": held["scenes"], "frames": held["images_per_scene"],
                                                       "seed": args.seed, "objects": args.objects},
               "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": torch.__version__,
                           "cir": cir.__version__}, "rows": rows}

@@ -38,6 +38,9 @@ def test_report_takes_its_name_and_keeps_per_object_recall(bench, tmp_path_facto
     bench.main()
     result = json.loads((out / "tiny.json").read_text())
     assert not (out / "bench_refine.json").exists()
+    # the set's size as the folder holds it, not --scenes / --images' defaults for a generated one
+    assert (result["dataset"]["scenes"], result["dataset"]["images_per_scene"]) == (1, 1)
+    assert result["dataset"]["generated"] is False
     (row,) = result["rows"]
     per_object = row["ar_per_object_after"]
     with open(os.path.join(ds.root, "test_targets_bop19.json")) as fh:
@@ -102,3 +105,19 @@ def test_pose_error_forgives_a_symmetry(tmp_path_factory):
     turn[:3, :3] = axis_angle_matrix(np.radians(30), [1.0, 0.0, 0.0])
     rot, _ = instances.pose_error(gt @ turn, gt, np.eye(4)[None])
     assert abs(rot - 30.0) < 1e-6
+
+
+@pytest.mark.parametrize("flag, value", [("--scenes", "2"), ("--images", "3")])
+def test_a_size_the_reused_set_does_not_hold_is_refused(tmp_path_factory, flag, value):
+    import argparse
+
+    dataset = load_benchmark("_dataset")
+    ds = synth_dataset(tmp_path_factory, "bench_refine_tiny", images=1, seed=5)
+    ap = argparse.ArgumentParser()
+    dataset.add_dataset_arguments(ap)
+    with pytest.raises(SystemExit, match=f"{flag} {value}: the test set in .* holds 1"):
+        dataset.open_test_set(ap.parse_args(["--data", ds.root, flag, value]))
+    # the size it holds, given or not, is accepted
+    for given in ([], ["--scenes", "1", "--images", "1"]):
+        _, info = dataset.open_test_set(ap.parse_args(["--data", ds.root, *given]))
+        assert (info["scenes"], info["images_per_scene"]) == (1, 1)
