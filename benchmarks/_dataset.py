@@ -26,17 +26,23 @@ def add_dataset_arguments(ap: argparse.ArgumentParser, *, seed: int = 7, seed_he
     ap.add_argument("--data", default=None, help="reuse/keep the synthetic dataset here")
 
 
-def open_test_set(args: argparse.Namespace) -> tuple[BopDataset, dict]:
-    """The dataset, and the report's description of it (``scenes`` and ``images_per_scene`` as held)."""
+def open_test_set(args: argparse.Namespace, *, images_flag: str = "--images", default_images: int = DEFAULT_IMAGES,
+                  prefix: str = "cir_bench_refine", **generate_options) -> tuple[BopDataset, dict]:
+    """The dataset, and the report's description of it (``scenes`` and ``images_per_scene`` as held).
+
+    ``images_flag`` names the script's images-per-scene flag (bench_track's ``--frames``); ``generate_options``
+    go to :func:`cir.data.synth.generate` when the set is made here.
+    """
+    asked_images = getattr(args, images_flag.lstrip("-"))
     scenes = DEFAULT_SCENES if args.scenes is None else args.scenes
-    images = DEFAULT_IMAGES if args.images is None else args.images
-    root = args.data or os.path.join(tempfile.gettempdir(), f"cir_bench_refine_{scenes}x{images}_s{args.seed}")
+    images = default_images if asked_images is None else asked_images
+    root = args.data or os.path.join(tempfile.gettempdir(), f"{prefix}_{scenes}x{images}_s{args.seed}")
     generated = not os.path.isfile(os.path.join(root, "test_targets_bop19.json"))
     if generated:
-        generate(root, scenes=scenes, images=images, seed=args.seed, progress=False)
+        generate(root, scenes=scenes, images=images, seed=args.seed, progress=False, **generate_options)
     ds = BopDataset(root)
     held = held_size(ds)
-    refuse_other_size(root, held, {"--scenes": (args.scenes, "scenes"), "--images": (args.images, "images_per_scene")})
+    refuse_other_size(root, held, {"--scenes": (args.scenes, "scenes"), images_flag: (asked_images, "images_per_scene")})
     # a reused set's seed is the one given (the tables name a set by it)
     return ds, {"root": root, **held, "seed": args.seed, "generated": generated}
 

@@ -26,20 +26,17 @@ import os
 import platform
 import shlex
 import sys
-import tempfile
 import time
 
 import numpy as np
 import torch
-from _dataset import held_size, refuse_other_size
+from _dataset import open_test_set
 from _report import markdown_table, write_report
 
 import cir
-from cir.data.bop import BopDataset
 from cir.data.detections import by_image, read_detections
 from cir.data.noisy_detections import write_noisy_detections
 from cir.data.results import PoseEstimate
-from cir.data.synth import generate
 from cir.eval.tracking import tracking_scores
 from cir.refine.dataset import make_refiner
 from cir.refine.presets import parse_overrides
@@ -106,17 +103,12 @@ def main() -> None:
     ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "out"))
     args = ap.parse_args()
 
-    scenes, frames = args.scenes or 2, args.frames or 30
-    root = args.data or os.path.join(tempfile.gettempdir(), f"cir_bench_track_{scenes}x{frames}_s{args.seed}")
-    if not os.path.isfile(os.path.join(root, "test_targets_bop19.json")):
-        generate(root, scenes=scenes, images=frames, seed=args.seed, video=True,
-                 objects_per_image=(args.objects, args.objects), progress=False)
+    ds, dataset = open_test_set(args, images_flag="--frames", default_images=30, prefix="cir_bench_track", video=True,
+                                objects_per_image=(args.objects, args.objects))
+    root = dataset["root"]
     dets_path = os.path.join(root, "detections.json")
     if not os.path.isfile(dets_path):
         write_noisy_detections(root, dets_path, seed=0)
-    ds = BopDataset(root)
-    held = held_size(ds)
-    refuse_other_size(root, held, {"--scenes": (args.scenes, "scenes"), "--frames": (args.frames, "images_per_scene")})
     size = ds.image_size
     detections = by_image(read_detections(dets_path, obj_ids=ds.obj_ids, image_size=(size[1], size[0])))
     objects = cir.Objects(ds.load_objects())
@@ -183,7 +175,7 @@ def main() -> None:
                              f"{r['recovered']}/{r['returns']} ({r['frames_to_recover_max']})"] for r in rows])
     print(table)
     command = "python benchmarks/bench_track.py " + shlex.join(sys.argv[1:])
-    result = {"command": command.strip(), "dataset": {"root": root, "scenes": held["scenes"], "frames": held["images_per_scene"],
+    result = {"command": command.strip(), "dataset": {"root": root, "scenes": dataset["scenes"], "frames": dataset["images_per_scene"],
                                                       "seed": args.seed, "objects": args.objects},
               "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": torch.__version__,
                           "cir": cir.__version__}, "rows": rows}
