@@ -14,7 +14,8 @@ def schedule_text(config: dict) -> str:
             + size(config["crop_size"])
             + (f", first {config['coarse_loops']} by DIS" if config.get("coarse_loops") else "")
             + (f", stop {config['stop_mm']:g} mm" if config.get("stop_mm") else "")
-            + (f", skip {config['skip_mm']:g} mm" if config.get("skip_mm") else ""))
+            + (f", skip {config['skip_mm']:g} mm" if config.get("skip_mm") else "")
+            + (f", skip {100 * config['skip_fraction']:g} % of the diameter" if config.get("skip_fraction") else ""))
 
 
 def markdown_table(columns: list[str], rows: list[list[str]]) -> str:

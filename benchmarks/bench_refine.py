@@ -125,7 +125,7 @@ def main() -> None:
                 "method": os.path.basename(method) + (" (-> dis)" if used.fallback else ""), "mode": mode, "preset": preset,
                 "variant": variant, "threads": nthreads, "objects": run.objects, "images": run.images, "skipped": run.skipped,
                 "config": {k: getattr(used.config, k, None) for k in ("outer_loops", "inner_loops", "solver_steps",
-                                                                "crop_size", "early_crop_size", "stop_mm", "skip_mm", "skip_window",
+                                                                "crop_size", "early_crop_size", "stop_mm", "skip_mm", "skip_fraction", "skip_window",
                                                                 "object_batch", "parallel_batches", "coarse_loops")}
                 | {"winograd": args.winograd, "precision": getattr(used.estimator, "precision", None)}
                 | {"views": used.config.views_for(mode == "rgb")},

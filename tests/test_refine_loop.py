@@ -244,6 +244,22 @@ def test_skip_mm_measures_the_last_iterations_of_an_outer_loop(scene):
     assert torch.equal(last3.poses, full.poses)
 
 
+def test_skip_fraction_is_a_share_of_each_objects_diameter(scene):
+    s = scene
+    args = (s["rgb"], s["depth"], torch.from_numpy(K), s["ids"], s["points"], s["init"], s["renderer"])
+    steps = [[5.0, 5.0, 0.1, 0.1], [5.0] * 4]  # as above: object 0 settles at the end of each loop
+    cfg = dict(outer_loops=3, inner_loops=4, crop_size=CROP, skip_window=2)
+    diameters_mm = [1e3 * float(torch.cdist(p.double(), p.double()).max()) for p in s["points"]]
+    in_mm = refine_objects(*args, _Schedule(steps), RefineConfig(**cfg, skip_mm=1.0))
+    # 1 mm as a fraction of object 0's diameter skips as skip_mm=1 does
+    share = refine_objects(*args, _Schedule(steps), RefineConfig(**cfg, skip_fraction=1.0 / diameters_mm[0]))
+    assert share.iterations.tolist() == [4, 12]
+    assert torch.equal(share.poses, in_mm.poses)
+    # 0.05 mm: object 0's last steps (0.2 mm) no longer qualify
+    tight = refine_objects(*args, _Schedule(steps), RefineConfig(**cfg, skip_fraction=0.05 / diameters_mm[0]))
+    assert tight.iterations.tolist() == [12, 12]
+
+
 def test_skip_mm_with_a_large_threshold_runs_one_outer_loop(scene):
     s = scene
     est = OracleEstimator(s["gt"], s["renderer"], s["ids"])
@@ -271,12 +287,18 @@ def test_object_batch_refines_in_chunks_with_the_same_result(scene):
 
 @pytest.mark.parametrize("field, value", [("stop_mm", 0), ("stop_mm", -1.0), ("stop_mm", float("nan")),
                                           ("stop_mm", True), ("skip_mm", 0), ("skip_mm", float("inf")),
-                                          ("skip_mm", "5"), ("skip_window", 0), ("skip_window", 2.0),
+                                          ("skip_mm", "5"), ("skip_fraction", 0), ("skip_fraction", 1.0),
+                                          ("skip_fraction", "0.02"), ("skip_fraction", True), ("skip_window", 0), ("skip_window", 2.0),
                                           ("skip_window", True), ("object_batch", 0), ("object_batch", 1.5),
                                           ("parallel_batches", 1), ("parallel_batches", None)])
 def test_adaptive_settings_are_checked(field, value):
     with pytest.raises(ValueError, match=f"RefineConfig.{field}"):
         RefineConfig(**{field: value}).validate()
+
+
+def test_skip_mm_and_skip_fraction_are_not_both_set():
+    with pytest.raises(ValueError, match="skip_mm .* or skip_fraction"):
+        RefineConfig(skip_mm=3.0, skip_fraction=0.02).validate()
 
 
 class _Recording:

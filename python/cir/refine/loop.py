@@ -120,7 +120,8 @@ def refine_objects(
     stalled = torch.zeros(len(G), dtype=torch.bool)
     iterations = torch.zeros(len(G), dtype=torch.long)
     finished = torch.zeros(len(G), dtype=torch.bool)  # stop_mm / skip_mm: no further outer loop for these
-    adaptive = config.stop_mm is not None or config.skip_mm is not None
+    skip_limit_mm = skip_limits_mm(config, points)
+    adaptive = config.stop_mm is not None or skip_limit_mm is not None
     w_r2i = render_mask = None
     rev: Revision | None = None
     boxes = None
@@ -155,8 +156,8 @@ def refine_objects(
                 break
         if fine and config.stop_mm is not None:
             finished |= largest_motion_mm(G_outer, G, points) < config.stop_mm
-        if fine and config.skip_mm is not None:
-            finished |= largest_motion_mm(window[0], G, points) < config.skip_mm
+        if fine and skip_limit_mm is not None:
+            finished |= largest_motion_mm(window[0], G, points) < skip_limit_mm
         history.append(G.clone())
     scores = _score(w_r2i, render_mask) if w_r2i is not None else torch.zeros(len(G))
     timings = dict(clock.t)
@@ -187,6 +188,15 @@ def _map_chunks(refine_chunk: Callable[[slice], LoopResult], chunks: list[slice]
             return list(pool.map(refine_chunk, chunks))
     finally:
         torch.set_num_threads(threads)
+
+
+def skip_limits_mm(config: RefineConfig, points: torch.Tensor) -> torch.Tensor | float | None:
+    """The motion (mm) under which an object skips its remaining outer loops: ``skip_mm``, or (B,)
+    ``skip_fraction`` of each object's diameter (that of its model points); None without a skip."""
+    if config.skip_fraction is None:
+        return config.skip_mm
+    diameters = torch.stack([torch.cdist(p, p).amax() if len(p) else p.new_zeros(()) for p in points.double()])
+    return 1e3 * config.skip_fraction * diameters
 
 
 def largest_motion_mm(G0: torch.Tensor, G1: torch.Tensor, points: torch.Tensor) -> torch.Tensor:

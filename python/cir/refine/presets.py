@@ -41,8 +41,12 @@ class RefineConfig:
             many millimetres (their net motion: a learned update jitters by a few mm from step to
             step, so one step's motion rarely falls below a small ``stop_mm``). The loops it runs
             are those of the full schedule, to the bit; None (default) runs every outer loop.
-        skip_window: how many of an outer loop's last inner iterations ``skip_mm`` measures (all of
-            them in a loop with fewer).
+        skip_fraction: the same skip with the limit a fraction of the object's diameter (0.02: 2 %)
+            instead of millimetres: recall's error bounds scale with the diameter, and a large
+            object's update jitters by more millimetres than a small one's. At most one of
+            ``skip_mm`` and ``skip_fraction`` is set.
+        skip_window: how many of an outer loop's last inner iterations ``skip_mm`` or
+            ``skip_fraction`` measures (all of them in a loop with fewer).
         object_batch: how many objects of an image go through the loop together; None: all.
         parallel_batches: with several torch threads, a thread-safe estimator and renderer (the
             learned network, cir's renderer), the object batches refine side by side, one torch
@@ -65,6 +69,7 @@ class RefineConfig:
     stride: int = 4
     stop_mm: float | None = None
     skip_mm: float | None = None
+    skip_fraction: float | None = None
     skip_window: int = 3
     object_batch: int | None = None
     parallel_batches: bool = True
@@ -128,6 +133,13 @@ class RefineConfig:
             if value is not None and not (isinstance(value, (int, float)) and not isinstance(value, bool)
                                           and 0 < value < float("inf")):
                 raise ValueError(f"RefineConfig.{name} must be None or a positive number of millimetres, got {value!r}")
+        f = self.skip_fraction
+        if f is not None and not (isinstance(f, (int, float)) and not isinstance(f, bool) and 0 < f < 1):
+            raise ValueError(f"RefineConfig.skip_fraction must be None or a fraction of the diameter in (0, 1), "
+                             f"got {f!r}")
+        if f is not None and self.skip_mm is not None:
+            raise ValueError(f"RefineConfig: set skip_mm ({self.skip_mm!r}) or skip_fraction ({f!r}), not both; "
+                             f"e.g. configure(skip_mm=None, skip_fraction={f!r})")
         if not (isinstance(self.skip_window, int) and not isinstance(self.skip_window, bool) and self.skip_window >= 1):
             raise ValueError(f"RefineConfig.skip_window must be an int >= 1, got {self.skip_window!r}")
         if self.object_batch is not None and not (isinstance(self.object_batch, int)
