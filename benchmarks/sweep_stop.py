@@ -28,18 +28,21 @@ from __future__ import annotations
 
 import argparse
 import os
+import platform
+import shlex
+import sys
 import time
 from dataclasses import replace
 
 import numpy as np
 import torch
-from _report import write_report
+from _dataset import add_dataset_arguments, held_size, open_test_set
+from _report import schedule_text, write_report
 from bench_refine import parse_variants, set_estimator_fields, split_estimator_fields
 
 import cir
 from cir.data.bop import BopDataset
 from cir.data.results import PoseEstimate
-from cir.data.synth import generate
 from cir.eval import score_estimates
 from cir.refine.dataset import make_refiner, refine_estimates
 from cir.data.perturb import perturbed_ground_truth
@@ -60,6 +63,10 @@ class RecordingEstimator:
         return self._inner.revise(state, G, *args, **kwargs)
 
 
+def _command() -> str:
+    return " ".join(["python", "benchmarks/sweep_stop.py", *map(shlex.quote, sys.argv[1:])])
+
+
 def largest_motion_mm(G0: np.ndarray, G1: np.ndarray, points: np.ndarray) -> float:
     """The largest distance in mm any model point moves from pose G0 to G1 (4x4 each)."""
     d = points @ (G1[:3, :3] - G0[:3, :3]).T + (G1[:3, 3] - G0[:3, 3])
@@ -67,10 +74,8 @@ def largest_motion_mm(G0: np.ndarray, G1: np.ndarray, points: np.ndarray) -> flo
 
 
 def record(args) -> tuple[BopDataset, dict]:
-    root = args.data
-    if not os.path.isfile(os.path.join(root, "test_targets_bop19.json")):
-        generate(root, scenes=args.scenes, images=args.images, seed=args.seed, progress=False)
-    ds = BopDataset(root)
+    ds, dataset = open_test_set(args, prefix="cir_sweep_stop")
+    root = ds.root
     init = perturbed_ground_truth(ds, seed=args.noise_seed)
     objects = cir.Objects(ds.load_objects())
     refiner = make_refiner(objects, weights=args.method, preset="default")
@@ -79,7 +84,8 @@ def record(args) -> tuple[BopDataset, dict]:
         config_changes["num_views"] = args.views
     refiner.configure(**config_changes)
     set_estimator_fields(refiner, estimator_changes)
-    refiner.configure(stop_mm=None, skip_mm=None)  # the sweep needs every loop of the schedule
+    refiner.configure(stop_mm=None, skip_mm=None, skip_fraction=None)  # the sweep needs every loop of the schedule
+    refiner.configure(object_batch=1, parallel_batches=False)  # one object per revise call, in order
     rgb = args.mode == "rgb"
     setup = refiner.setup(rgb)
     if not isinstance(setup.config.inner_loops, int):
@@ -110,6 +116,9 @@ def record(args) -> tuple[BopDataset, dict]:
         "root": root, "mode": args.mode, "loop_views": np.array([v for v, _ in setup.config.loops(rgb)]),
         "noise_seed": args.noise_seed,
         "s_per_object": run.timings.get("total", 0.0) / max(run.objects, 1), "wall_s": wall,
+        "command": _command(), "method": os.path.basename(args.method), "seed": dataset["seed"],
+        "schedule": schedule_text({"outer_loops": outer, "inner_loops": inner, "views": setup.config.views_for(rgb),
+                                   "crop_size": setup.config.crop_size}),
     }
     return ds, trace
 
@@ -184,10 +193,7 @@ def analyse(ds: BopDataset, trace: dict, thresholds: list[float], criteria: list
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", default=None, help="the cir synth test set (made here if missing)")
-    ap.add_argument("--seed", type=int, default=11)
-    ap.add_argument("--scenes", type=int, default=2)
-    ap.add_argument("--images", type=int, default=5)
+    add_dataset_arguments(ap, seed=11)
     ap.add_argument("--noise-seed", type=int, default=0)
     ap.add_argument("--method", default="small-synth")
     ap.add_argument("--mode", choices=("rgbd", "rgb"), default="rgbd")
@@ -212,8 +218,6 @@ def main() -> None:
         trace = dict(np.load(args.trace, allow_pickle=False))
         ds = BopDataset(str(trace["root"]))
     else:
-        if args.data is None:
-            raise SystemExit("sweep_stop: give --data (a cir synth test set) or --trace")
         ds, trace = record(args)
         os.makedirs(args.out, exist_ok=True)
         np.savez_compressed(os.path.join(args.out, f"{args.name}_trace.npz"), **trace)
@@ -230,10 +234,16 @@ def main() -> None:
         f"{r['outer_loops_per_object']:.2f} | {r['time_share']:.2f} | {r['cost_share']:.2f} |" for r in rows]
     table = "\n".join(lines)
     print(table)
-    result = {"dataset": str(trace["root"]), "mode": str(trace["mode"]), "loop_views": loop_views(trace).tolist(),
-              "schedule": [int(trace["outer_loops"]), inner], "objects": len(trace["final"]),
-              "s_per_object_full_schedule": float(trace["s_per_object"]), "torch": torch.__version__,
-              "cir": cir.__version__, "rows": rows}
+    recorded = lambda key, default=None: np.asarray(trace[key]).item() if key in trace else default  # noqa: E731
+    result = {
+        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch_threads": args.threads,
+                    "torch": torch.__version__, "cir": cir.__version__},
+        "dataset": {"root": str(trace["root"]), **held_size(ds), "seed": recorded("seed", args.seed),
+                    "noise_seed": int(trace["noise_seed"]), "objects": len(trace["final"])},
+        "method": recorded("method"), "mode": str(trace["mode"]), "schedule": recorded("schedule"),
+        "loop_views": loop_views(trace).tolist(), "s_per_object_full_schedule": float(trace["s_per_object"]),
+        "command": _command(), "recorded_with": recorded("command"), "rows": rows,
+    }
     write_report(args.out, args.name, result, "Adaptive outer loops swept from one run", table)
 
 

@@ -1,8 +1,8 @@
 """Regenerate the tables of benchmarks/README.md from the JSON results of the current version.
 
 Results are kept per release in ``benchmarks/results/<version>/`` (the version in pyproject.toml):
-``refine_*.json`` (bench_refine.py), ``estimate_*.json`` (bench_estimate.py) and
-``levers/*.json`` (bench_refine.py variants). Each table sits between ``<!-- table:NAME -->`` and
+``refine_*.json`` (bench_refine.py), ``estimate_*.json`` (bench_estimate.py),
+``levers/*.json`` (bench_refine.py variants) and ``sweeps/*.json`` (sweep_stop.py). Each table sits between ``<!-- table:NAME -->`` and
 ``<!-- /table:NAME -->`` in the README and is made from the JSON files its builder names; nothing
 in a table is typed by hand. Every file is checked against :data:`SCHEMA` first.
 
@@ -48,7 +48,9 @@ KERNEL_ROW = {"name": str, "native_ms": NUMBER, "torch_ms": NUMBER, "speedup": N
               "target": (NUMBER, type(None)), "machine_bound_ms": NUMBER}
 TRACK_ROW = {"method": str, "variant": str, "threads": int, "auc_add": NUMBER, "auc_adds": NUMBER,
              "object_frames": int, "seconds": NUMBER, "object_frames_per_s": NUMBER, "returns": int, "recovered": int}
-SCHEMA = {"track_*.json": TRACK_ROW, "refine_*.json": REFINE_ROW, "estimate_*.json": ESTIMATE_ROW, os.path.join("levers", "*.json"): REFINE_ROW,
+SWEEP_ROW = {"criterion": str, "threshold": (NUMBER, type(None)), "unit": (str, type(None)), "ar": NUMBER,
+             "outer_loops_per_object": NUMBER, "cost_share": NUMBER}
+SCHEMA = {"track_*.json": TRACK_ROW, os.path.join("sweeps", "*.json"): SWEEP_ROW, "refine_*.json": REFINE_ROW, "estimate_*.json": ESTIMATE_ROW, os.path.join("levers", "*.json"): REFINE_ROW,
           "data_*.json": DATA_ROW, "kernels*.json": KERNEL_ROW}
 
 
@@ -98,13 +100,14 @@ def _set_name(result: dict) -> str:
     return name + (f" ({data['scenes']} scene)" if data.get("scenes") == 1 else "")
 
 
-def _table(columns: list[str], pattern: str, cells, rows=lambda result: result["rows"]) -> str:
+def _table(columns: list[str], pattern: str, cells, rows=lambda result: result["rows"],
+           commands=lambda result: f"`{result['command']}`") -> str:
     """A markdown table: ``columns``, then for each row of every file matching ``pattern`` its
-    ``cells(result, row)`` and the command that made the file."""
+    ``cells(result, row)`` and ``commands(result)``, the command(s) that made the file."""
     lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     for _, result in results(pattern):
         for r in rows(result):
-            lines.append("| " + " | ".join([*cells(result, r), f"`{result['command']}`"]) + " |")
+            lines.append("| " + " | ".join([*cells(result, r), commands(result)]) + " |")
     return "\n".join(lines)
 
 
@@ -164,6 +167,20 @@ def levers_table() -> str:
                                      f"{r['s_per_object']:.2f}", f"{r['iterations_per_object']:.1f}"])
 
 
+def sweep_table() -> str:
+    """Adaptive skips swept from one run per set (sweeps/*.json): recall and the share of the schedule run."""
+    def cells(result, r):
+        threshold = "every loop" if r["threshold"] is None else f"{r['criterion']}, {r['threshold']:g} {r['unit']}"
+        return [_set_name(result), result["mode"], result["method"], result["schedule"], threshold, f"**{r['ar']:.3f}**",
+                f"{r['outer_loops_per_object']:.2f}", f"{r['cost_share']:.2f}"]
+
+    def commands(result):  # the run that recorded the trace, then its analysis
+        recorded = f"`{result['recorded_with']}`, then " if result.get("recorded_with") else ""
+        return recorded + f"`{result['command']}`"
+    return _table(["test set", "mode", "method", "schedule", "skip", "AR", "outer loops/object", "cost share",
+                   "command"], os.path.join("sweeps", "*.json"), cells, commands=commands)
+
+
 def data_table() -> str:
     """``cir synth``'s images per second, start-up included, each version of a run side by side."""
     def cells(result, r):
@@ -215,7 +232,7 @@ def track_table() -> str:
 
 TABLES = {"kernels": kernels_table, "kernels_memory": kernels_memory_table, "data_synth": data_table,
           "track": track_table, "fast_path_refine": refine_table, "fast_path_estimate": estimate_table,
-          "fast_path_levers": levers_table}
+          "fast_path_levers": levers_table, "fast_path_skip": sweep_table}
 
 
 def render(text: str) -> str:

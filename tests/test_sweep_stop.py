@@ -58,3 +58,27 @@ def test_cost_share_weighs_each_loop_by_its_views(sweep):
 
 def test_older_traces_keep_one_view_count(sweep):
     assert sweep.loop_views({"outer_loops": 3, "views": np.array(7)}).tolist() == [7, 7, 7]
+
+
+def test_a_recorded_sweep_describes_its_set_and_reanalyses_the_same(sweep, tmp_path_factory, monkeypatch,
+                                                                    one_torch_thread):
+    import json
+
+    from conftest import synth_dataset
+
+    ds = synth_dataset(tmp_path_factory, "sweep_stop_tiny", images=1, seed=5)
+    out = tmp_path_factory.mktemp("sweep_stop_out")
+    common = ["--thresholds", "3", "--diameter-thresholds", "2", "--criteria", "last1", "--out", str(out)]
+    monkeypatch.setattr("sys.argv", ["sweep_stop.py", "--data", ds.root, "--seed", "5", "--method", "dis",
+                                     "--set", "outer_loops:2,inner_loops:2,num_views:3x1", *common, "--name", "rec"])
+    sweep.main()
+    recorded = json.loads((out / "rec.json").read_text())
+    assert recorded["dataset"]["scenes"] == 1 and recorded["dataset"]["images_per_scene"] == 1
+    assert recorded["dataset"]["seed"] == 5 and recorded["loop_views"] == [3, 1]
+    assert recorded["method"] == "dis" and "--set outer_loops:2" in recorded["recorded_with"]
+    assert [(r["threshold"], r["unit"]) for r in recorded["rows"]] == [(None, None), (3.0, "mm"), (2.0, "% diameter")]
+    monkeypatch.setattr("sys.argv", ["sweep_stop.py", "--trace", str(out / "rec_trace.npz"), *common, "--name", "again"])
+    sweep.main()
+    again = json.loads((out / "again.json").read_text())
+    assert again["recorded_with"] == recorded["recorded_with"] and again["dataset"] == recorded["dataset"]
+    assert [r["ar"] for r in again["rows"]] == [r["ar"] for r in recorded["rows"]]
