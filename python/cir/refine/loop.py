@@ -23,6 +23,7 @@ from typing import Any, Callable, Hashable, Sequence
 import torch
 
 from ..correspondence import CorrespondenceEstimator, Revision
+from ..data.objects import mesh_diameter
 from .presets import RefineConfig
 from .step import begin, conventions_for, inner_step, make_pairs, solver_settings
 
@@ -195,7 +196,7 @@ def skip_limits_mm(config: RefineConfig, points: torch.Tensor) -> torch.Tensor |
     ``skip_fraction`` of each object's diameter (that of its model points); None without a skip."""
     if config.skip_fraction is None:
         return config.skip_mm
-    diameters = torch.stack([torch.cdist(p, p).amax() if len(p) else p.new_zeros(()) for p in points.double()])
+    diameters = torch.tensor([mesh_diameter(p.numpy()) for p in points.detach().cpu()], dtype=torch.float64)
     return 1e3 * config.skip_fraction * diameters
 
 
