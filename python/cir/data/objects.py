@@ -69,11 +69,16 @@ def mesh_diameter(vertices: np.ndarray) -> float:
     if len(vertices) < 2:
         return 0.0
     candidates = hull_points(vertices) if len(vertices) > 200 else vertices
+    centred = candidates - candidates.mean(axis=0)
+    sq = (centred**2).sum(-1)
     best = 0.0
-    for start in range(0, len(candidates), 1024):
-        chunk = candidates[start : start + 1024]
-        d2 = ((chunk[:, None, :] - candidates[None, :, :]) ** 2).sum(-1)
-        best = max(best, float(d2.max()))
+    for start in range(0, len(centred), 1024):
+        chunk = centred[start : start + 1024]
+        # |a - b|^2 as |a|^2 + |b|^2 - 2 a.b: a matrix product (the pairwise differences were most of the time);
+        # the farthest pair's distance is then taken directly, free of the identity's rounding
+        d2 = sq[start : start + 1024, None] + sq[None, :] - 2.0 * chunk @ centred.T
+        i, j = np.unravel_index(np.argmax(d2), d2.shape)
+        best = max(best, float(((chunk[i] - centred[j]) ** 2).sum()))
     return float(np.sqrt(best))
 
 
