@@ -229,6 +229,37 @@ def test_warm_start_names_what_does_not_fit(tmp_path):
         warm_start(CIRNetwork(NetworkConfig.small()), {"other.weight": torch.zeros(2)})
 
 
+def test_warm_start_modules_gives_a_tiny_network_a_small_ones_encoders(tmp_path):
+    from cir.model import get_config
+
+    torch.manual_seed(0)
+    small = CIRNetwork(NetworkConfig.small())
+    path = tmp_path / "small.pt"
+    save(small, path)
+    torch.manual_seed(1)
+    tiny = CIRNetwork(get_config("tiny"))
+    assert tiny.config.feature_dim == small.config.feature_dim and tiny.config.hidden_dim < small.config.hidden_dim
+    fresh = {k: v.clone() for k, v in tiny.state_dict().items()}
+    with pytest.raises(ValueError, match=r"do not fit .*cnet\.conv2\.weight"):  # without modules: an error
+        warm_start(tiny, path)
+    with pytest.raises(ValueError, match=r"modules must name some of the network's modules .*'nope'"):
+        warm_start(tiny, path, modules=["fnet", "nope"])
+    assert all(torch.equal(v, fresh[k]) for k, v in tiny.state_dict().items())
+    report = warm_start(tiny, path, modules=("fnet", "cnet"))
+    after, source = tiny.state_dict(), small.state_dict()
+    assert report["reshaped"] == ["cnet.conv2.weight", "cnet.conv2.bias"]
+    assert set(report["copied"]) == {k for k in after if k.split(".")[0] in ("fnet", "cnet")} - set(report["reshaped"])
+    assert report["kept"] and all(k.startswith("update.") for k in report["kept"]) and not report["widened"]
+    for k in report["copied"]:
+        assert torch.equal(after[k], source[k]), k
+    for k in report["kept"] + report["reshaped"]:
+        assert torch.equal(after[k], fresh[k]), k
+    # the same features: the correlation volume a tiny network starts from is the small one's
+    x = torch.rand(1, 2, 3, 32, 48)
+    with torch.no_grad():
+        torch.testing.assert_close(tiny.features(x), small.features(x))
+
+
 def test_conventions_are_saved_with_the_network(tmp_path):
     from cir.model.checkpoint import save
 

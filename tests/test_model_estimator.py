@@ -23,7 +23,7 @@ def _capture(module):
     return seen
 
 
-@pytest.mark.parametrize("preset", ["paper", "small"])
+@pytest.mark.parametrize("preset", ["paper", "small", "tiny"])
 @pytest.mark.parametrize("rgb_only", [False, True])
 def test_output_shapes_presets(preset, rgb_only):
     # the presets' widths at a tiny 16 x 16 grid (4 pyramid levels need >= 16 pixels a side)

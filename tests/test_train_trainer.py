@@ -196,6 +196,25 @@ def test_init_from_warm_starts_an_rgb_run_and_its_errors(dataset, tmp_path, caps
     assert "init_from: no weights file" in capsys.readouterr().err
 
 
+def test_init_modules_starts_a_tiny_run_from_a_small_ones_encoders(dataset, tmp_path, capsys):
+    small = Trainer(_config(dataset, tmp_path / "small", steps=1))
+    small.fit()
+    tiny = Trainer(_config(dataset, tmp_path / "tiny", steps=1, network="tiny", init_from=small.checkpoint_path,
+                           init_modules=["fnet", "cnet"]))
+    assert tiny.network.config.hidden_dim == 32 and tiny.warm_start["reshaped"]
+    assert all(k.startswith("update.") for k in tiny.warm_start["kept"])
+    fnet = {k: v for k, v in small.network.state_dict().items() if k.startswith("fnet.")}
+    assert all(torch.equal(tiny.network.state_dict()[k], v) for k, v in fnet.items())
+    tiny.fit()
+    assert tiny.step == 1 and os.path.isfile(tiny.checkpoint_path)
+    with pytest.raises(ValueError, match="init_modules chooses what init_from copies"):
+        _config(dataset, tmp_path / "t2", network="tiny", init_modules=["fnet"]).validate()
+    # the CLI: a small network's weights do not fit a tiny one without --init-modules
+    assert main(["train", dataset, "--out", str(tmp_path / "t3"), "--split", "train", "--network", "tiny",
+                 "--init-from", small.checkpoint_path, "--steps", "1", "--no-progress"]) == 2
+    assert "do not fit" in capsys.readouterr().err
+
+
 def test_a_run_trains_on_a_mix_of_datasets(dataset, tmp_path, capsys):
     other = str(make_dataset(tmp_path / "other", first_obj_id=21, seed=3))
     trainer = Trainer(_config([dataset, other], tmp_path / "mix", steps=2, dataset_weights=[1.0, 1.0]))

@@ -8,7 +8,7 @@ state dict with the :class:`NetworkConfig` that built it, so
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any, Optional, Union
 
 import torch
@@ -139,7 +139,8 @@ def load_network(
     return network
 
 
-def warm_start(network: CIRNetwork, path_or_dict: PathOrDict, map_location: Any = "cpu") -> dict[str, list[str]]:
+def warm_start(network: CIRNetwork, path_or_dict: PathOrDict, map_location: Any = "cpu",
+               modules: Sequence[str] | None = None) -> dict[str, list[str]]:
     """Initialise ``network`` from another network's weights, e.g. an RGB network from an RGB-D one.
 
     Entries of the same name and shape are copied. A weight that only gained input channels
@@ -147,21 +148,37 @@ def warm_start(network: CIRNetwork, path_or_dict: PathOrDict, map_location: Any 
     old weights in its leading channels and zeros in the new ones, so it starts out ignoring
     them. Entries only the network has (the RGB aggregation head) keep their initialisation;
     entries only the file has are ignored. Any other shape difference is an error naming it.
-    Returns ``{"copied": [...], "widened": [...], "kept": [...], "ignored": [...]}``.
+
+    ``modules`` (top-level module names, e.g. ``("fnet", "cnet")``) takes only those modules'
+    entries, for a network of other widths: a ``tiny`` network from a ``small`` one's encoders.
+    Then the rest keeps its initialisation (under "kept"), and so does an entry of these modules
+    whose shape differs (under "reshaped": the context encoder's output layer, which splits
+    into the GRU's hidden state and context).
+    Returns ``{"copied": [...], "widened": [...], "kept": [...], "reshaped": [...], "ignored": [...]}``.
     """
+    if modules is not None:
+        known = sorted(dict(network.named_children()))
+        modules = list(modules)
+        unknown = [m for m in modules if m not in known]
+        if not modules or unknown:
+            raise ValueError(f"warm_start: modules must name some of the network's modules {known}, got {modules}")
     source = load_state_dict_compat(path_or_dict, map_location)
     target = network.state_dict()  # shares storage with the parameters: copies below are in place
-    report: dict[str, list[str]] = {"copied": [], "widened": [], "kept": [], "ignored": []}
+    report: dict[str, list[str]] = {"copied": [], "widened": [], "kept": [], "reshaped": [], "ignored": []}
     wrong = []
     for name, value in target.items():  # check everything before changing anything
         old = source.get(name)
-        if old is None:
+        if modules is not None and name.split(".", 1)[0] not in modules:
+            report["kept"].append(name)
+        elif old is None:
             report["kept"].append(name)
         elif old.shape == value.shape:
             report["copied"].append(name)
         elif (old.dim() == value.dim() >= 2 and old.shape[0] == value.shape[0]
               and old.shape[2:] == value.shape[2:] and old.shape[1] < value.shape[1]):
             report["widened"].append(name)
+        elif modules is not None:
+            report["reshaped"].append(name)
         else:
             wrong.append(f"{name}: file {tuple(old.shape)}, network {tuple(value.shape)}")
     if wrong:

@@ -5,7 +5,8 @@ hdim = cdim = fdim = 128, a 4-level correlation pyramid of radius 3, 240 x 320
 crops). The context encoder outputs ``hidden_dim + context_dim`` = 256
 channels, split into the GRU's initial hidden state and its context input.
 ``small`` is sized for CPU inference and training; see ``benchmarks/bench_model.py``
-for the measured trade-off that picked it.
+for the measured trade-off that picked it. ``tiny`` keeps ``small``'s encoders and halves
+the widths of everything that runs in the inner loop.
 """
 from __future__ import annotations
 
@@ -126,12 +127,38 @@ class NetworkConfig:
         )
 
 
-PRESETS = ("paper", "small")
+    @classmethod
+    def tiny(cls, rgb_only: bool = False) -> "NetworkConfig":
+        """``small``'s encoders with a GRU, motion encoders and heads half as wide, at 160 x 120 crops.
+
+        Why (``benchmarks/profile_refine.py --set outer_loops:3,inner_loops:10,num_views:3x3x7,
+        skip_mm:none,crop_size:160x120 --threads 1``, one image of seed 11, untrained weights of each
+        size, run one after the other): 5.1 s per object against 11.5 s for ``small`` (0.44x). The
+        revises fall from 8.2 to 2.5 s (the GRU's 3x3 convolutions scale with the square of its
+        width); the begin from 2.8 to 2.1 s. Halving the encoders as well gave 4.5 s, so the
+        correlation features keep ``small``'s width, and a ``small`` network's encoders can start
+        a ``tiny`` one (:func:`cir.model.checkpoint.warm_start` with ``modules``).
+        """
+        return replace(
+            cls.small(rgb_only=rgb_only),
+            hidden_dim=32,
+            context_dim=32,
+            corr_hidden=32,
+            motion_hidden=16,
+            motion_dim=16,
+            head_dim=32,
+            agg_dim=32,
+            crop_height=120,
+            crop_width=160,
+        )
+
+
+PRESETS = ("paper", "small", "tiny")
 
 
 def get_config(name: str, **overrides: Any) -> NetworkConfig:
-    """A preset by name (``"paper"`` or ``"small"``) with optional field overrides."""
+    """A preset by name (``"paper"``, ``"small"`` or ``"tiny"``) with optional field overrides."""
     if name not in PRESETS:
         raise ValueError(f"get_config: name must be one of {PRESETS}, got {name!r}")
-    base = NetworkConfig.paper() if name == "paper" else NetworkConfig.small()
+    base = {"paper": NetworkConfig.paper, "small": NetworkConfig.small, "tiny": NetworkConfig.tiny}[name]()
     return replace(base, **overrides) if overrides else base

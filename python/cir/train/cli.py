@@ -10,6 +10,7 @@ import sys
 
 from ..io import (EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_PARTIAL, Interrupts, OutputPathError, RunSummary,
                   check_output_dir, describe_error)
+from ..model import PRESETS
 from .step import BACKENDS
 
 
@@ -23,13 +24,16 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="run folder: last.pth (with optimiser state) and log.csv")
     parser.add_argument("--split", default="train_pbr", help="split folder to train on (default: train_pbr)")
     parser.add_argument("--obj-ids", type=int, nargs="+", default=None, help="objects to train on (default: all)")
-    parser.add_argument("--network", default="small", choices=("small", "paper"), help="network preset")
+    parser.add_argument("--network", default="small", choices=PRESETS, help="network preset")
     parser.add_argument("--crop", type=int, nargs=2, metavar=("WIDTH", "HEIGHT"), default=None,
                         help="crop size override (multiples of 4)")
     parser.add_argument("--rgb", action="store_true", help="train the RGB network (no depth needed)")
     parser.add_argument("--init-from", default=None, metavar="WEIGHTS",
                         help="start from these weights (a cir network file or checkpoint; e.g. the RGB network "
                              "from an RGB-D one: new inputs start at zero, new layers fresh)")
+    parser.add_argument("--init-modules", nargs="+", default=None, metavar="MODULE",
+                        help="with --init-from: take only these modules (e.g. fnet cnet, the encoders), from a "
+                             "network of other widths; the rest starts fresh")
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--lr", type=float, default=3e-4, help="peak learning rate")
@@ -91,7 +95,8 @@ def run(args: argparse.Namespace) -> int:
             dataset=args.dataset[0] if len(args.dataset) == 1 else args.dataset, dataset_weights=args.dataset_weights,
             out=args.out, split=args.split, obj_ids=args.obj_ids, network=args.network,
             crop_width=args.crop[0] if args.crop else None, crop_height=args.crop[1] if args.crop else None,
-            rgb_only=args.rgb, init_from=args.init_from, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+            rgb_only=args.rgb, init_from=args.init_from, init_modules=args.init_modules,
+            steps=args.steps, batch_size=args.batch_size, lr=args.lr,
             warmup_steps=args.warmup,
             decay_every=args.decay_every, weight_decay=args.weight_decay, clip_norm=args.clip,
             checkpoint_every=args.checkpoint_every, noise_scale=args.noise_scale, noise_ramp_steps=args.noise_ramp,

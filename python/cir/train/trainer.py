@@ -47,6 +47,7 @@ class TrainerConfig:
     crop_height: int | None = None
     rgb_only: bool = False
     init_from: str | None = None  # weights to start from (e.g. the RGB network from an RGB-D one); not with resume
+    init_modules: list[str] | None = None  # with init_from: only these modules (e.g. the encoders), any widths
     steps: int = 1000
     batch_size: int = 4
     lr: float = 3e-4
@@ -102,6 +103,11 @@ class TrainerConfig:
             raise ValueError(f"TrainerConfig: device must be one of {distributed.DEVICES}, got {self.device!r}")
         if not 0 < self.decay_factor <= 1:
             raise ValueError(f"TrainerConfig: decay_factor must be in (0, 1], got {self.decay_factor!r}")
+        if self.init_modules is not None:
+            if self.init_from is None:
+                raise ValueError("TrainerConfig: init_modules chooses what init_from copies; give init_from too")
+            if not self.init_modules or not all(isinstance(m, str) for m in self.init_modules):
+                raise ValueError(f"TrainerConfig: init_modules must be module names, got {self.init_modules!r}")
         self._check_crop()
         self.step.validate()
         self.augment.validate()
@@ -209,11 +215,13 @@ class Trainer:
             self.step = int(checkpoint["step"])
         self.warm_start: dict[str, list[str]] | None = None
         if config.init_from is not None:
-            self.warm_start = warm_start(self.network, config.init_from)  # before DDP's broadcast from rank 0
+            # before DDP's broadcast from rank 0
+            self.warm_start = warm_start(self.network, config.init_from, modules=config.init_modules)
             if self.dist.is_main:
                 r = self.warm_start
                 print(f"cir train: initialised from {config.init_from}: {len(r['copied'])} tensors copied, "
-                      f"{len(r['widened'])} widened, {len(r['kept'])} new, {len(r['ignored'])} ignored", flush=True)
+                      f"{len(r['widened'])} widened, {len(r['reshaped'])} reshaped (fresh), {len(r['kept'])} new, "
+                      f"{len(r['ignored'])} ignored", flush=True)
         self.renderer = Renderer(dict(self.objects), net_config.crop_width, net_config.crop_height)
         self.model: torch.nn.Module = step_module
         if self.dist.enabled:
