@@ -136,6 +136,7 @@ def main() -> None:
                 "ar_per_object_after": {str(k): v["average"] for k, v in after.per_object().items()},
                 "good_by_visibility": by_visibility(instances),
                 "instances": instances,
+                "targets": after.per_target(),  # each target's share of ar_after: compare_ar.py pairs two rows
                 "s_per_object": run.timings.get("total", 0.0) / n,
                 "wall_s_per_object": wall / n,
                 **{f"s_{k}_per_object": run.timings.get(k, 0.0) / n for k in STAGES},

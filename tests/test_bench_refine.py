@@ -30,7 +30,8 @@ def test_bad_scopes_are_named_before_any_run(bench, spec, match):
         bench.variant_runs(["small-synth", "runs/v2/last.pth", "dis"], bench.parse_variants(spec))
 
 
-def test_report_takes_its_name_and_keeps_per_object_recall(bench, tmp_path_factory, monkeypatch, one_torch_thread):
+def test_report_takes_its_name_and_keeps_per_object_recall(bench, tmp_path_factory, monkeypatch, one_torch_thread,
+                                                           capsys):
     ds = synth_dataset(tmp_path_factory, "bench_refine_tiny", images=1, seed=5)
     out = tmp_path_factory.mktemp("bench_refine_out")
     monkeypatch.setattr("sys.argv", ["bench_refine.py", "--data", ds.root, "--methods", "dis", "--modes", "rgbd",
@@ -53,6 +54,21 @@ def test_report_takes_its_name_and_keeps_per_object_recall(bench, tmp_path_facto
     # and every instance's errors, counted once in the visibility buckets
     assert sorted(i["obj_id"] for i in row["instances"]) == sorted(t["obj_id"] for t in targets)
     assert sum(v["instances"] for v in row["good_by_visibility"].values()) == len(targets)
+    # and each target's share of the AR, which compare_ar.py pairs with another run's
+    assert abs(sum(t["found"] for t in row["targets"]) / sum(t["instances"] for t in row["targets"])
+               - row["ar_after"]) < 1e-9
+    compare = load_benchmark("compare_ar")
+    assert compare.main([str(out / "tiny.json"), str(out / "tiny.json") + ":dis:base"]) == 0
+    assert "B - A +0.000" in capsys.readouterr().out
+    worse = dict(result, rows=[dict(row, targets=[dict(t, found=0.0) for t in row["targets"]])])
+    (out / "worse.json").write_text(json.dumps(worse))
+    compare.main([str(out / "tiny.json"), str(out / "worse.json")])
+    assert f"B - A {-row['ar_after']:+.3f}" in capsys.readouterr().out
+    (out / "old.json").write_text(json.dumps(dict(result, rows=[{k: v for k, v in row.items() if k != "targets"}])))
+    with pytest.raises(SystemExit, match="no per-target scores"):
+        compare.main([str(out / "tiny.json"), str(out / "old.json")])
+    with pytest.raises(SystemExit, match=r"matches 0 rgbd rows .*dis:base"):
+        compare.main([str(out / "tiny.json") + ":small-synth", str(out / "tiny.json")])
 
 
 def test_instance_errors_pair_each_estimate_with_its_instance(bench, tmp_path_factory):

@@ -116,6 +116,18 @@ def test_ground_truth_scores_one(dataset, tmp_path):
     json.dumps(out)  # serialisable
 
 
+def test_per_target_shares_add_up_to_the_ar(dataset, tmp_path):
+    # one box off by 5 mm (an MSSD miss at the first threshold), the other right: shares differ by target
+    lines = _gt_lines()[:3] + [_line(1, 1, I3, [5, 0, 500])]
+    scores = score_results(dataset, _write(tmp_path, lines))
+    rows = scores.per_target()
+    assert {(r["scene_id"], r["im_id"], r["obj_id"]) for r in rows} == {(1, 0, 1), (1, 0, 2), (1, 1, 1)}
+    assert sum(r["instances"] for r in rows) == scores.targets_count == 3
+    assert sum(r["found"] for r in rows) / 3 == pytest.approx(scores.average_recall, abs=1e-12)
+    shares = {(r["im_id"], r["obj_id"]): r["found"] / r["instances"] for r in rows}
+    assert shares[(0, 1)] == shares[(0, 2)] == 1.0 and shares[(1, 1)] < 1.0
+
+
 def test_no_estimates_score_zero(dataset, tmp_path):
     scores = score_results(dataset, _write(tmp_path, []))
     assert scores.average_recall == 0.0 and scores.targets_count == 3

@@ -13,10 +13,17 @@ CUDA). Scores of a BOP results CSV (``cir eval`` on the command line)::
     from cir.eval import score_results
     scores = score_results("/data/ycbv", "cir_ycbv-test.csv")
     scores.average_recall, scores.per_object(), scores.to_json()
+
+Whether one run beats another on the same targets, beyond the targets' spread::
+
+    from cir.eval import paired_difference
+    d = paired_difference(scores_a.per_target(), scores_b.per_target())
+    d.difference, (d.low, d.high)
 """
 from cir.geometry.symmetry import symmetries
 
 from .batched import mspd_batched, mssd_batched
+from .paired import PairedDifference, paired_difference
 from .pose_error import mspd, mssd
 from .render_adapter import DepthRenderer
 from .score import Scores, score_estimates, score_results
@@ -26,4 +33,5 @@ from .vsd import vsd
 __all__ = [
     "mssd", "mspd", "vsd", "symmetries", "mssd_batched", "mspd_batched",
     "score_results", "score_estimates", "Scores", "EvalSettings", "DepthRenderer",
+    "paired_difference", "PairedDifference",
 ]

@@ -45,6 +45,9 @@ class RecallTable:
     targets: int
     obj_recall: dict[int, np.ndarray]  # (T, H) per object with at least one instance to find
     obj_targets: dict[int, int]
+    # (scene_id, im_id, obj_id) -> true positives (T, H) and instances to find: what pairs two runs
+    target_tp: dict[tuple[int, int, int], np.ndarray] = field(default_factory=dict)
+    target_n: dict[tuple[int, int, int], int] = field(default_factory=dict)
 
     @property
     def average_recall(self) -> float:
@@ -63,6 +66,8 @@ def recall_tables(groups: list[TargetErrors], settings: EvalSettings) -> dict[st
         tp = np.zeros((T, len(ths)), dtype=np.int64)
         obj_tp: dict[int, np.ndarray] = {}
         obj_n: dict[int, int] = {}
+        target_tp: dict[tuple[int, int, int], np.ndarray] = {}
+        target_n: dict[tuple[int, int, int], int] = {}
         for g in groups:
             n_valid = int(np.count_nonzero(g.valid))
             errs = g.errors.get(metric)
@@ -75,9 +80,13 @@ def recall_tables(groups: list[TargetErrors], settings: EvalSettings) -> dict[st
             tp += counts
             obj_tp[g.obj_id] = obj_tp.get(g.obj_id, 0) + counts
             obj_n[g.obj_id] = obj_n.get(g.obj_id, 0) + n_valid
+            key = (g.scene_id, g.im_id, g.obj_id)
+            target_tp[key] = target_tp.get(key, 0) + counts
+            target_n[key] = target_n.get(key, 0) + n_valid
         total = sum(obj_n.values())
         recall = tp / total if total else np.zeros_like(tp, dtype=np.float64)
         obj_recall = {o: obj_tp[o] / n for o, n in sorted(obj_n.items()) if n > 0}
         out[metric] = RecallTable(metric, tuple(ths.tolist()), recall.astype(np.float64), total,
-                                  obj_recall, {o: n for o, n in sorted(obj_n.items()) if n > 0})
+                                  obj_recall, {o: n for o, n in sorted(obj_n.items()) if n > 0},
+                                  target_tp, target_n)
     return out

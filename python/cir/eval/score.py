@@ -70,6 +70,19 @@ class Scores:
             ars["average"] = float(np.mean([ars[m] for m in self.tables]))
         return dict(sorted(out.items()))
 
+    def per_target(self) -> list[dict[str, Any]]:
+        """Each target's share of the AR: ``instances`` to find and ``found``, the instances found
+        averaged over every metric's thresholds, so that AR = sum(found) / sum(instances).
+
+        Two runs on the same targets pair up by ``(scene_id, im_id, obj_id)``
+        (:func:`cir.eval.paired.paired_difference`)."""
+        first = next(iter(self.tables.values()))
+        out = []
+        for key, n in first.target_n.items():
+            found = float(np.mean([t.target_tp[key].mean() for t in self.tables.values()]))
+            out.append({"scene_id": key[0], "im_id": key[1], "obj_id": key[2], "instances": n, "found": found})
+        return out
+
     def to_json(self) -> dict[str, Any]:
         """Keys of the toolkit's ``scores_bop19.json``, plus per-object recalls and the recall curves."""
         out: dict[str, Any] = {f"bop19_average_recall_{m}": t.average_recall for m, t in self.tables.items()}
