@@ -191,13 +191,18 @@ def test_save_round_trip_keeps_config(tmp_path):
     assert torch.load(path, weights_only=True)["meta"] == {"step": 7}
 
 
-def test_warm_start_rgb_from_rgbd_starts_by_ignoring_the_depth_planes(tmp_path):
+def _saved_and_fresh(source_config, target_config, path):
+    """A network of source_config saved at path, and a freshly initialised one of target_config."""
     torch.manual_seed(0)
-    rgbd = CIRNetwork(NetworkConfig.small())
-    path = tmp_path / "rgbd.pt"
-    save(rgbd, path)
+    source = CIRNetwork(source_config)
+    save(source, path)
     torch.manual_seed(1)
-    rgb = CIRNetwork(NetworkConfig.small(rgb_only=True))
+    return source, CIRNetwork(target_config)
+
+
+def test_warm_start_rgb_from_rgbd_starts_by_ignoring_the_depth_planes(tmp_path):
+    path = tmp_path / "rgbd.pt"
+    rgbd, rgb = _saved_and_fresh(NetworkConfig.small(), NetworkConfig.small(rgb_only=True), path)
     fresh = {k: v.clone() for k, v in rgb.state_dict().items()}
     report = warm_start(rgb, path)
     assert report["ignored"] == [] and len(report["widened"]) == 1
@@ -232,12 +237,8 @@ def test_warm_start_names_what_does_not_fit(tmp_path):
 def test_warm_start_modules_gives_a_tiny_network_a_small_ones_encoders(tmp_path):
     from cir.model import get_config
 
-    torch.manual_seed(0)
-    small = CIRNetwork(NetworkConfig.small())
     path = tmp_path / "small.pt"
-    save(small, path)
-    torch.manual_seed(1)
-    tiny = CIRNetwork(get_config("tiny"))
+    small, tiny = _saved_and_fresh(NetworkConfig.small(), get_config("tiny"), path)
     assert tiny.config.feature_dim == small.config.feature_dim and tiny.config.hidden_dim < small.config.hidden_dim
     fresh = {k: v.clone() for k, v in tiny.state_dict().items()}
     with pytest.raises(ValueError, match=r"do not fit .*cnet\.conv2\.weight"):  # without modules: an error
