@@ -52,7 +52,7 @@ def _table(rows: Sequence[Mapping[str, Any]], name: str) -> dict[tuple[int, int,
         n, found = int(r["instances"]), float(r["found"])
         if key in out:
             raise ValueError(f"paired_difference: {name} names target {key} (scene, image, object) twice")
-        if n < 0 or not 0.0 <= found <= max(n, 0) or not np.isfinite(found):
+        if n < 0 or not 0.0 <= found <= n:  # NaN fails the comparison too
             raise ValueError(f"paired_difference: {name}[{i}] (target {key}) has found={found} of {n} instances; "
                              "found must be in [0, instances]")
         out[key] = (n, found)

@@ -168,9 +168,7 @@ def warm_start(network: CIRNetwork, path_or_dict: PathOrDict, map_location: Any 
     wrong = []
     for name, value in target.items():  # check everything before changing anything
         old = source.get(name)
-        if modules is not None and name.split(".", 1)[0] not in modules:
-            report["kept"].append(name)
-        elif old is None:
+        if old is None or (modules is not None and name.split(".", 1)[0] not in modules):
             report["kept"].append(name)
         elif old.shape == value.shape:
             report["copied"].append(name)

@@ -126,7 +126,6 @@ class NetworkConfig:
             rgb_only=rgb_only,
         )
 
-
     @classmethod
     def tiny(cls, rgb_only: bool = False) -> "NetworkConfig":
         """``small``'s encoders with a GRU, motion encoders and heads half as wide, at 160 x 120 crops.
